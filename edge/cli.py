@@ -1,0 +1,41 @@
+"""`rcvpose-edge` command line: each subcommand lives in its own module.
+
+Subcommands are looked up lazily so that `bench voting` does not import
+onnxruntime and `replay` does not import depthai.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> (module, function taking argv, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "bench": ("edge.bench", "main", "benchmarks: voting | replay"),
+}
+
+
+def register(name: str, module: str, func: str, help_: str) -> None:
+    COMMANDS[name] = (module, func, help_)
+
+
+def _usage() -> str:
+    lines = ["usage: rcvpose-edge COMMAND [options]", "", "commands:"]
+    lines += [f"  {n:<10} {h}" for n, (_, _, h) in sorted(COMMANDS.items())]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"rcvpose-edge: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module, func, _ = COMMANDS[name]
+    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Frame sources: recorded BOP scenes and the live OAK-D (DepthAI v3)."""

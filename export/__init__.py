@@ -1,0 +1,1 @@
+"""Offline, per object: synthetic data, training, ONNX export, INT8, bundle."""

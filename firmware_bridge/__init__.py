@@ -1,0 +1,1 @@
+"""The serial pose link: protocol codec, streamer, C99 decoder."""
