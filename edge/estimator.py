@@ -1,0 +1,246 @@
+"""Frame -> poses: networks -> mask -> back-project -> vote -> Horn -> (ICP).
+
+One Estimator holds one or more bundles (one object each) and their
+onnxruntime sessions. estimate() never raises for a bad frame or a failed
+stage: every object gets a PoseResult with a status
+
+    ok              pose found and confident
+    not_found       too few segmented pixels with depth
+    low_confidence  a pose, but few scene points agree with it
+    error           bad input or a stage failed; ``reason`` says why
+
+and the time each stage took.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edge import geometry, horn, icp, voting
+from edge.bundle import Bundle
+from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
+
+STAGES = ("preprocess", "infer", "vote", "horn", "icp")
+OK, NOT_FOUND, LOW_CONFIDENCE, ERROR = "ok", "not_found", "low_confidence", "error"
+
+
+@dataclass
+class PoseResult:
+    """The estimate for one object in one frame.
+
+    R (3,3), t (3,) metres, model-to-camera; None unless status is ok or
+    low_confidence. confidence: fraction of the object's segmented scene points
+    lying within ``inlier_distance`` of the posed model surface (0..1).
+    vote_scores (3,): each keypoint's vote support (fraction of voters whose
+    sphere passes the peak). keypoints (3,3): the voted scene keypoints.
+    timings: seconds per stage (STAGES).
+    """
+    obj_id: int
+    name: str
+    status: str
+    reason: str = ""
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    confidence: float = 0.0
+    vote_scores: np.ndarray | None = None
+    keypoints: np.ndarray | None = None
+    n_points: int = 0
+    icp_applied: bool = False
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def has_pose(self) -> bool:
+        return self.R is not None and self.status in (OK, LOW_CONFIDENCE)
+
+    @property
+    def vote_support(self) -> float:
+        return float(np.mean(self.vote_scores)) if self.vote_scores is not None else 0.0
+
+
+@dataclass
+class EstimatorConfig:
+    threads: int = 2
+    icp: bool = False
+    min_points: int = 30  # fewer segmented pixels with depth -> not_found
+    max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
+    min_confidence: float = 0.3
+    inlier_distance: float = 0.01  # metres, for the confidence
+    voxel_size: float = 0.005
+    icp_points: int = 1500
+    icp_iterations: int = 15
+    providers: list[str] | None = None
+
+
+class FrameInputError(ValueError):
+    """A frame the estimator cannot use (shape, dtype, NaN, no depth)."""
+
+
+def check_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Validate one frame; returns K as float64. Raises FrameInputError with the reason."""
+    if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise FrameInputError(f"colour must be (H,W,3), got {getattr(rgb, 'shape', type(rgb))}")
+    if rgb.dtype != np.uint8:
+        raise FrameInputError(f"colour must be uint8, got {rgb.dtype}")
+    if not isinstance(depth_m, np.ndarray) or depth_m.ndim != 2:
+        raise FrameInputError(f"depth must be (H,W), got {getattr(depth_m, 'shape', type(depth_m))}")
+    if depth_m.dtype.kind != "f":
+        raise FrameInputError(f"depth must be float metres, got {depth_m.dtype}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise FrameInputError(f"depth {depth_m.shape} and colour {rgb.shape[:2]} differ in size")
+    if not np.all(np.isfinite(depth_m)):
+        raise FrameInputError("depth contains NaN or inf")
+    if not np.any(depth_m > 0):
+        raise FrameInputError("depth has no valid pixel (all zero)")
+    try:
+        return geometry.check_intrinsics(K)
+    except ValueError as e:
+        raise FrameInputError(str(e)) from None
+
+
+class ObjectModel:
+    """A bundle with its sessions and what the estimator precomputes for it."""
+
+    def __init__(self, bundle: Bundle, cfg: EstimatorConfig):
+        self.bundle = bundle
+        self.networks = BundleNetworks(bundle, threads=cfg.threads, providers=cfg.providers)
+        self.surface = icp.model_surface(bundle.model_points)
+
+
+def _subsample(n: int, limit: int) -> np.ndarray | slice:
+    if n <= limit:
+        return slice(None)
+    return np.linspace(0, n - 1, limit).astype(np.int64)
+
+
+class Estimator:
+    """Poses of every bundle's object in a frame."""
+
+    def __init__(self, bundles: list[Bundle], config: EstimatorConfig | None = None):
+        if not bundles:
+            raise ValueError("need at least one bundle")
+        self.config = config or EstimatorConfig()
+        self.objects = [ObjectModel(b, self.config) for b in bundles]
+
+    @property
+    def bundles(self) -> list[Bundle]:
+        return [o.bundle for o in self.objects]
+
+    def estimate(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> list[PoseResult]:
+        """rgb (H,W,3) uint8 RGB, depth_m (H,W) float32 metres (0 = none), K (3,3).
+
+        Returns one PoseResult per bundle, in bundle order.
+        """
+        try:
+            K = check_frame(rgb, depth_m, K)
+        except FrameInputError as e:
+            return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, f"bad frame: {e}") for o in self.objects]
+        tensors: dict = {}  # bundles with the same input spec share the preprocessing
+        out = []
+        for obj in self.objects:
+            try:
+                out.append(self._estimate_one(obj, rgb, depth_m, K, tensors))
+            except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
+                out.append(PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR, f"{type(e).__name__}: {e}"))
+        return out
+
+    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict) -> PoseResult:
+        b, cfg = obj.bundle, self.config
+        res = PoseResult(b.obj_id, b.name, ERROR)
+        tm = res.timings
+        t0 = time.perf_counter()
+        key = b.input
+        if key not in tensors:
+            tensors[key] = preprocess(rgb, b.input)
+        tensor = tensors[key]
+        t1 = time.perf_counter()
+        tm["preprocess"] = t1 - t0
+        outputs = obj.networks.run(tensor)
+        t2 = time.perf_counter()
+        tm["infer"] = t2 - t1
+
+        # output grid: nearest depth sample per output pixel and K of that grid
+        hw = (b.input.resize_height, b.input.resize_width)
+        rows, cols = output_to_frame_pixels(hw, depth_m.shape)
+        depth_small = depth_m[rows][:, cols]
+        Ks = scale_intrinsics(K, hw, depth_m.shape)
+
+        scene_kps = np.zeros((3, 3))
+        scores = np.zeros(3)
+        all_points = []
+        for o in outputs:
+            mask = o.seg > b.seg_threshold
+            points, pixels = geometry.backproject(depth_small, Ks, mask)
+            res.n_points = max(res.n_points, len(points))
+            if len(points) < cfg.min_points:
+                tm["vote"] = time.perf_counter() - t2
+                res.status, res.reason = NOT_FOUND, f"{len(points)} segmented pixels with depth (< {cfg.min_points})"
+                return res
+            radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
+            sel = _subsample(len(points), cfg.max_points)
+            kp, sc = voting.vote_keypoints(points[sel], np.ascontiguousarray(radii[sel]), voxel_size=cfg.voxel_size)
+            scene_kps[list(o.keypoints)] = kp
+            scores[list(o.keypoints)] = sc
+            all_points.append(points)
+        t3 = time.perf_counter()
+        tm["vote"] = t3 - t2
+        res.keypoints, res.vote_scores = scene_kps, scores
+
+        R, t = horn.absolute_orientation(b.keypoints, scene_kps)
+        t4 = time.perf_counter()
+        tm["horn"] = t4 - t3
+
+        tm["icp"] = 0.0
+        if cfg.icp:
+            scene = self._icp_scene(depth_m, K, R, t, b)
+            if len(scene) >= cfg.min_points:
+                r = icp.refine(scene, obj.surface, R, t, max_distance=0.2 * b.diameter,
+                               iterations=cfg.icp_iterations)
+                if r.converged or r.inlier_fraction > 0:
+                    R, t, res.icp_applied = r.R, r.t, True
+            tm["icp"] = time.perf_counter() - t4
+
+        pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
+        res.R, res.t = R, t
+        res.confidence = surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance)
+        if res.confidence < cfg.min_confidence:
+            res.status = LOW_CONFIDENCE
+            res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {cfg.min_confidence:.0%})"
+        else:
+            res.status = OK
+        return res
+
+    def _icp_scene(self, depth_m, K, R, t, b: Bundle) -> np.ndarray:
+        """Full-resolution depth points inside the projected model's box, near its depth."""
+        model_cam = geometry.transform(b.model_points, R, t)
+        if np.any(model_cam[:, 2] <= 0):
+            return np.zeros((0, 3), np.float32)
+        uv = geometry.project(model_cam, K)
+        H, W = depth_m.shape
+        margin = 4
+        u0, v0 = np.floor(uv.min(0)).astype(int) - margin
+        u1, v1 = np.ceil(uv.max(0)).astype(int) + margin
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+        if u1 <= u0 or v1 <= v0:
+            return np.zeros((0, 3), np.float32)
+        roi = np.zeros_like(depth_m, dtype=bool)
+        roi[v0:v1, u0:u1] = True
+        zmin, zmax = model_cam[:, 2].min() - 0.5 * b.diameter, model_cam[:, 2].max() + 0.5 * b.diameter
+        roi &= (depth_m > zmin) & (depth_m < zmax)
+        pts, _ = geometry.backproject(depth_m, K, roi)
+        return pts[_subsample(len(pts), self.config.icp_points)]
+
+
+def surface_agreement(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,
+                      distance: float) -> float:
+    """Fraction of camera-frame points within ``distance`` of the posed model points.
+
+    Each point goes into the model frame, x_m = R^T (x - t), and counts when
+    its nearest model point is closer than distance.
+    """
+    if len(points) == 0:
+        return 0.0
+    xm = (np.asarray(points, np.float64) - t) @ R
+    d, _ = surface.tree.query(xm, distance_upper_bound=distance)
+    return float(np.mean(np.isfinite(d)))

@@ -1,0 +1,154 @@
+"""Network inference: onnxruntime sessions and the bundle's pre/post-processing.
+
+One InferenceSession per network of a bundle (CPU provider unless told
+otherwise). Preprocessing follows the manifest exactly (docs/interfaces.md):
+bilinear resize to ``input.resize``, /255, minus mean, divided by std,
+zero-padded bottom/right to (``input.height``, ``input.width``), NCHW float32.
+Outputs are cropped back to the resize area, so callers see maps of shape
+(resize_height, resize_width).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from edge.bundle import Bundle, InputSpec, NetworkSpec
+
+
+class InferenceError(RuntimeError):
+    """A network run that failed or returned outputs of the wrong shape."""
+
+
+def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.ndarray:
+    """Frame -> network input tensor.
+
+    image: (H,W,3) uint8 in channel order ``order`` (RGB unless told).
+    Returns (1,3,spec.height,spec.width) float32:
+        x = (resize(image)/255 - mean) / std, zero-padded bottom/right.
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"colour image must be (H,W,3) uint8, got {image.shape} {image.dtype}")
+    if order != spec.channel_order:
+        image = image[:, :, ::-1]
+    h, w = image.shape[:2]
+    if (w, h) != (spec.resize_width, spec.resize_height):
+        image = cv2.resize(image, (spec.resize_width, spec.resize_height), interpolation=cv2.INTER_LINEAR)
+    # (x/255 - mean)/std == x*a + b, one fused pass
+    a = (1.0 / (255.0 * np.asarray(spec.std, np.float32))).astype(np.float32)
+    b = (-np.asarray(spec.mean, np.float32) / np.asarray(spec.std, np.float32)).astype(np.float32)
+    out = np.zeros((1, 3, spec.height, spec.width), np.float32)
+    chw = np.ascontiguousarray(image.transpose(2, 0, 1))
+    out[0, :, :spec.resize_height, :spec.resize_width] = chw * a[:, None, None] + b[:, None, None]
+    return out
+
+
+def session_options(threads: int = 2, several: bool = False):
+    """SessionOptions for one of the bundle's sessions.
+
+    several: more than one session shares the CPU; spinning threads would
+    steal each other's cores (FACTS.md: 69 ms -> 31 ms for 3 sessions).
+    """
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.intra_op_num_threads = max(1, int(threads))
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if several:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return so
+
+
+@dataclass
+class NetworkOutput:
+    """Maps of one network, cropped to the resize area (h, w).
+
+    seg: (h,w) float32 probability; radius: (k,h,w) float32 in radius units;
+    keypoints: which of the bundle's keypoints the radius channels predict.
+    """
+    seg: np.ndarray
+    radius: np.ndarray
+    keypoints: tuple[int, ...]
+
+
+class NetworkSession:
+    """One onnxruntime session for one network of a bundle."""
+
+    def __init__(self, net: NetworkSpec, spec: InputSpec, threads: int = 2, several: bool = False,
+                 providers: list[str] | None = None):
+        import onnxruntime as ort
+
+        self.net = net
+        self.spec = spec
+        self.session = ort.InferenceSession(str(net.file), session_options(threads, several),
+                                            providers=providers or ["CPUExecutionProvider"])
+
+    def run(self, tensor: np.ndarray) -> NetworkOutput:
+        """tensor: (1,3,H,W) float32 from preprocess()."""
+        try:
+            seg, radius = self.session.run([self.net.seg_output, self.net.radius_output],
+                                           {self.net.input_name: tensor})
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types
+            raise InferenceError(f"{self.net.file.name}: {e}") from None
+        k = len(self.net.keypoints)
+        h, w = self.spec.resize_height, self.spec.resize_width
+        if seg.ndim != 4 or seg.shape[:2] != (1, 1) or seg.shape[2] < h or seg.shape[3] < w:
+            raise InferenceError(f"{self.net.file.name}: seg output shape {seg.shape}")
+        if radius.ndim != 4 or radius.shape[:2] != (1, k) or radius.shape[2] < h or radius.shape[3] < w:
+            raise InferenceError(f"{self.net.file.name}: radius output shape {radius.shape}")
+        return NetworkOutput(seg[0, 0, :h, :w], radius[0, :, :h, :w], self.net.keypoints)
+
+
+class BundleNetworks:
+    """All sessions of one bundle; run() maps a colour frame to network outputs."""
+
+    def __init__(self, bundle: Bundle, threads: int = 2, several: bool | None = None,
+                 providers: list[str] | None = None):
+        self.bundle = bundle
+        several = len(bundle.networks) > 1 if several is None else several
+        self.sessions = [NetworkSession(n, bundle.input, threads, several, providers) for n in bundle.networks]
+
+    def run(self, tensor: np.ndarray) -> list[NetworkOutput]:
+        return [s.run(tensor) for s in self.sessions]
+
+
+def output_to_frame_pixels(shape_out: tuple[int, int], shape_frame: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest frame pixel index of every output row and column.
+
+    Output pixel (u', v') sits at frame pixel ((u'+0.5)*W/w - 0.5, (v'+0.5)*H/h - 0.5).
+    Returns (rows (h,), cols (w,)) int64 indices into the frame.
+    """
+    h, w = shape_out
+    H, W = shape_frame
+    cols = np.clip(np.floor((np.arange(w) + 0.5) * W / w), 0, W - 1).astype(np.int64)
+    rows = np.clip(np.floor((np.arange(h) + 0.5) * H / h), 0, H - 1).astype(np.int64)
+    return rows, cols
+
+
+def scale_intrinsics(K: np.ndarray, shape_out: tuple[int, int], shape_frame: tuple[int, int]) -> np.ndarray:
+    """K of the output grid: back-projecting output pixel u' with it equals
+    back-projecting frame pixel (u'+0.5)*W/w - 0.5 with K.
+
+        fx' = fx * w/W,  cx' = (cx + 0.5) * w/W - 0.5   (same for y)
+    """
+    h, w = shape_out
+    H, W = shape_frame
+    sx, sy = w / W, h / H
+    Ks = np.array(K, dtype=np.float64, copy=True)
+    Ks[0, 0] *= sx
+    Ks[0, 1] *= sx
+    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    Ks[1, 1] *= sy
+    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return Ks
+
+
+def timed(fn, *args):
+    """(result, seconds) of fn(*args)."""
+    t0 = time.perf_counter()
+    r = fn(*args)
+    return r, time.perf_counter() - t0

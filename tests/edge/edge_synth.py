@@ -1,0 +1,182 @@
+"""Test helpers: ray-cast RGB-D frames of boxes and build tiny REAL bundles.
+
+A tiny bundle is a genuine ONNX graph (onnx.helper) with input "image" and
+outputs "seg" and "radius". Its maps are constant initialisers baked from a
+ray-cast of one known scene (seg = 1 on the object, radius = distance from
+each output pixel's surface point to each keypoint), combined with the image
+(times zero) so the graph depends on its input. Run through onnxruntime and
+the estimator, it must give back the known pose: real accuracy, no mocks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from edge.bundle import file_sha256, write_manifest
+
+FRAME_W, FRAME_H = 640, 480
+K_DEFAULT = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+EXTENT = np.array([0.08, 0.06, 0.05])  # box size, metres
+BACKGROUND_Z = 0.9
+
+
+def rotation(rx: float, ry: float, rz: float) -> np.ndarray:
+    """R = Rz Ry Rx, angles in radians."""
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+R_DEFAULT = rotation(0.5, -0.6, 0.3)
+T_DEFAULT = np.array([0.02, -0.01, 0.5])
+
+
+@dataclass
+class Box:
+    extent: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    obj_id: int = 1
+
+
+def box_points(extent: np.ndarray = EXTENT, n_side: int = 14) -> np.ndarray:
+    """Points on the surface of a box centred at the origin (M,3) float32."""
+    g = np.linspace(-0.5, 0.5, n_side)
+    a, b = np.meshgrid(g, g)
+    a, b = a.ravel(), b.ravel()
+    faces = []
+    for axis in range(3):
+        for s in (-0.5, 0.5):
+            p = np.zeros((len(a), 3))
+            p[:, axis] = s
+            o = [i for i in range(3) if i != axis]
+            p[:, o[0]], p[:, o[1]] = a, b
+            faces.append(p)
+    return (np.unique(np.concatenate(faces), axis=0) * extent).astype(np.float32)
+
+
+def raycast(boxes: list[Box], K: np.ndarray, u: np.ndarray, v: np.ndarray, background_z: float = BACKGROUND_Z):
+    """Ray-cast pixel positions (u, v) (any shape, may be fractional).
+
+    Returns depth (z in metres, background plane where no box), the index of
+    the box hit (-1 = background) and the camera-frame hit points (...,3).
+    """
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, dtype=np.float64)], -1)
+    best = np.full(u.shape, background_z, np.float64)  # ray parameter == z since d_z = 1
+    hit = np.full(u.shape, -1, np.int64)
+    for i, bx in enumerate(boxes):
+        o = -bx.R.T @ bx.t  # camera centre in the model frame
+        dm = d @ bx.R  # R^T d
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (-bx.extent / 2 - o) / dm
+            t2 = (bx.extent / 2 - o) / dm
+        tmin = np.nanmax(np.minimum(t1, t2), -1)
+        tmax = np.nanmin(np.maximum(t1, t2), -1)
+        ok = (tmax >= tmin) & (tmin > 0) & (tmin < best)
+        best[ok] = tmin[ok]
+        hit[ok] = i
+    return best, hit, d * best[..., None]
+
+
+def render(boxes: list[Box], K: np.ndarray = K_DEFAULT, size=(FRAME_W, FRAME_H), seed: int = 0):
+    """RGB (H,W,3) uint8, depth uint16 mm (H,W), visible masks list[(H,W) bool]."""
+    W, H = size
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    z, hit, _ = raycast(boxes, K, u, v)
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(60, 120, (H, W, 3)).astype(np.uint8)
+    for i in range(len(boxes)):
+        rgb[hit == i] = (200, 40 + 60 * i, 30)
+    depth = np.round(z * 1000).astype(np.uint16)
+    return rgb, depth, [hit == i for i in range(len(boxes))]
+
+
+def keypoints_of(extent: np.ndarray = EXTENT) -> np.ndarray:
+    from edge.geometry import select_keypoints
+
+    return select_keypoints(box_points(extent))
+
+
+def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarray,
+               resize=(160, 120), size=(FRAME_W, FRAME_H), radius_scale: float = 0.1):
+    """seg (h,w) in {0,1} and radius (3,h,w) in radius units on the output grid."""
+    (w, h), (W, H) = resize, size
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    u = (uu + 0.5) * W / w - 0.5
+    v = (vv + 0.5) * H / h - 0.5
+    _, hit, pts = raycast(boxes, K, u, v)
+    bx = boxes[which]
+    kp_cam = keypoints @ bx.R.T + bx.t
+    seg = (hit == which).astype(np.float32)
+    radius = np.stack([np.linalg.norm(pts - kp, axis=-1) for kp in kp_cam]) / radius_scale
+    return seg, radius.astype(np.float32)
+
+
+def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(128, 160)) -> Path:
+    """An ONNX graph image -> (seg, radius) returning the baked maps (+ 0 * mean(image))."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    H, W = in_hw
+    k = radius.shape[0]
+    seg_p = np.zeros((1, 1, H, W), np.float32)
+    seg_p[0, 0, :seg.shape[0], :seg.shape[1]] = seg
+    rad_p = np.zeros((1, k, H, W), np.float32)
+    rad_p[0, :, :radius.shape[1], :radius.shape[2]] = radius
+    inits = [numpy_helper.from_array(seg_p, "seg_map"), numpy_helper.from_array(rad_p, "radius_map"),
+             numpy_helper.from_array(np.zeros((), np.float32), "zero")]
+    nodes = [helper.make_node("ReduceMean", ["image"], ["m"], keepdims=1),
+             helper.make_node("Mul", ["m", "zero"], ["m0"]),
+             helper.make_node("Add", ["seg_map", "m0"], ["seg"]),
+             helper.make_node("Add", ["radius_map", "m0"], ["radius"])]
+    graph = helper.make_graph(
+        nodes, "tiny", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, H, W])],
+        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
+         helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, k, H, W])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
+                shared: bool = True, obj_id: int | None = None, name: str = "box") -> Path:
+    """Write a verified tiny bundle for boxes[which] into out; returns out."""
+    boxes = boxes or [Box(EXTENT, R_DEFAULT, T_DEFAULT)]
+    bx = boxes[which]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pts = box_points(bx.extent)
+    kps = keypoints_of(bx.extent)
+    seg, radius = baked_maps(boxes, which, K, kps)
+    nets = []
+    groups = [[0, 1, 2]] if shared else [[0], [1], [2]]
+    for i, g in enumerate(groups):
+        f = onnx_constant_net(out / f"kp{i}.onnx", seg, radius[g])
+        nets.append({"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": g,
+                     "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}})
+    np.save(out / "model_points.npy", pts)
+    diameter = float(np.linalg.norm(bx.extent))
+    manifest = {
+        "schema_version": 1,
+        "object": {"name": name, "obj_id": bx.obj_id if obj_id is None else obj_id, "diameter": diameter,
+                   "symmetric": False, "symmetries_discrete": [], "symmetries_continuous": []},
+        "units": {"length": "m", "radius": "dm"},
+        "radius_scale": 0.1,
+        "keypoints": kps.tolist(),
+        "input": {"width": 160, "height": 128, "resize": {"width": 160, "height": 120}, "pad": "bottom_right",
+                  "channel_order": "RGB", "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
+        "seg_threshold": 0.5,
+        "networks": nets,
+        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
+                         "count": len(pts)},
+        "training": {"note": "test bundle: constant maps baked from a ray-cast"},
+        "quantization": {},
+    }
+    write_manifest(out, manifest)
+    return out
