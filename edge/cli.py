@@ -11,6 +11,9 @@ import sys
 # name -> (module, function taking argv, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "bench": ("edge.bench", "main", "benchmarks: voting | replay"),
+    "replay": ("edge.replay", "main", "recorded BOP frames -> poses, metrics, CSV, overlays, serial"),
+    "run": ("edge.app", "run_main", "live OAK-D -> poses -> serial"),
+    "record": ("edge.record", "main", "live OAK-D frames -> BOP scene folder"),
 }
 
 
