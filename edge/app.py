@@ -1,0 +1,288 @@
+"""The loop: frames -> estimator -> (serial, CSV, overlays), and its summary.
+
+Replay (edge.replay) and live (`rcvpose-edge run`, OAK-D) share these parts:
+- Summary: counts per status, frame errors, per-stage milliseconds, fps and,
+  when ground truth is known, ADD(-S) accuracy at 10% of the diameter, AUC
+  and keypoint error.
+- SerialOut: poses to the controller through firmware_bridge's streamer
+  (never blocks the loop; the streamer drops the oldest when its queue is full).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from edge import metrics
+from edge.bundle import Bundle, BundleError, load_bundle
+from edge.estimator import ERROR, LOW_CONFIDENCE, NOT_FOUND, OK, STAGES, EstimatorConfig, PoseResult
+
+STATUSES = (OK, NOT_FOUND, LOW_CONFIDENCE, ERROR)
+
+
+def load_bundles(dirs: list[str]) -> list[Bundle]:
+    """Load and verify every bundle; BundleError (with the folder) on the first bad one."""
+    out = []
+    for d in dirs:
+        try:
+            out.append(load_bundle(d))
+        except BundleError as e:
+            raise BundleError(f"refusing bundle {d}: {e}") from None
+    ids = [b.obj_id for b in out]
+    if len(set(ids)) != len(ids):
+        raise BundleError(f"two bundles for the same obj_id: {ids}")
+    return out
+
+
+@dataclass
+class Target:
+    """One ground-truth object instance the estimate is scored against."""
+    error: float  # ADD(-S) metres; inf when missed
+    correct: bool
+    keypoint_error: float | None  # mean over the 3 keypoints, metres
+
+
+@dataclass
+class Summary:
+    """Running totals of a loop over frames."""
+    bundles: list[Bundle]
+    frames: int = 0
+    frame_errors: int = 0
+    statuses: dict[str, int] = field(default_factory=lambda: {s: 0 for s in STATUSES})
+    stage_s: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in ("read",) + STAGES})
+    frame_s: float = 0.0  # estimator time over all frames
+    targets: list[Target] = field(default_factory=list)
+    error_reasons: dict[str, int] = field(default_factory=dict)
+    started: float = field(default_factory=time.perf_counter)
+    wall_s: float | None = None
+
+    def frame_error(self, reason: str) -> None:
+        """A frame that never reached the estimator (unreadable, missing files)."""
+        self.frames += 1
+        self.frame_errors += 1
+        key = reason.split(":")[0][:60]
+        self.error_reasons[key] = self.error_reasons.get(key, 0) + 1
+
+    def add(self, results: list[PoseResult], read_s: float, est_s: float, gt: list | None = None) -> list[Target]:
+        """Count one estimated frame; score against gt (list of GroundTruth) when given."""
+        self.frames += 1
+        self.stage_s["read"] += read_s
+        self.frame_s += est_s
+        if results and all(r.status == ERROR and r.reason.startswith("bad frame") for r in results):
+            self.frame_errors += 1
+            key = results[0].reason[:60]
+            self.error_reasons[key] = self.error_reasons.get(key, 0) + 1
+        for r in results:
+            self.statuses[r.status] = self.statuses.get(r.status, 0) + 1
+            for s, v in r.timings.items():
+                self.stage_s[s] = self.stage_s.get(s, 0.0) + v
+        return self._score(results, gt) if gt is not None else []
+
+    def _score(self, results: list[PoseResult], gt: list) -> list[Target]:
+        out = []
+        for b in self.bundles:
+            insts = [g for g in gt if g.obj_id == b.obj_id and (g.visib_fract is None or g.visib_fract >= 0.1)]
+            if not insts:
+                continue
+            r = next((x for x in results if x.obj_id == b.obj_id), None)
+            errs = [math.inf] * len(insts)
+            if r is not None and r.has_pose:
+                errs = [metrics.add_or_adi(r.R, r.t, g.R, g.t, b.model_points, b.symmetric) for g in insts]
+            best = int(np.argmin(errs))
+            for i, (g, e) in enumerate(zip(insts, errs)):
+                kp = None
+                if i == best and math.isfinite(e) and r.keypoints is not None:
+                    kp_gt = b.keypoints @ np.asarray(g.R).T + np.asarray(g.t)
+                    kp = float(metrics.keypoint_error(r.keypoints, kp_gt).mean())
+                e = e if i == best else math.inf  # one estimate per object: other instances are misses
+                out.append(Target(e, metrics.is_correct(e, b.diameter), kp))
+        self.targets += out
+        return out
+
+    def finish(self) -> None:
+        self.wall_s = time.perf_counter() - self.started
+
+    def as_dict(self) -> dict:
+        """The summary; ms are per frame (per object for the network stages summed over objects)."""
+        wall = self.wall_s if self.wall_s is not None else time.perf_counter() - self.started
+        n = max(self.frames, 1)
+        ms = {s: round(v / n * 1000, 2) for s, v in self.stage_s.items()}
+        ms["estimate"] = round(self.frame_s / n * 1000, 2)
+        ms["total"] = round(wall / n * 1000, 2)
+        errs = [t.error for t in self.targets]
+        kps = [t.keypoint_error for t in self.targets if t.keypoint_error is not None]
+        d = {
+            "frames": self.frames,
+            "errors": self.frame_errors,
+            "statuses": dict(self.statuses),
+            "targets": len(self.targets),
+            "add_accuracy": (round(sum(t.correct for t in self.targets) / len(self.targets), 4)
+                             if self.targets else None),
+            "auc": round(metrics.add_auc(np.array(errs)), 4) if errs else None,
+            "keypoint_error_mm": round(float(np.mean(kps)) * 1000, 2) if kps else None,
+            "fps": round(self.frames / wall, 2) if wall > 0 else None,
+            "estimator_fps": round(self.frames / self.frame_s, 2) if self.frame_s > 0 else None,
+            "ms": ms,
+        }
+        if self.error_reasons:
+            d["error_reasons"] = dict(self.error_reasons)
+        return d
+
+    def print(self, file=None) -> None:
+        """Human-readable lines, then the summary as one JSON line (the last line printed)."""
+        file = file or sys.stdout
+        d = self.as_dict()
+        print(f"frames {d['frames']}  frame errors {d['errors']}  statuses {d['statuses']}", file=file)
+        for reason, n in d.get("error_reasons", {}).items():
+            print(f"  error x{n}: {reason}", file=file)
+        if d["targets"]:
+            print(f"ADD(-S) accuracy @10% diameter {d['add_accuracy']:.3f} over {d['targets']} targets, "
+                  f"AUC {d['auc']:.3f}, keypoint error {d['keypoint_error_mm']} mm", file=file)
+        ms = d["ms"]
+        stages = "  ".join(f"{k} {v:.1f}" for k, v in ms.items())
+        print(f"fps {d['fps']} (estimator alone {d['estimator_fps']})  ms/frame: {stages}", file=file)
+        print(json.dumps(d, sort_keys=True), file=file, flush=True)
+
+
+class SerialOut:
+    """Poses to the controller over a serial port (firmware_bridge.streamer)."""
+
+    def __init__(self, port: str, baudrate: int = 115200, camera_to_base: np.ndarray | None = None,
+                 rate_hz: float | None = None):
+        from firmware_bridge import streamer
+
+        self._streamer_mod = streamer
+        kwargs = {"baudrate": baudrate}
+        if camera_to_base is not None:
+            kwargs["camera_to_base"] = camera_to_base
+        if rate_hz is not None:
+            kwargs["rate_hz"] = rate_hz
+        self.streamer = streamer.PoseStreamer(port, **kwargs)
+        self.streamer.start()
+        self.sent = 0
+
+    def submit(self, results: list[PoseResult], frame_seq: int, timestamp_s: float | None = None) -> None:
+        for r in results:
+            if not r.has_pose:
+                continue
+            msg = self._streamer_mod.pose_from_rt(
+                obj_id=r.obj_id, R=r.R, t=r.t, confidence=r.confidence, seq=frame_seq,
+                timestamp_s=time.time() if timestamp_s is None else timestamp_s)
+            self.streamer.submit(msg)
+            self.sent += 1
+
+    def stats(self) -> dict:
+        return self.streamer.stats()
+
+    def close(self) -> None:
+        self.streamer.close()
+
+
+def load_extrinsic(path: str | None) -> np.ndarray | None:
+    """camera-to-base 4x4 from a JSON file ({"camera_to_base": [[...]x4]} or a bare 4x4 list), metres."""
+    if not path:
+        return None
+    data = json.loads(Path(path).read_text())
+    T = np.asarray(data.get("camera_to_base", data) if isinstance(data, dict) else data, np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], (0, 0, 0, 1)):
+        raise ValueError(f"{path}: camera_to_base must be a finite 4x4 rigid transform")
+    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+        raise ValueError(f"{path}: camera_to_base rotation is not orthonormal")
+    return T
+
+
+class StopFlag:
+    """Set by Ctrl-C or SIGTERM; the loops poll it and stop cleanly."""
+
+    def __init__(self):
+        self.event = threading.Event()
+
+    def install(self) -> "StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.event.set())
+        return self
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+
+def run_main(argv: list[str]) -> int:
+    """`rcvpose-edge run`: live OAK-D -> estimator -> serial."""
+    p = argparse.ArgumentParser(prog="rcvpose-edge run", description="live pose estimation on an OAK-D")
+    p.add_argument("--bundle", action="append", required=True, help="object bundle folder (repeatable)")
+    p.add_argument("--serial", help="serial port to the controller, e.g. /dev/ttyACM0")
+    p.add_argument("--baudrate", type=int, default=115200)
+    p.add_argument("--extrinsic", help="JSON with the camera_to_base 4x4 transform (metres)")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--fps", type=float, default=15.0, help="camera frame rate")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--icp", action="store_true")
+    p.add_argument("--frames", type=int, default=0, help="stop after this many frames (0 = until Ctrl-C)")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        bundles = load_bundles(a.bundle)
+        extrinsic = load_extrinsic(a.extrinsic)
+    except (BundleError, ValueError, OSError) as e:
+        print(f"rcvpose-edge run: {e}", file=sys.stderr)
+        return 2
+    from edge.estimator import Estimator
+    from edge.sources import oak
+
+    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
+    stop = StopFlag().install()
+    try:
+        source = oak.OakSource(size=(a.width, a.height), fps=a.fps)
+    except oak.OakError as e:
+        print(f"rcvpose-edge run: {e}", file=sys.stderr)
+        return 3
+    serial = SerialOut(a.serial, a.baudrate, extrinsic) if a.serial else None
+    summary = Summary(bundles)
+    try:
+        with source:
+            for frame in source.frames(stop):
+                t0 = time.perf_counter()
+                results = estimator.estimate(frame.rgb, frame.depth_m(), frame.K)
+                summary.add(results, frame.read_s, time.perf_counter() - t0)
+                if serial:
+                    serial.submit(results, frame.seq, frame.timestamp_s)
+                if not a.quiet:
+                    print(format_results(frame.seq, results), flush=True)
+                if a.frames and summary.frames >= a.frames:
+                    break
+    except oak.OakError as e:
+        print(f"rcvpose-edge run: {e}", file=sys.stderr)
+        return 3
+    finally:
+        if serial:
+            serial.close()
+        summary.finish()
+    summary.print()
+    return 0
+
+
+def format_results(seq: int, results: list[PoseResult]) -> str:
+    """One line per frame: status and position (mm) of each object."""
+    parts = []
+    for r in results:
+        if r.has_pose:
+            x, y, z = (np.asarray(r.t) * 1000).round(1)
+            parts.append(f"obj {r.obj_id} {r.status} t=({x},{y},{z}) mm conf {r.confidence:.2f}")
+        else:
+            parts.append(f"obj {r.obj_id} {r.status}{' (' + r.reason + ')' if r.reason else ''}")
+    return f"frame {seq}: " + "; ".join(parts)
+
+
+os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
