@@ -1,0 +1,97 @@
+"""Camera geometry: depth to points, projection, rigid transforms, keypoints.
+
+Conventions: metres, pinhole K (3x3) with OpenCV axes (x right, y down,
+z forward), model-to-camera poses x_cam = R @ x_model + t.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# Which 3 of the 8 scaled bounding-box corners are the keypoints. Corners are
+# indexed by bits (x: 1, y: 2, z: 4; bit set = max side). 0, 3 and 5 are
+# pairwise joined by face diagonals, so the triangle they span is as large
+# and as far from degenerate as three box corners allow (it is equilateral on
+# a cube), which keeps Horn's fit well conditioned.
+KEYPOINT_CORNERS = (0, 3, 5)
+
+
+def depth_to_metres(depth_raw: np.ndarray, depth_scale: float) -> np.ndarray:
+    """uint16 depth (H,W) times depth_scale (mm per unit) -> float32 metres (H,W); 0 stays 0."""
+    if depth_raw.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {depth_raw.shape}")
+    if not np.isfinite(depth_scale) or depth_scale <= 0:
+        raise ValueError(f"depth_scale must be > 0 (mm per unit), got {depth_scale}")
+    return depth_raw.astype(np.float32) * np.float32(depth_scale * 1e-3)
+
+
+def check_intrinsics(K: np.ndarray) -> np.ndarray:
+    """Validate a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]; returns it as float64 (3,3)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], (0, 0, 1)):
+        raise ValueError(f"K is not a pinhole matrix: {K.tolist()}")
+    return K
+
+
+def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels with valid depth -> camera-frame points.
+
+    X = (u - cx) Z / fx,  Y = (v - cy) Z / fy,  Z = depth(v, u).
+
+    Args:
+        depth_m: (H,W) depth in metres; <= 0 or non-finite means no depth.
+        K: (3,3) intrinsics for this image size.
+        mask: optional (H,W) bool; only these pixels are used.
+    Returns:
+        points (N,3) float32 metres and pixels (N,2) int32 as [u, v].
+    """
+    K = check_intrinsics(K)
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {depth_m.shape}")
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if mask is not None:
+        if mask.shape != depth_m.shape:
+            raise ValueError(f"mask shape {mask.shape} != depth shape {depth_m.shape}")
+        valid &= mask.astype(bool)
+    v, u = np.nonzero(valid)
+    z = depth_m[v, u].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    points = np.stack([x, y, z], axis=1).astype(np.float32)
+    pixels = np.stack([u, v], axis=1).astype(np.int32)
+    return points, pixels
+
+
+def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N,3) -> pixel coordinates (N,2) [u, v]: u = fx X/Z + cx."""
+    p = np.asarray(points_cam, dtype=np.float64)
+    z = p[:, 2]
+    return np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
+
+
+def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """x' = R x + t for points (N,3); returns float64 (N,3)."""
+    return np.asarray(points, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64)
+
+
+def bbox_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:
+    """The 8 corners of the axis-aligned bounding box of points (M,3), scaled about its centre.
+
+    corner i = c + scale/2 * (e * s_i), s_i in {-1,+1}^3 from the bits of i
+    (x: bit 0, y: bit 1, z: bit 2), c and e the box centre and extent.
+    Returns (8,3) float64 in the model frame.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 1:
+        raise ValueError(f"points must be (M,3), got {p.shape}")
+    lo, hi = p.min(0), p.max(0)
+    c, half = (lo + hi) / 2, (hi - lo) / 2 * scale
+    signs = np.array([[1 if i & (1 << a) else -1 for a in range(3)] for i in range(8)], dtype=np.float64)
+    return c + signs * half
+
+
+def select_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:
+    """RCVPose's keypoints for a model: corners KEYPOINT_CORNERS of the x2 bounding box, (3,3)."""
+    return bbox_keypoints(points, scale)[list(KEYPOINT_CORNERS)]
