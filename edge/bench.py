@@ -17,13 +17,19 @@ import time
 import numpy as np
 
 
-def _visible_cap(n: int, object_radius: float, rng: np.random.Generator, distance: float = 0.8) -> np.ndarray:
+def visible_cap(n: int, object_radius: float, rng: np.random.Generator, distance: float = 0.8,
+                cap_cos: float = 0.3) -> np.ndarray:
+    """n points (n,3) on the camera-facing cap of a sphere object `distance` in front of the camera.
+
+    Only points whose outward normal faces the camera (cos > cap_cos) are
+    kept, as a depth camera sees them. Also used by the voting tests.
+    """
     centre = np.array([0.0, 0.0, distance])
     dirs = np.empty((0, 3))
     while len(dirs) < n:
         d = rng.normal(size=(4 * n, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        dirs = np.vstack([dirs, d[-d[:, 2] > 0.3]])
+        dirs = np.vstack([dirs, d[-d[:, 2] > cap_cos]])
     return centre + object_radius * dirs[:n]
 
 
@@ -48,7 +54,7 @@ def bench_voting(points_list=(1000, 3000, 10000), distances=(0.10, 0.25), repeat
             times, errs, frame_times = [], [], []
             shape = None
             for rep in range(repeats + 2):
-                pts = _visible_cap(n, 0.06, rng)
+                pts = visible_cap(n, 0.06, rng)
                 centre = np.array([0.0, 0.0, 0.8])
                 # 3 keypoints at `dist` from the centre, spread like bbox corners
                 R = _random_rotation(rng)

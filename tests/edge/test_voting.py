@@ -3,7 +3,13 @@ import pytest
 
 from edge.voting import VotingError, vote_keypoint, vote_keypoint_detailed, vote_keypoints
 
-from voting_cases import visible_cap
+from edge.bench import visible_cap as _cap
+
+
+def visible_cap(n, object_radius, keypoint_distance, rng):
+    """Cap points of an object at 0.8 m and a keypoint keypoint_distance from its centre."""
+    u = rng.normal(size=3)
+    return _cap(n, object_radius, rng), np.array([0.0, 0.0, 0.8]) + keypoint_distance * u / np.linalg.norm(u)
 
 # (object radius, keypoint distance, points): covers 30-150 mm objects,
 # 50-300 mm keypoint distances, 500-10000 points
