@@ -243,7 +243,7 @@ def run_main(argv: list[str]) -> int:
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
     stop = StopFlag().install()
     try:
-        source = oak.OakSource(size=(a.width, a.height), fps=a.fps)
+        source = oak.OakSource.open(size=(a.width, a.height), fps=a.fps)
     except oak.OakError as e:
         print(f"rcvpose-edge run: {e}", file=sys.stderr)
         return 3
