@@ -154,31 +154,39 @@ class Summary:
 
 
 class SerialOut:
-    """Poses to the controller over a serial port (firmware_bridge.streamer)."""
+    """Poses to the controller over a serial port (firmware_bridge.streamer).
+
+    Objects with a pose go out as POSE (status OK or LOW_CONFIDENCE); the
+    others as STATUS (NOT_FOUND / ERROR), so the controller knows the object
+    was looked for.
+    """
 
     def __init__(self, port: str, baudrate: int = 115200, camera_to_base: np.ndarray | None = None,
                  rate_hz: float | None = None):
-        from firmware_bridge import streamer
+        from firmware_bridge.streamer import PoseStreamer
 
-        self._streamer_mod = streamer
-        kwargs = {"baudrate": baudrate}
-        if camera_to_base is not None:
-            kwargs["camera_to_base"] = camera_to_base
-        if rate_hz is not None:
-            kwargs["rate_hz"] = rate_hz
-        self.streamer = streamer.PoseStreamer(port, **kwargs)
+        self.streamer = PoseStreamer(port, baudrate=baudrate, rate_hz=rate_hz, camera_to_base=camera_to_base)
         self.streamer.start()
         self.sent = 0
 
-    def submit(self, results: list[PoseResult], frame_seq: int, timestamp_s: float | None = None) -> None:
+    def submit(self, results: list[PoseResult], frame_seq: int, capture_s: float | None = None) -> None:
+        """capture_s: time.monotonic() at capture (latency = now - capture)."""
+        from firmware_bridge import protocol as P
+        from firmware_bridge.transform import pose_from_rt
+
+        now = time.monotonic()
+        cap_us = int((capture_s if capture_s is not None else now) * 1e6)
+        lat_us = max(0, int((now - capture_s) * 1e6)) if capture_s is not None else 0
         for r in results:
-            if not r.has_pose:
-                continue
-            msg = self._streamer_mod.pose_from_rt(
-                obj_id=r.obj_id, R=r.R, t=r.t, confidence=r.confidence, seq=frame_seq,
-                timestamp_s=time.time() if timestamp_s is None else timestamp_s)
-            self.streamer.submit(msg)
-            self.sent += 1
+            status = P.Status[r.status.upper()]
+            if r.has_pose:
+                msg = pose_from_rt(r.obj_id, r.R, r.t, status=status, confidence=min(max(r.confidence, 0.0), 1.0),
+                                   frame_seq=frame_seq & 0xFFFFFFFF, capture_ts_us=cap_us, latency_us=lat_us)
+            else:
+                msg = P.ObjectStatus(obj_id=r.obj_id, status=status, confidence=0.0,
+                                     frame_seq=frame_seq & 0xFFFFFFFF, capture_ts_us=cap_us)
+            if self.streamer.submit(msg):
+                self.sent += 1
 
     def stats(self) -> dict:
         return self.streamer.stats()
@@ -256,7 +264,7 @@ def run_main(argv: list[str]) -> int:
                 results = estimator.estimate(frame.rgb, frame.depth_m(), frame.K)
                 summary.add(results, frame.read_s, time.perf_counter() - t0)
                 if serial:
-                    serial.submit(results, frame.seq, frame.timestamp_s)
+                    serial.submit(results, frame.seq, frame.capture_s)
                 if not a.quiet:
                     print(format_results(frame.seq, results), flush=True)
                 if a.frames and summary.frames >= a.frames:

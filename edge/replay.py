@@ -72,6 +72,7 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
             it = iter(read_scene(scene))
             while not (stop is not None and stop):
                 t_read = time.perf_counter()
+                captured = time.monotonic()
                 try:
                     item = next(it)
                 except StopIteration:
@@ -103,7 +104,7 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
                     overlay.write(Path(overlays) / f"{frame.scene_id:06d}_{frame.im_id:06d}.png", frame.rgb,
                                   frame.K, _overlay_poses(results, frame.gt, estimator.bundles))
                 if serial:
-                    serial.submit(results, seq)
+                    serial.submit(results, seq, captured)
                 if on_frame:
                     on_frame(frame, results, targets)
                 if bar:

@@ -48,6 +48,8 @@ class LiveFrame:
     K: np.ndarray
     depth_scale: float = 1.0
     read_s: float = 0.0
+    capture_s: float = 0.0  # host time.monotonic() of the capture
+
 
     def depth_m(self) -> np.ndarray:
         return self.depth_raw.astype(np.float32) * np.float32(self.depth_scale * 1e-3)
@@ -102,9 +104,13 @@ def frame_from_group(group, K_fallback: np.ndarray | None = None) -> LiveFrame:
         K = K_fallback
     if K is None:
         raise OakError("no intrinsics: the frame carries none and no calibration was read")
-    ts = colour.getTimestamp()
-    return LiveFrame(int(colour.getSequenceNum()), ts.total_seconds(), np.ascontiguousarray(bgr[:, :, ::-1]),
-                     np.ascontiguousarray(d), np.asarray(K, np.float64))
+    ts = colour.getTimestamp().total_seconds()
+    # getTimestamp() is host-synchronised steady clock (== time.monotonic() on Linux);
+    # synthetic frames carry arbitrary times, then the arrival time stands in
+    now = time.monotonic()
+    capture = ts if abs(now - ts) < 10.0 else now
+    return LiveFrame(int(colour.getSequenceNum()), ts, np.ascontiguousarray(bgr[:, :, ::-1]),
+                     np.ascontiguousarray(d), np.asarray(K, np.float64), capture_s=capture)
 
 
 def _sync(pipeline, threshold_ms: float):

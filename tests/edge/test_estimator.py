@@ -1,0 +1,110 @@
+import numpy as np
+import pytest
+
+import edge_synth as synth
+from edge import metrics
+from edge.bundle import load_bundle
+from edge.estimator import ERROR, LOW_CONFIDENCE, NOT_FOUND, OK, STAGES, Estimator, EstimatorConfig
+
+BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rgb, depth, masks = synth.render([BOX])
+    return rgb, depth.astype(np.float32) / 1000.0
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    return load_bundle(synth.make_bundle(tmp_path_factory.mktemp("s") / "box"))
+
+
+@pytest.fixture(scope="module")
+def estimator(shared):
+    return Estimator([shared], EstimatorConfig(threads=1))
+
+
+def _add(r, bundle, box=BOX):
+    return metrics.add(r.R, r.t, box.R, box.t, bundle.model_points)
+
+
+def test_recovers_the_known_pose(estimator, shared, scene):
+    (r,) = estimator.estimate(*scene, synth.K_DEFAULT)
+    assert r.status == OK, r.reason
+    assert r.obj_id == 1
+    assert _add(r, shared) < 0.02 * shared.diameter
+    kp_gt = shared.keypoints @ BOX.R.T + BOX.t
+    assert metrics.keypoint_error(r.keypoints, kp_gt).max() < 0.003
+    assert 0.9 < r.confidence <= 1.0 and np.all(r.vote_scores > 0.5)
+    assert set(STAGES) <= set(r.timings) and all(v >= 0 for v in r.timings.values())
+    assert r.timings["icp"] == 0.0
+
+
+def test_per_keypoint_networks_and_icp(tmp_path, scene):
+    b = load_bundle(synth.make_bundle(tmp_path / "pk", shared=False))
+    est = Estimator([b], EstimatorConfig(threads=1, icp=True))
+    (r,) = est.estimate(*scene, synth.K_DEFAULT)
+    assert r.status == OK and r.icp_applied
+    assert _add(r, b) < 0.01 * b.diameter
+    assert r.timings["icp"] > 0
+
+
+def test_two_objects_in_one_frame(tmp_path):
+    boxes = [synth.Box(synth.EXTENT, synth.R_DEFAULT, np.array([-0.07, 0.0, 0.55]), obj_id=1),
+             synth.Box(np.array([0.05, 0.05, 0.07]), synth.rotation(-0.3, 0.7, 1.0), np.array([0.08, 0.03, 0.6]),
+                       obj_id=2)]
+    rgb, depth, _ = synth.render(boxes)
+    bundles = [load_bundle(synth.make_bundle(tmp_path / f"b{i}", boxes, which=i, name=f"box{i}")) for i in range(2)]
+    est = Estimator(bundles, EstimatorConfig(threads=1))
+    rs = est.estimate(rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
+    assert [r.obj_id for r in rs] == [1, 2]
+    for r, b, box in zip(rs, bundles, boxes):
+        assert r.status == OK, r.reason
+        assert _add(r, b, box) < 0.02 * b.diameter
+
+
+@pytest.mark.parametrize("case, why", [
+    ("gray", "colour must be"), ("float_rgb", "uint8"), ("depth_shape", "differ in size"),
+    ("depth_uint16", "float metres"), ("nan", "NaN"), ("zero", "all zero"), ("bad_K", "K")])
+def test_bad_frames_get_an_error_status(estimator, scene, case, why):
+    rgb, depth = scene
+    K = synth.K_DEFAULT
+    if case == "gray":
+        rgb = rgb[..., 0]
+    elif case == "float_rgb":
+        rgb = rgb.astype(np.float32)
+    elif case == "depth_shape":
+        depth = depth[:240]
+    elif case == "depth_uint16":
+        depth = (depth * 1000).astype(np.uint16)
+    elif case == "nan":
+        depth = depth.copy()
+        depth[100, 100] = np.nan
+    elif case == "zero":
+        depth = np.zeros_like(depth)
+    elif case == "bad_K":
+        K = np.full((3, 3), np.nan)
+    (r,) = estimator.estimate(rgb, depth, K)
+    assert r.status == ERROR and why in r.reason and r.R is None
+    # the next good frame works again
+    (ok,) = estimator.estimate(*scene, synth.K_DEFAULT)
+    assert ok.status == OK
+
+
+def test_no_depth_on_the_object_is_not_found(estimator, scene):
+    rgb, depth = scene
+    _, _, masks = synth.render([BOX])
+    d = depth.copy()
+    d[masks[0]] = 0  # e.g. a specular object stereo cannot see
+    (r,) = estimator.estimate(rgb, d, synth.K_DEFAULT)
+    assert r.status == NOT_FOUND and "segmented pixels" in r.reason
+
+
+def test_depth_that_disagrees_with_the_nets_is_low_confidence(estimator, scene):
+    rgb, _ = scene
+    moved = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT + np.array([0.0, 0.0, 0.15]))
+    _, depth, _ = synth.render([moved])
+    (r,) = estimator.estimate(rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
+    assert r.status == LOW_CONFIDENCE, (r.status, r.reason)
+    assert r.confidence < 0.3 and r.has_pose

@@ -1,0 +1,78 @@
+import json
+
+import numpy as np
+import pytest
+
+import edge_synth as synth
+from edge.bundle import BundleError, load_bundle
+from edge.infer import (BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics,
+                        session_options)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    return load_bundle(synth.make_bundle(tmp_path_factory.mktemp("b") / "box"))
+
+
+def test_preprocess_normalises_resizes_and_pads(bundle):
+    spec = bundle.input
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[..., 0] = 255  # pure red
+    x = preprocess(img, spec)
+    assert x.shape == (1, 3, spec.height, spec.width) and x.dtype == np.float32
+    inside = x[0, :, :spec.resize_height, :spec.resize_width]
+    want = (np.array([1.0, 0.0, 0.0]) - np.array(spec.mean)) / np.array(spec.std)
+    np.testing.assert_allclose(inside.reshape(3, -1).mean(1), want, atol=1e-5)
+    assert np.all(x[0, :, spec.resize_height:, :] == 0) and np.all(x[0, :, :, spec.resize_width:] == 0)
+
+
+def test_preprocess_channel_order(bundle):
+    img = np.random.default_rng(0).integers(0, 255, (120, 160, 3)).astype(np.uint8)
+    a = preprocess(img, bundle.input, order="RGB")
+    b = preprocess(img[:, :, ::-1].copy(), bundle.input, order="BGR")
+    np.testing.assert_array_equal(a, b)
+
+
+def test_preprocess_refuses_bad_image(bundle):
+    with pytest.raises(ValueError):
+        preprocess(np.zeros((10, 10), np.uint8), bundle.input)
+    with pytest.raises(ValueError):
+        preprocess(np.zeros((10, 10, 3), np.float32), bundle.input)
+
+
+def test_output_pixel_mapping_matches_scaled_intrinsics():
+    K = synth.K_DEFAULT
+    rows, cols = output_to_frame_pixels((120, 160), (480, 640))
+    assert rows[0] == 2 and cols[0] == 2 and rows[-1] == 478  # (v'+0.5)*4 - 0.5 = 1.5 -> nearest 2
+    Ks = scale_intrinsics(K, (120, 160), (480, 640))
+    u_out = np.array([0.0, 17.0, 159.0])
+    u_frame = (u_out + 0.5) * 4 - 0.5
+    np.testing.assert_allclose((u_out - Ks[0, 2]) / Ks[0, 0], (u_frame - K[0, 2]) / K[0, 0], atol=1e-12)
+
+
+def test_sessions_return_cropped_maps(bundle):
+    nets = BundleNetworks(bundle, threads=1)
+    rgb, _, masks = synth.render([synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)])
+    (out,) = nets.run(preprocess(rgb, bundle.input))
+    assert out.seg.shape == (120, 160) and out.radius.shape == (3, 120, 160)
+    assert out.keypoints == (0, 1, 2)
+    # the baked mask covers the object's pixels: area scales by (160/640)^2
+    assert abs(out.seg.sum() - masks[0].sum() / 16) < 0.1 * masks[0].sum() / 16
+
+
+def test_per_keypoint_bundle_has_three_sessions_without_spinning(tmp_path):
+    b = load_bundle(synth.make_bundle(tmp_path / "pk", shared=False))
+    nets = BundleNetworks(b, threads=1)
+    assert len(nets.sessions) == 3
+    so = session_options(1, several=True)
+    assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+
+def test_tampered_network_is_refused(tmp_path):
+    root = synth.make_bundle(tmp_path / "t")
+    with open(root / "kp0.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(BundleError, match="sha256"):
+        load_bundle(root)
+    m = json.loads((root / "manifest.json").read_text())
+    assert m["networks"][0]["file"] == "kp0.onnx"
