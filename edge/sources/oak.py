@@ -143,8 +143,8 @@ class OakSource:
         dai = _dai()
         try:
             devices = dai.Device.getAllAvailableDevices()
-        except Exception as e:  # noqa: BLE001
-            raise OakError(f"cannot list OAK devices: {e}") from None
+        except Exception as e:  # noqa: BLE001 - no USB access at all lands here
+            raise OakError(f"no OAK camera found over USB (depthai: {e})") from None
         if not devices:
             raise OakError("no OAK camera found over USB (is it plugged in, and do udev rules allow access?)")
         try:

@@ -1,0 +1,105 @@
+"""The live path without a camera: host-only DepthAI pipeline (Sync on host)
+fed with synthetic ImgFrames (BGR888i colour + RAW16 depth) into the estimator."""
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import edge_synth as synth
+from edge import metrics
+from edge.app import format_results
+from edge.bundle import load_bundle
+from edge.estimator import OK, Estimator, EstimatorConfig
+
+oak = pytest.importorskip("edge.sources.oak")
+
+BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    return load_bundle(synth.make_bundle(tmp_path_factory.mktemp("oak") / "box"))
+
+
+def test_synthetic_imgframes_through_sync_give_poses(bundle):
+    rgb, depth, _ = synth.render([BOX])
+    est = Estimator([bundle], EstimatorConfig(threads=1))
+    src = oak.OakSource.host_only(synth.K_DEFAULT, no_frame_timeout_s=1.0)
+    poses = []
+    with src:
+        for seq in range(3):
+            src.send(seq, 10.0 + seq / 15, rgb, depth)
+            f = src.next_frame(timeout_s=3.0)
+            assert f is not None and f.seq == seq
+            np.testing.assert_array_equal(f.rgb, rgb)  # BGR888i round trip back to RGB
+            np.testing.assert_array_equal(f.depth_raw, depth)
+            (r,) = est.estimate(f.rgb, f.depth_m(), f.K)
+            assert r.status == OK, r.reason
+            poses.append(metrics.add(r.R, r.t, BOX.R, BOX.t, bundle.model_points))
+            assert f"frame {seq}: obj 1 ok" in format_results(f.seq, [r])
+    assert max(poses) < 0.02 * bundle.diameter
+
+
+def test_latest_frame_wins(bundle):
+    rgb, depth, _ = synth.render([BOX])
+    src = oak.OakSource.host_only(synth.K_DEFAULT)
+    with src:
+        for seq in range(5):
+            src.send(seq, 20.0 + seq / 15, rgb, depth)
+        time.sleep(0.5)
+        f = src.next_frame(timeout_s=3.0)
+        assert f is not None and f.seq == 4  # the queue keeps only the newest group
+        assert src.next_frame(timeout_s=0.3) is None
+
+
+def test_stream_that_stops_raises_within_the_timeout():
+    src = oak.OakSource.host_only(synth.K_DEFAULT, no_frame_timeout_s=0.5)
+    t0 = time.perf_counter()
+    with src, pytest.raises(oak.OakError, match="no synchronised frame"):
+        for _ in src.frames():
+            pass
+    assert time.perf_counter() - t0 < 5
+
+
+def test_mismatched_depth_is_a_clear_error(bundle):
+    rgb, depth, _ = synth.render([BOX])
+    src = oak.OakSource.host_only(synth.K_DEFAULT)
+    with src:
+        src.send(0, 30.0, rgb, depth[:240])
+        with pytest.raises(oak.OakError, match="not aligned"):
+            src.next_frame(timeout_s=3.0)
+
+
+def test_record_writes_live_frames_as_a_bop_scene(tmp_path, bundle):
+    bop = pytest.importorskip("edge.sources.bop_scene")
+    from edge.record import record
+
+    rgb, depth, _ = synth.render([BOX])
+    src = oak.OakSource.host_only(synth.K_DEFAULT, no_frame_timeout_s=1.0)
+    writer = bop.SceneWriter(tmp_path / "rec", 1)
+
+    def frames():
+        for seq in range(3):
+            src.send(seq, 40.0 + seq / 15, rgb, depth)
+            yield src.next_frame(timeout_s=3.0)
+
+    with src:
+        assert record(frames(), writer) == 3
+    writer.close()
+    got = list(bop.read_scene(tmp_path / "rec"))
+    assert len(got) == 3 and all(isinstance(f, bop.Frame) for f in got)
+    np.testing.assert_array_equal(got[0].depth_m(), depth.astype(np.float32) / 1000)
+    np.testing.assert_allclose(got[0].K, synth.K_DEFAULT)
+
+
+def test_run_without_a_camera_fails_clearly_and_fast(tmp_path, bundle):
+    env = dict(os.environ, DEPTHAI_PROTOCOL="usb", DEPTHAI_TELEMETRY="0")
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "edge.cli", "run", "--bundle", str(bundle.root)],
+                       capture_output=True, text=True, env=env, timeout=60)
+    assert p.returncode == 3, p.stderr
+    assert "no OAK camera found" in p.stderr
+    assert time.perf_counter() - t0 < 20
