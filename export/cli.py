@@ -8,6 +8,14 @@ import sys
 # lazily so that `verify` works without torch or pybullet installed.
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "render": ("export.sim.generate", "main", "render synthetic RGB-D scenes (BOP format)"),
+    "samples": ("export.samples", "main", "render an object's training frames into WORK/cache"),
+    "train": ("export.train", "main", "train the RCVPose networks (progress, checkpoints, resume)"),
+    "onnx": ("export.onnx_export", "main", "export trained networks to ONNX (opset 17) with parity check"),
+    "quantize": ("export.quantize", "main", "static INT8 (U8S8 QDQ) quantization + accuracy gate vs fp32"),
+    "bundle": ("export.bundle_writer", "main", "write the verified object bundle (manifest + ONNX + points)"),
+    "verify": ("export.verify", "main", "verify a bundle folder (exit 0 when sound)"),
+    "new-object": ("export.new_object", "main", "mesh -> verified INT8 bundle, end to end"),
+    "evaluate": ("export.evaluate", "main", "ADD accuracy of a bundle on recorded BOP scenes"),
 }
 
 

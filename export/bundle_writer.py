@@ -1,0 +1,121 @@
+"""Write the object bundle the edge loads (docs/interfaces.md, schema_version 1).
+
+From the work folder: the object definition, the model points, and per
+network the ONNX file the quantization verdict chose (int8 when its gate
+passed, fp32 otherwise), with training and quantization figures in the
+manifest. The written bundle is verified with edge.bundle.load_bundle before
+the command reports success.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_bundle, write_manifest
+from export.dataset import MEAN, STD, cache_info
+
+
+def _choice(work: Path, name: str, prefer: str) -> tuple[Path, str, dict]:
+    """(onnx path, precision, quantization report) for network NAME."""
+    qrep_path = work / "onnx" / f"{name}.quant.json"
+    qrep = json.loads(qrep_path.read_text()) if qrep_path.is_file() else {}
+    fp32 = work / "onnx" / f"{name}.fp32.onnx"
+    if prefer == "int8" and qrep.get("ship") == "int8":
+        return work / "onnx" / f"{name}.int8.onnx", "int8", qrep
+    if not fp32.is_file():
+        raise FileNotFoundError(f"{fp32} missing: run `rcvpose-export onnx` first")
+    return fp32, "fp32", qrep
+
+
+def build_manifest(obj: dict, networks: list[dict], model_points: dict, input_spec: dict,
+                   training: dict, quantization: dict, seg_threshold: float = 0.5) -> dict:
+    unit = obj.get("radius_unit", "dm")
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "object": {"name": obj["name"], "obj_id": int(obj["obj_id"]), "diameter": float(obj["diameter"]),
+                   "symmetric": bool(obj.get("symmetric", False)),
+                   "symmetries_discrete": obj.get("symmetries_discrete", []),
+                   "symmetries_continuous": obj.get("symmetries_continuous", [])},
+        "units": {"length": "m", "radius": unit},
+        "radius_scale": float(obj["radius_scale"]),
+        "keypoints": np.asarray(obj["keypoints"], np.float64).tolist(),
+        "input": input_spec,
+        "seg_threshold": float(seg_threshold),
+        "networks": networks,
+        "model_points": model_points,
+        "training": training,
+        "quantization": quantization,
+    }
+
+
+def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, resize_height: int = 240) -> dict:
+    return {"width": width, "height": height, "resize": {"width": resize_width, "height": resize_height},
+            "pad": "bottom_right", "channel_order": "RGB", "mean": list(MEAN), "std": list(STD)}
+
+
+def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width: int = 320, height: int = 256,
+                 resize_width: int = 320, resize_height: int = 240, extra: dict | None = None) -> dict:
+    """WORK -> bundle folder OUT (replaced files only; other files left alone). Returns the manifest."""
+    from export.workdir import MODEL_POINTS, read_object
+
+    work, out = Path(work), Path(out)
+    obj = read_object(work)
+    summaries = [json.loads(p.read_text()) for p in sorted((work / "nets").glob("*/summary.json"))]
+    if not summaries:
+        raise FileNotFoundError(f"no trained networks under {work / 'nets'}")
+    out.mkdir(parents=True, exist_ok=True)
+    networks, training, quant = [], {"networks": {}}, {"networks": {}}
+    for s in sorted(summaries, key=lambda s: s["keypoints"]):
+        src, precision, qrep = _choice(work, s["name"], prefer)
+        dst = out / f"{s['name']}.onnx"
+        shutil.copyfile(src, dst)
+        networks.append({"file": dst.name, "sha256": file_sha256(dst), "precision": precision,
+                         "keypoints": list(s["keypoints"]), "input_name": "image",
+                         "outputs": {"seg": "seg", "radius": "radius"},
+                         "architecture": {"type": "fcn_resnet_5skip", **s["net_config"]}})
+        training["networks"][s["name"]] = {k: s[k] for k in ("epochs", "minutes_per_epoch", "frames",
+                                                             "held_out_frames", "device", "final")}
+        training["networks"][s["name"]]["config"] = s["train_config"]
+        g = qrep.get("gate", {})
+        quant["networks"][s["name"]] = {
+            "shipped": precision,
+            "reason": ("gate passed" if precision == "int8" else
+                       ("gate failed: " + "; ".join(g.get("reasons", [])) if qrep else "not quantized")),
+            **({k: qrep[k] for k in ("method", "activations", "weights", "calibration_frames", "latency_ms")
+                if k in qrep}),
+            **({k: g[k] for k in ("radius_l1_fp32", "radius_l1_candidate", "radius_increase", "radius_drift",
+                                  "mask_iou_vs_fp32", "mask_iou_gt_fp32", "mask_iou_gt_candidate", "frames")
+                if k in g})}
+    pts = np.load(work / MODEL_POINTS, allow_pickle=False).astype(np.float32)
+    np.save(out / MODEL_POINTS, pts, allow_pickle=False)
+    mp = {"file": MODEL_POINTS, "sha256": file_sha256(out / MODEL_POINTS), "count": int(len(pts))}
+    data = cache_info(work / "cache")
+    if data:
+        training["data"] = data
+    training["layout"] = "shared" if len(networks) == 1 else "per_keypoint"
+    training.update(extra or {})
+    m = build_manifest(obj, networks, mp, input_spec(width, height, resize_width, resize_height), training, quant)
+    write_manifest(out, m)
+    load_bundle(out)  # refuse to report success on a bundle the edge would refuse
+    return m
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="rcvpose-export bundle", description=__doc__.splitlines()[0])
+    p.add_argument("--work", required=True)
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--fp32", action="store_true", help="ship fp32 networks even where int8 passed the gate")
+    a = p.parse_args(argv)
+    try:
+        m = write_bundle(a.work, a.out, prefer="fp32" if a.fp32 else "int8")
+    except (BundleError, FileNotFoundError) as e:
+        print(f"rcvpose-export bundle: {e}")
+        return 1
+    print(load_bundle(a.out).summary())
+    for name, q in m["quantization"]["networks"].items():
+        print(f"  {name}: {q['shipped']} ({q['reason']})")
+    return 0

@@ -1,0 +1,188 @@
+"""Training set: rendered samples cached on disk, cut into augmented crops.
+
+Cache (no pickle): ``DIR/shard_PPPPPP_XXXX.npz`` with, for N frames already resized
+to the network's resize size (e.g. 320x240, as the edge resizes frames):
+    rgb   (N,h,w,3) uint8 RGB (bilinear resize of the render)
+    depth (N,h,w) uint16, noise-free depth in 0.1 mm (nearest resize)
+    mask  (N,h,w) uint8, visible mask of the object (nearest resize)
+    R (N,3,3), t (N,3) metres, K (N,3,3) of the resized frame
+plus ``DIR/cache_PPPPPP.json`` per writer (count, sizes, seed, render speed).
+
+Crops: the network is fully convolutional, so it trains on crops (e.g.
+128x128) and runs on whole frames. A fraction of crops is centred near the
+object (jittered), the rest anywhere, partly outside the frame; outside
+pixels are 0 after normalisation, as the edge's bottom/right padding.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from export.targets import radius_targets, resize_sample
+
+DEPTH_UNIT = 1e-4  # metres per cached depth unit (0.1 mm)
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class Cache:
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    K: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+    def depth_m(self, i: int) -> np.ndarray:
+        return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
+
+
+def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int, n: int,
+                shard_size: int = 250, meta: dict | None = None, progress: bool = True, part: int = 0) -> dict:
+    """Resize and store rendered samples (attributes rgb, depth, mask_visib, R, t, K).
+
+    part: several writers may fill one cache (shard_PPPPPP_XXXX.npz, cache_PPPPPP.json).
+    Returns the part's info (with the render speed measured).
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    buf: dict[str, list] = {k: [] for k in ("rgb", "depth", "mask", "R", "t", "K")}
+    shard, count, t0 = 0, 0, time.time()
+
+    def flush():
+        nonlocal shard
+        if buf["rgb"]:
+            arrays = {k: np.stack(v) for k, v in buf.items()}
+            np.savez(out / f"shard_{part:06d}_{shard:04d}.npz", **arrays)
+            shard += 1
+            for v in buf.values():
+                v.clear()
+
+    for s in tqdm(samples, total=n, desc="render", unit="frame", disable=not progress):
+        rgb, depth, mask, K = resize_sample(np.asarray(s.rgb), np.asarray(s.depth, np.float32),
+                                            np.asarray(s.mask_visib).astype(bool), np.asarray(s.K), width, height)
+        buf["rgb"].append(rgb.astype(np.uint8))
+        buf["depth"].append(np.clip(np.round(depth / DEPTH_UNIT), 0, 65535).astype(np.uint16))
+        buf["mask"].append(mask.astype(np.uint8))
+        buf["R"].append(np.asarray(s.R, np.float64))
+        buf["t"].append(np.asarray(s.t, np.float64).reshape(3))
+        buf["K"].append(K)
+        count += 1
+        if len(buf["rgb"]) >= shard_size:
+            flush()
+        if count >= n:
+            break
+    flush()
+    info = {"part": part, "count": count, "width": width, "height": height, "shards": shard,
+            "seconds": round(time.time() - t0, 1), "ms_per_frame": round(1000 * (time.time() - t0) / max(count, 1), 1)}
+    info.update(meta or {})
+    (out / f"cache_{part:06d}.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+def cache_info(cache_dir: str | Path) -> dict:
+    """Summary of a cache's parts: frames, render ms per frame (mean over parts)."""
+    parts = [json.loads(p.read_text()) for p in sorted(Path(cache_dir).glob("cache_*.json"))]
+    if not parts:
+        return {}
+    out = {k: v for k, v in parts[0].items() if k not in ("part", "count", "seconds", "ms_per_frame", "shards")}
+    out["count"] = sum(p["count"] for p in parts)
+    out["ms_per_frame"] = round(float(np.mean([p["ms_per_frame"] for p in parts])), 1)
+    out["parts"] = len(parts)
+    return out
+
+
+def load_cache(cache_dir: str | Path) -> Cache:
+    d = Path(cache_dir)
+    files = sorted(d.glob("shard_*.npz"))
+    if not files:
+        raise FileNotFoundError(f"no training cache in {d} (render it first)")
+    parts = [np.load(f, allow_pickle=False) for f in files]
+    return Cache(*(np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth", "mask", "R", "t", "K")))
+
+
+def normalize(rgb: np.ndarray) -> np.ndarray:
+    """(h,w,3) uint8 or float [0,255] -> (3,h,w) float32, (x/255 - mean)/std."""
+    x = rgb.astype(np.float32) / 255.0
+    return ((x - np.float32(MEAN)) / np.float32(STD)).transpose(2, 0, 1)
+
+
+def augment_colour(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Brightness, contrast, per-channel gain, Gaussian noise, sometimes blur. float32 [0,255]."""
+    import cv2
+
+    x = rgb.astype(np.float32)
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.4, 1.0)))
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.7, 1.3)
+    x = x * rng.uniform(0.9, 1.1, size=3).astype(np.float32)
+    x = x + rng.normal(0, rng.uniform(0, 6), size=x.shape).astype(np.float32)
+    return np.clip(x, 0, 255)
+
+
+class CropSampler:
+    """Random training crops of a cache, with targets.
+
+    Each item: image (3,c,c) float32 normalised, mask (1,c,c) float32 {0,1},
+    radius (k,c,c) float32 radius units (0 off the object), valid (1,c,c)
+    float32 (object pixel with depth: where the radius loss applies).
+    """
+
+    def __init__(self, cache: Cache, keypoints: np.ndarray, crop: int = 128, radius_scale: float = 0.1,
+                 object_fraction: float = 0.8, augment: bool = True):
+        self.cache, self.kp = cache, np.asarray(keypoints, np.float64).reshape(-1, 3)
+        self.crop, self.radius_scale = int(crop), float(radius_scale)
+        self.object_fraction, self.augment = object_fraction, augment
+
+    def _origin(self, i: int, rng: np.random.Generator) -> tuple[int, int]:
+        h, w = self.cache.mask.shape[1:]
+        c = self.crop
+        ys, xs = np.nonzero(self.cache.mask[i])
+        if len(xs) and rng.random() < self.object_fraction:
+            cx = (xs.min() + xs.max()) / 2 + rng.uniform(-c / 3, c / 3)
+            cy = (ys.min() + ys.max()) / 2 + rng.uniform(-c / 3, c / 3)
+        else:  # anywhere, up to a quarter crop outside the frame (padding)
+            cx, cy = rng.uniform(-c / 4, w + c / 4), rng.uniform(-c / 4, h + c / 4)
+        return int(round(cy - c / 2)), int(round(cx - c / 2))
+
+    def item(self, i: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        cache, c = self.cache, self.crop
+        h, w = cache.mask.shape[1:]
+        y0, x0 = self._origin(i, rng)
+        # intersection of the crop with the frame
+        fy0, fx0, fy1, fx1 = max(y0, 0), max(x0, 0), min(y0 + c, h), min(x0 + c, w)
+        k = len(self.kp)
+        img = np.zeros((3, c, c), np.float32)
+        mask = np.zeros((1, c, c), np.float32)
+        radius = np.zeros((k, c, c), np.float32)
+        valid = np.zeros((1, c, c), np.float32)
+        if fy1 > fy0 and fx1 > fx0:
+            sl = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
+            rgb = cache.rgb[i, fy0:fy1, fx0:fx1]
+            img[:, sl[0], sl[1]] = normalize(augment_colour(rgb, rng) if self.augment else rgb)
+            m = cache.mask[i, fy0:fy1, fx0:fx1].astype(bool)
+            K = cache.K[i].copy()
+            K[0, 2] -= fx0
+            K[1, 2] -= fy0
+            r, v = radius_targets(cache.depth_m(i)[fy0:fy1, fx0:fx1], K, m, cache.R[i], cache.t[i], self.kp,
+                                  self.radius_scale)
+            mask[0, sl[0], sl[1]] = m
+            radius[:, sl[0], sl[1]] = r
+            valid[0, sl[0], sl[1]] = v
+        return img, mask, radius, valid
+
+    def batch(self, indices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        items = [self.item(int(i), rng) for i in indices]
+        return tuple(np.stack(x) for x in zip(*items))

@@ -1,0 +1,263 @@
+"""Train RCVPose networks on the cached renders: progress, checkpoints, resume, seed.
+
+A work folder holds everything of one object (see export.workdir). Each
+network lives in ``WORK/nets/NAME/``:
+    last.pt       checkpoint after the last finished epoch (model, optimiser,
+                  scheduler, epoch, history); loaded with weights_only=True
+    model.pt      the final weights (state_dict only)
+    log.jsonl     one line per epoch (losses, validation, seconds)
+    summary.json  what the bundle writer needs (config, keypoints, figures)
+Interrupt and rerun the same command: it resumes from last.pt. Randomness
+is a function of (seed, epoch), so a resumed run repeats the same crops.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from export.dataset import Cache, CropSampler, load_cache, normalize
+from export.targets import radius_targets
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 20
+    batch: int = 8
+    crop: int = 128
+    lr: float = 1e-4  # the paper's Adam learning rate
+    lr_decay_epochs: list = field(default_factory=list)  # step decay x gamma at these epochs
+    gamma: float = 0.1
+    radius_weight: float = 1.0
+    object_fraction: float = 0.8
+    crops_per_frame: int = 1  # crops per cached frame per epoch
+    val_fraction: float = 0.05
+    seed: int = 0
+    threads: int = 2
+    augment: bool = True
+
+    def decay_epochs(self) -> list[int]:
+        if self.lr_decay_epochs:
+            return [int(e) for e in self.lr_decay_epochs]
+        return [max(1, int(self.epochs * 0.7)), max(2, int(self.epochs * 0.9))]
+
+
+def split(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Train / held-out frame indices (fixed by the seed)."""
+    idx = np.random.default_rng([seed, 12345]).permutation(n)
+    nv = min(n - 1, max(1, int(round(n * val_fraction)))) if n > 1 else 0
+    return np.sort(idx[nv:]), np.sort(idx[:nv])
+
+
+def pick_device():
+    import torch
+
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def frame_tensor(rgb: np.ndarray, pad_to: int = 32) -> np.ndarray:
+    """Whole frame (h,w,3) uint8 -> (3,H,W) normalised, zero-padded bottom/right to multiples of pad_to."""
+    h, w = rgb.shape[:2]
+    H, W = math.ceil(h / pad_to) * pad_to, math.ceil(w / pad_to) * pad_to
+    out = np.zeros((3, H, W), np.float32)
+    out[:, :h, :w] = normalize(rgb)
+    return out
+
+
+def evaluate_frames(forward, cache: Cache, indices: np.ndarray, keypoints: np.ndarray, radius_scale: float = 0.1,
+                    seg_threshold: float = 0.5) -> dict[str, float]:
+    """Whole-frame figures on held-out frames for a forward(image (1,3,H,W) np) -> (seg prob, radius) np.
+
+    seg_l1, radius_l1 (mean over object pixels with depth, radius units),
+    mask_iou (predicted seg > threshold vs visible mask, summed over frames).
+    """
+    seg_err, rad_err, rad_n, inter, union = 0.0, 0.0, 0, 0, 0
+    for i in indices:
+        h, w = cache.mask.shape[1:]
+        seg, rad = forward(frame_tensor(cache.rgb[i])[None])
+        seg, rad = seg[0, 0, :h, :w], rad[0, :, :h, :w]
+        m = cache.mask[i].astype(bool)
+        tr, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i], keypoints, radius_scale)
+        seg_err += float(np.abs(seg - m).mean())
+        rad_err += float(np.abs(rad - tr)[:, v].sum())
+        rad_n += int(v.sum()) * len(keypoints)
+        p = seg > seg_threshold
+        inter += int((p & m).sum())
+        union += int((p | m).sum())
+    n = max(len(indices), 1)
+    return {"seg_l1": seg_err / n, "radius_l1": rad_err / max(rad_n, 1), "mask_iou": inter / max(union, 1)}
+
+
+def torch_forward(net, device):
+    import torch
+
+    def f(x: np.ndarray):
+        with torch.no_grad():
+            s, r = net(torch.from_numpy(x).to(device))
+        return s.cpu().numpy(), r.cpu().numpy()
+    return f
+
+
+def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], net_config, cfg: TrainConfig,
+                  out_dir: str | Path, radius_scale: float = 0.1, progress: bool = True) -> dict:
+    """Train one network (resuming from out_dir/last.pt); returns its summary dict."""
+    import torch
+    from tqdm import tqdm
+
+    from export.losses import rcvpose_loss
+    from export.network import RCVPoseNet
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    device = pick_device()
+    kps = np.asarray(keypoints, np.float64)[list(keypoint_ids)]
+    torch.manual_seed(cfg.seed)
+    net = RCVPoseNet(net_config).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, cfg.decay_epochs(), cfg.gamma)
+    history: list[dict] = []
+    start = 0
+    ck = out / "last.pt"
+    if ck.exists():
+        state = torch.load(ck, map_location=device, weights_only=True)
+        if state.get("net_config") != net_config.to_dict() or state.get("keypoint_ids") != list(keypoint_ids):
+            raise ValueError(f"{ck} was trained with another network config; remove it or use another work dir")
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optim"])
+        sched.load_state_dict(state["sched"])
+        start, history = int(state["epoch"]), json.loads(state["history"])
+        if progress:
+            print(f"resuming {out.name} after epoch {start}/{cfg.epochs}")
+
+    train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
+    sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
+    steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
+    for epoch in range(start, cfg.epochs):
+        rng = np.random.default_rng([cfg.seed, epoch])
+        torch.manual_seed(cfg.seed * 1000 + epoch)
+        order = rng.permutation(np.repeat(train_idx, cfg.crops_per_frame))
+        net.train()
+        t0, sums = time.time(), {"loss": 0.0, "seg": 0.0, "radius": 0.0}
+        bar = tqdm(range(steps), desc=f"{out.name} epoch {epoch + 1}/{cfg.epochs}", unit="step",
+                   disable=not progress, mininterval=2.0)
+        for s in bar:
+            img, mask, rad, valid = (torch.from_numpy(a).to(device) for a in
+                                     sampler.batch(order[s * cfg.batch:(s + 1) * cfg.batch], rng))
+            logit, pred = net.forward_logits(img)
+            loss, parts = rcvpose_loss(logit, pred, mask, rad, valid, cfg.radius_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            for k in sums:
+                sums[k] += parts[k]
+            if s % 10 == 0:
+                bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.4f}", radius=f"{sums['radius'] / (s + 1):.4f}")
+        sched.step()
+        net.eval()
+        train_s = time.time() - t0
+        val = evaluate_frames(torch_forward(net, device), cache, val_idx, kps, radius_scale) if len(val_idx) else {}
+        rec = {"epoch": epoch + 1, "seconds": round(train_s, 1), "steps": steps,
+               "lr": float(opt.param_groups[0]["lr"]), **{k: v / steps for k, v in sums.items()},
+               **{f"val_{k}": v for k, v in val.items()}}
+        history.append(rec)
+        with open(out / "log.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if progress:
+            print(json.dumps(rec), flush=True)
+        torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
+                    "epoch": epoch + 1, "history": json.dumps(history), "net_config": net_config.to_dict(),
+                    "keypoint_ids": list(keypoint_ids)}, out / "last.pt.tmp")
+        (out / "last.pt.tmp").replace(ck)  # atomic: an interruption never leaves a torn checkpoint
+
+    torch.save(net.state_dict(), out / "model.pt")
+    last = history[-1] if history else {}
+    summary = {"name": out.name, "keypoints": list(keypoint_ids), "net_config": net_config.to_dict(),
+               "train_config": asdict(cfg), "device": str(device), "frames": len(train_idx),
+               "held_out_frames": len(val_idx), "held_out": [int(i) for i in val_idx], "epochs": len(history),
+               "minutes_per_epoch": round(float(np.mean([h["seconds"] for h in history])) / 60, 2) if history else None,
+               "final": {k: last.get(k) for k in ("loss", "seg", "radius", "val_seg_l1", "val_radius_l1",
+                                                   "val_mask_iou")}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def load_network(net_dir: str | Path):
+    """The trained network of WORK/nets/NAME (eval mode, CPU) and its summary."""
+    import torch
+
+    from export.network import NetworkConfig, RCVPoseNet
+
+    d = Path(net_dir)
+    summary = json.loads((d / "summary.json").read_text())
+    net = RCVPoseNet(NetworkConfig(**summary["net_config"]))
+    net.load_state_dict(torch.load(d / "model.pt", map_location="cpu", weights_only=True))
+    return net.eval(), summary
+
+
+def network_plan(layout: str) -> list[tuple[str, list[int]]]:
+    """(name, keypoint ids) of the networks of a layout: per_keypoint (the paper) or shared."""
+    if layout == "per_keypoint":
+        return [(f"kp{i}", [i]) for i in range(3)]
+    if layout == "shared":
+        return [("shared", [0, 1, 2])]
+    raise ValueError(f"layout must be per_keypoint or shared, got {layout!r}")
+
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--per-keypoint", dest="layout", action="store_const", const="per_keypoint",
+                   help="one network per keypoint (the paper; default)")
+    g.add_argument("--shared", dest="layout", action="store_const", const="shared",
+                   help="one shared backbone with a radius head per keypoint (3x cheaper)")
+    p.set_defaults(layout="per_keypoint")
+    d = TrainConfig()
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--batch", type=int, default=d.batch)
+    p.add_argument("--crop", type=int, default=d.crop, help="training crop size (px at the network scale)")
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--lr-decay", type=int, nargs="*", default=[], help="epochs of x0.1 decay (default 70%%, 90%%)")
+    p.add_argument("--crops-per-frame", type=int, default=d.crops_per_frame)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
+    p.add_argument("--width", type=float, default=0.5, help="channel multiplier (1.0 = the paper)")
+
+
+def config_from_args(a) -> tuple[TrainConfig, dict]:
+    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, crop=a.crop, lr=a.lr, lr_decay_epochs=list(a.lr_decay),
+                      crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads)
+    return cfg, {"depth": a.depth, "width": a.width}
+
+
+def train_all(work: str | Path, layout: str, cfg: TrainConfig, depth: int = 18, width: float = 0.5,
+              progress: bool = True) -> list[dict]:
+    """Train every network of the layout on WORK/cache; returns their summaries."""
+    from export.network import NetworkConfig
+    from export.workdir import read_object
+
+    work = Path(work)
+    obj = read_object(work)
+    cache = load_cache(work / "cache")
+    out = []
+    for name, ids in network_plan(layout):
+        nc = NetworkConfig(depth=depth, width=width, num_radius=len(ids))
+        out.append(train_network(cache, obj["keypoints"], ids, nc, cfg, work / "nets" / name,
+                                 obj["radius_scale"], progress))
+    return out
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="rcvpose-export train", description=__doc__.splitlines()[0])
+    p.add_argument("--work", required=True, help="the object's work folder (object.json, cache/)")
+    add_train_args(p)
+    a = p.parse_args(argv)
+    cfg, net = config_from_args(a)
+    for s in train_all(a.work, a.layout, cfg, **net):
+        print(json.dumps({k: s[k] for k in ("name", "epochs", "minutes_per_epoch", "final")}))
+    return 0

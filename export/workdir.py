@@ -1,0 +1,67 @@
+"""The work folder of one object: what every export step reads and writes.
+
+    WORK/object.json       name, obj_id, mesh, scale, diameter (m), keypoints
+                           (3,3 model frame, m), radius_scale, symmetry
+    WORK/model_points.npy  float32 (M,3) metres, surface samples of the mesh
+    WORK/cache/            rendered training frames (export.dataset)
+    WORK/nets/NAME/        checkpoints and summaries (export.train)
+    WORK/onnx/             fp32 and int8 ONNX files + reports (export.onnx_export, export.quantize)
+
+No pickle: JSON and .npy (allow_pickle=False) only.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+OBJECT_JSON = "object.json"
+MODEL_POINTS = "model_points.npy"
+
+
+def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 2000) -> dict:
+    """Write WORK/object.json and WORK/model_points.npy for a mesh object; returns the object dict.
+
+    obj: an export.sim.objects.MeshObject (name, obj_id, vertices in metres in
+    the model frame, diameter, model_points(n), symmetries). keypoints:
+    edge.geometry.select_keypoints of the vertices (the documented 3 corners
+    of the x2 bounding box).
+    """
+    from edge.geometry import select_keypoints
+
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    verts = np.asarray(obj.vertices, np.float64)
+    pts = np.asarray(obj.model_points(points), np.float32)
+    scale_m = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}[radius_unit]
+    sym_d = [list(map(float, np.asarray(x).ravel())) for x in getattr(obj, "symmetries_discrete", [])]
+    sym_c = list(getattr(obj, "symmetries_continuous", []))
+    out = {"name": obj.name, "obj_id": int(obj.obj_id), "mesh": str(getattr(obj, "source", "")),
+           "scale": float(getattr(obj, "scale", 1.0)), "diameter": float(obj.diameter),
+           "symmetric": bool(sym_d or sym_c), "symmetries_discrete": sym_d, "symmetries_continuous": sym_c,
+           "keypoints": select_keypoints(verts).tolist(), "radius_unit": radius_unit, "radius_scale": scale_m,
+           "model_points": MODEL_POINTS}
+    np.save(work / MODEL_POINTS, pts, allow_pickle=False)
+    (work / OBJECT_JSON).write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def load_object_mesh(obj_def: dict):
+    """The MeshObject of an object.json (re-loaded from its mesh file with its scale)."""
+    from export.sim.objects import load_mesh_object
+
+    return load_mesh_object(obj_def["mesh"], scale=obj_def["scale"], name=obj_def["name"], obj_id=obj_def["obj_id"])
+
+
+def read_object(work: str | Path) -> dict:
+    p = Path(work) / OBJECT_JSON
+    if not p.is_file():
+        raise FileNotFoundError(f"{p} missing: run `rcvpose-export new-object` (or define the object) first")
+    obj = json.loads(p.read_text())
+    obj["keypoints"] = np.asarray(obj["keypoints"], np.float64)
+    return obj
+
+
+def read_model_points(work: str | Path) -> np.ndarray:
+    return np.load(Path(work) / MODEL_POINTS, allow_pickle=False).astype(np.float32)

@@ -1,0 +1,72 @@
+import numpy as np
+
+from export.dataset import CropSampler, load_cache, normalize
+from export.targets import backproject_image, keypoints_in_camera, radius_targets, scale_intrinsics
+
+
+def test_radius_target_is_distance_to_posed_keypoint():
+    K = np.array([[100.0, 0, 20], [0, 100.0, 15], [0, 0, 1]])
+    depth = np.full((30, 40), 0.5, np.float32)
+    mask = np.zeros((30, 40), bool)
+    mask[10:20, 10:30] = True
+    depth[12, 12] = 0  # no depth: excluded
+    R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
+    kp = np.array([[0.1, 0.0, 0.0], [0.0, -0.05, 0.02]])
+    r, valid = radius_targets(depth, K, mask, R, t, kp, radius_scale=0.1)
+    assert r.shape == (2, 30, 40) and not valid[12, 12] and valid[15, 25]
+    X = np.array([(25 - 20) / 100 * 0.5, (15 - 15) / 100 * 0.5, 0.5])
+    assert np.isclose(r[0, 15, 25], np.linalg.norm(X - (kp[0] + t)) / 0.1, atol=1e-5)
+    assert np.isclose(r[1, 15, 25], np.linalg.norm(X - (kp[1] + t)) / 0.1, atol=1e-5)
+    assert np.all(r[:, ~valid] == 0)
+
+
+def test_backproject_inverts_projection():
+    K = np.array([[90.0, 0, 10.2], [0, 95.0, 7.7], [0, 0, 1]])
+    depth = np.random.default_rng(0).uniform(0.3, 2, (16, 20)).astype(np.float32)
+    P = backproject_image(depth, K)
+    uvw = P.reshape(-1, 3) @ K.T
+    u, v = np.meshgrid(np.arange(20), np.arange(16))
+    assert np.allclose(uvw[:, 0] / uvw[:, 2], u.ravel(), atol=1e-3)
+    assert np.allclose(uvw[:, 1] / uvw[:, 2], v.ravel(), atol=1e-3)
+
+
+def test_scale_intrinsics_keeps_pixel_centres():
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    K2 = scale_intrinsics(K, 0.5, 0.5)
+    # the image centre stays the image centre
+    assert np.isclose(K2[0, 2], 159.5) and np.isclose(K2[1, 2], 119.5) and K2[0, 0] == 250
+
+
+def test_keypoints_in_camera():
+    R = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    kc = keypoints_in_camera(np.array([[1.0, 0, 0]]), R, np.array([0, 0, 2.0]))
+    assert np.allclose(kc, [[0, 1, 2]])
+
+
+def test_crops_carry_exact_targets(work):
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.05, 0.0, 0.0]])
+    s = CropSampler(cache, kp, crop=32, augment=False, object_fraction=1.0)
+    rng = np.random.default_rng(0)
+    img, mask, rad, valid = s.batch(np.arange(4), rng)
+    assert img.shape == (4, 3, 32, 32) and rad.shape == (4, 1, 32, 32)
+    assert mask.sum() > 0 and np.array_equal(mask, valid)  # depth everywhere on the patch
+    # cropping shifts K: every crop target equals the full frame's target at the same scene pixel
+    r_full, v_full = radius_targets(cache.depth_m(0), cache.K[0], cache.mask[0].astype(bool), cache.R[0],
+                                    cache.t[0], kp)
+    full = np.sort(r_full[0][v_full])
+    crop = rad[0, 0][valid[0, 0] > 0]
+    nearest = full[np.clip(np.searchsorted(full, crop), 0, len(full) - 1)]
+    nearest_lo = full[np.clip(np.searchsorted(full, crop) - 1, 0, len(full) - 1)]
+    assert np.all(np.minimum(np.abs(nearest - crop), np.abs(nearest_lo - crop)) < 1e-5)
+    assert np.all(rad[valid.repeat(1, 1) == 0] == 0)
+
+
+def test_crop_outside_frame_is_zero_padding(work):
+    cache = load_cache(work / "cache")
+    s = CropSampler(cache, np.zeros((1, 3)), crop=200, augment=False)
+    img, mask, _, _ = s.item(0, np.random.default_rng(1))
+    assert img.shape == (3, 200, 200)
+    # a 200 px crop of a 64x48 frame is mostly padding, exactly 0 after normalisation
+    assert (np.abs(img).sum(0) == 0).mean() > 0.8
+    assert np.allclose(normalize(np.full((1, 1, 3), 255 * 0.485, np.float32))[0], 0, atol=1e-2)
