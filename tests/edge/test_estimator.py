@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-import edge_synth as synth
+from edge import synthetic as synth
 from edge import metrics
 from edge.bundle import load_bundle
 from edge.estimator import ERROR, LOW_CONFIDENCE, NOT_FOUND, OK, STAGES, Estimator, EstimatorConfig

@@ -1,6 +1,6 @@
 import numpy as np
 
-import edge_synth as synth
+from edge import synthetic as synth
 from edge import geometry
 from edge.icp import estimate_normals, model_surface, refine
 

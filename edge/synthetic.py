@@ -1,4 +1,5 @@
-"""Test helpers: ray-cast RGB-D frames of boxes and build tiny REAL bundles.
+"""Synthetic scenes and tiny bundles: ray-cast RGB-D frames of boxes, and REAL
+ONNX bundles whose maps are baked from such a frame (tests; demo fallback).
 
 A tiny bundle is a genuine ONNX graph (onnx.helper) with input "image" and
 outputs "seg" and "radius". Its maps are constant initialisers baked from a
@@ -96,6 +97,7 @@ def render(boxes: list[Box], K: np.ndarray = K_DEFAULT, size=(FRAME_W, FRAME_H),
 
 
 def keypoints_of(extent: np.ndarray = EXTENT) -> np.ndarray:
+    """The bundle keypoints of a box (edge.geometry.select_keypoints of its surface points)."""
     from edge.geometry import select_keypoints
 
     return select_keypoints(box_points(extent))
