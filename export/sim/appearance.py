@@ -1,0 +1,107 @@
+"""Procedural appearance: textures for backgrounds and distractors, lights, camera photometrics.
+
+No image sets are downloaded; every texture is drawn from a seeded generator.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .render import Light
+
+PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "wood", "grid", "flat")
+
+
+def _palette(rng: np.random.Generator, k: int) -> np.ndarray:
+    """k random colours (k,3) float in [0,255], mixing saturated and greyish tones."""
+    hsv = np.stack([rng.uniform(0, 180, k), rng.uniform(0, 255, k) * rng.uniform(0.2, 1.0),
+                    rng.uniform(40, 255, k)], 1).astype(np.float32)
+    return cv2.cvtColor(hsv[None].astype(np.uint8), cv2.COLOR_HSV2RGB)[0].astype(np.float32)
+
+
+def _value_noise(rng: np.random.Generator, size: int, octaves: int = 4) -> np.ndarray:
+    """Multi-octave value noise in [0,1], (size,size)."""
+    out = np.zeros((size, size), np.float32)
+    amp, tot = 1.0, 0.0
+    for o in range(octaves):
+        cells = 2 ** (o + 1) + 1
+        g = rng.random((cells, cells)).astype(np.float32)
+        out += amp * cv2.resize(g, (size, size), interpolation=cv2.INTER_CUBIC)
+        tot += amp
+        amp *= 0.5
+    out /= tot
+    return np.clip((out - out.min()) / max(float(np.ptp(out)), 1e-6), 0, 1)
+
+
+def procedural_texture(rng: np.random.Generator, size: int = 256, pattern: str | None = None) -> np.ndarray:
+    """A random texture (size,size,3) uint8 RGB: noise, checker, stripes, gradient, blobs, wood, grid or flat."""
+    pattern = pattern or PATTERNS[int(rng.integers(len(PATTERNS)))]
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
+    if pattern == "noise":
+        t = _value_noise(rng, size, int(rng.integers(2, 6)))
+    elif pattern == "checker":
+        n = int(rng.integers(2, 16))
+        t = ((np.floor(xx * n) + np.floor(yy * n)) % 2).astype(np.float32)
+    elif pattern == "stripes":
+        a = rng.uniform(0, np.pi)
+        t = (np.sin((np.cos(a) * xx + np.sin(a) * yy) * 2 * np.pi * rng.uniform(2, 20)) > 0).astype(np.float32)
+    elif pattern == "gradient":
+        a = rng.uniform(0, 2 * np.pi)
+        t = np.cos(a) * xx + np.sin(a) * yy
+        t = (t - t.min()) / max(float(np.ptp(t)), 1e-6)
+    elif pattern == "blobs":
+        t = np.zeros((size, size), np.float32)
+        for _ in range(int(rng.integers(5, 40))):
+            c = (int(rng.integers(0, size)), int(rng.integers(0, size)))
+            cv2.circle(t, c, int(rng.integers(2, size // 6)), float(rng.random()), -1)
+    elif pattern == "wood":
+        n = _value_noise(rng, size, 3)
+        r = np.hypot(xx - rng.uniform(-1, 2), yy - rng.uniform(-1, 2))
+        t = 0.5 + 0.5 * np.sin((r * rng.uniform(10, 40) + 4 * n) * 2 * np.pi * 0.25)
+    elif pattern == "grid":
+        n = int(rng.integers(4, 20))
+        lw = rng.uniform(0.04, 0.2)
+        t = (((xx * n) % 1 < lw) | ((yy * n) % 1 < lw)).astype(np.float32)
+    else:
+        t = np.zeros((size, size), np.float32)
+    pal = _palette(rng, 2)
+    img = pal[0] * (1 - t[..., None]) + pal[1] * t[..., None]
+    img += rng.normal(0, rng.uniform(0, 12), img.shape).astype(np.float32)  # grain
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def texture_pool(rng: np.random.Generator, n: int, size: int = 256) -> list[np.ndarray]:
+    return [procedural_texture(rng, size) for _ in range(n)]
+
+
+def random_light(rng: np.random.Generator, up=(0.0, 0.0, 1.0)) -> Light:
+    """Light from a random direction of the hemisphere about `up` with random colour and Phong terms."""
+    v = rng.normal(size=3)
+    v /= np.linalg.norm(v)
+    up = np.asarray(up, float)
+    if v @ up < 0:
+        v -= 2 * (v @ up) * up
+    tint = rng.uniform(0.8, 1.0, 3)
+    tint /= tint.max()
+    return Light(direction=tuple(float(x) for x in v), color=tuple(float(x) for x in tint),
+                 distance=2.0, ambient=float(rng.uniform(0.3, 0.7)), diffuse=float(rng.uniform(0.3, 0.8)),
+                 specular=float(rng.uniform(0.0, 0.4)), shadow=False)
+
+
+def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
+    """Camera-like variation: gain, offset, gamma, white balance, sensor noise, slight blur.
+
+    strength scales every term (0 = identity). (H,W,3) uint8 -> (H,W,3) uint8.
+    """
+    if strength <= 0:
+        return rgb
+    s = strength
+    gamma = np.exp(rng.uniform(-0.25, 0.25) * s)
+    lut = ((np.arange(256, dtype=np.float32) / 255.0) ** np.float32(gamma))  # gamma via a table
+    wb = (1.0 + rng.uniform(-0.08, 0.08, 3) * s) * (1.0 + rng.uniform(-0.25, 0.2) * s)
+    img = lut[rgb] * wb.astype(np.float32) + np.float32(rng.uniform(-0.05, 0.05) * s)
+    if rng.random() < 0.3 * s:
+        k = float(rng.uniform(0.3, 1.0))
+        img = cv2.GaussianBlur(img, (0, 0), k)
+    img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.002, 0.015) * s)
+    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
