@@ -1,0 +1,166 @@
+"""Rotations as unit quaternions and the camera-to-robot-base target frame.
+
+Quaternions are (w, x, y, z), unit norm, w >= 0 (canonical sign). A pose
+maps model points into the camera: x_cam = R x_model + t. With the hand-eye
+transform T_base_cam (4x4), the pose in the robot base frame is
+R_base = R_bc R, t_base = R_bc t + t_bc.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .protocol import Pose, Status
+
+ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| entry and |det R - 1| accepted
+
+
+class TransformError(ValueError):
+    """A rotation or 4x4 transform that is not a proper rigid transform."""
+
+
+def check_rotation(R: np.ndarray, name: str = "R", tol: float = ROTATION_TOLERANCE) -> np.ndarray:
+    """Return R as float64 (3,3) or raise TransformError: finite, R^T R = I, det R = +1 (within tol)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise TransformError(f"{name} must be 3x3, got shape {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise TransformError(f"{name} has non-finite entries")
+    ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if ortho > tol:
+        raise TransformError(f"{name} is not orthonormal: max |R^T R - I| = {ortho:.3g} > {tol:g}")
+    det = float(np.linalg.det(R))
+    if abs(det - 1.0) > tol:
+        raise TransformError(f"{name} has det {det:.6f}, expected +1 (a reflection?)")
+    return R
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3,3) -> unit quaternion (4,) (w, x, y, z), w >= 0.
+
+    Shepperd's method: solve for the largest of 4w^2 = 1 + tr R,
+    4x^2 = 1 + 2 R00 - tr R, ... and take the other components from the
+    off-diagonal sums/differences, so no division by a small number occurs
+    (robust near 180 degrees, where w -> 0).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    cands = (tr, R[0, 0], R[1, 1], R[2, 2])
+    k = int(np.argmax(cands))
+    if k == 0:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
+    elif k == 1:
+        s = 2.0 * math.sqrt(max(1.0 + 2 * R[0, 0] - tr, 0.0))
+        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
+    elif k == 2:
+        s = 2.0 * math.sqrt(max(1.0 + 2 * R[1, 1] - tr, 0.0))
+        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + 2 * R[2, 2] - tr, 0.0))
+        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def matrix_from_quat(q: Sequence[float]) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) -> rotation matrix (3,3) (normalised first)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+    """Hamilton product a * b (rotation b first, then a)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])
+
+
+def pose_from_rt(obj_id: int, R: np.ndarray, t: Sequence[float], status: Status = Status.OK,
+                 confidence: float = 1.0, frame_seq: int = 0, capture_ts_us: int = 0,
+                 latency_us: int = 0) -> Pose:
+    """Build a Pose from a model-to-camera R (3,3) and t (3,) metres.
+
+    R is checked (orthonormal, det +1, within ROTATION_TOLERANCE) and turned
+    into a unit quaternion with quat_from_matrix; raises TransformError.
+    """
+    R = check_rotation(R)
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise TransformError(f"t must be 3 finite values, got {t}")
+    return Pose(obj_id=int(obj_id), status=Status(status), confidence=float(confidence),
+                frame_seq=int(frame_seq), capture_ts_us=int(capture_ts_us), latency_us=int(latency_us),
+                t=tuple(t), q=tuple(quat_from_matrix(R)))
+
+
+class CameraToBase:
+    """The hand-eye result T_base_cam (4x4): camera frame -> robot base frame.
+
+    Checked on construction: shape (4,4), finite, last row (0, 0, 0, 1),
+    rotation orthonormal with det +1 (within ROTATION_TOLERANCE); the
+    rotation is then projected onto SO(3) (SVD) so rounding in a saved file
+    does not accumulate. Translation in metres.
+    """
+
+    def __init__(self, T: np.ndarray | Sequence[Sequence[float]]):
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise TransformError(f"camera_to_base must be 4x4, got shape {T.shape}")
+        if not np.all(np.isfinite(T)):
+            raise TransformError("camera_to_base has non-finite entries")
+        if np.max(np.abs(T[3] - (0, 0, 0, 1))) > 1e-9:
+            raise TransformError(f"camera_to_base last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+        R = check_rotation(T[:3, :3], "camera_to_base rotation")
+        U, _, Vt = np.linalg.svd(R)
+        self.R = U @ Vt
+        self.t = T[:3, 3].copy()
+        self.q = quat_from_matrix(self.R)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "CameraToBase":
+        """Read a 4x4 from .npy, or .json (a 4x4 list, or {"camera_to_base": 4x4})."""
+        path = Path(path)
+        try:
+            if path.suffix == ".npy":
+                T = np.load(path, allow_pickle=False)
+            else:
+                data = json.loads(path.read_text())
+                T = data["camera_to_base"] if isinstance(data, dict) else data
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise TransformError(f"cannot read camera_to_base from {path}: {exc}") from None
+        try:
+            return cls(T)
+        except TransformError as exc:
+            raise TransformError(f"{path}: {exc}") from None
+        except (ValueError, TypeError) as exc:
+            raise TransformError(f"{path}: camera_to_base is not a 4x4 of numbers ({exc})") from None
+
+    def matrix(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+    def apply(self, pose: Pose) -> Pose:
+        """The pose in the base frame: q_base = q_bc * q, t_base = R_bc t + t_bc."""
+        t = self.R @ np.asarray(pose.t) + self.t
+        q = quat_multiply(self.q, pose.q)
+        q /= np.linalg.norm(q)
+        if q[0] < 0:
+            q = -q
+        return Pose(pose.obj_id, pose.status, pose.confidence, pose.frame_seq, pose.capture_ts_us,
+                    pose.latency_us, tuple(t), tuple(q), seq=pose.seq, timestamp_us=pose.timestamp_us)
