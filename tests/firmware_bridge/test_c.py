@@ -1,0 +1,146 @@
+"""The C side: build, unit tests under ASan/UBSan, pose_decoder on the shared vectors."""
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from firmware_bridge import protocol as P
+from firmware_bridge.vector_set import load
+from firmware_bridge.pty_link import DECODER_PATH
+
+C_DIR = DECODER_PATH.parent
+
+
+
+def run_decoder(decoder_bin, data: bytes, *args, timeout=10):
+    res = subprocess.run([str(decoder_bin), *args], input=data, capture_output=True, timeout=timeout)
+    assert res.returncode == 0, res.stderr.decode()
+    lines = [json.loads(line) for line in res.stdout.decode().splitlines()]
+    assert lines and lines[-1]["type"] == "COUNTERS"
+    return lines[:-1], lines[-1]
+
+
+def same_fields(c: dict, py: dict) -> bool:
+    """C prints float32 with 9 significant digits: compare floats after float32 rounding."""
+    if c.keys() != py.keys():
+        return False
+    for k, v in py.items():
+        if k in ("t", "q", "rate_limit_hz", "pose_rate_hz", "rate_hz"):
+            if not np.array_equal(np.float32(c[k]), np.float32(v)):
+                return False
+        elif c[k] != v:
+            return False
+    return True
+
+
+def test_makefile_builds_with_warnings_as_errors(decoder_bin):
+    text = (C_DIR / "Makefile").read_text()
+    assert "-Wall -Wextra -Werror" in text and "-std=c99" in text
+    assert decoder_bin.exists() and os.access(decoder_bin, os.X_OK)
+
+
+def test_header_is_malloc_free_c99():
+    src = (C_DIR / "rcvlink.h").read_text()
+    includes = set(re.findall(r"#include\s*<([^>]+)>", src))
+    assert includes == {"stddef.h", "stdint.h", "string.h"}
+    for banned in ("malloc", "calloc", "realloc", "free", "printf"):
+        assert not re.search(rf"\b{banned}\s*\(", src), banned
+
+
+def test_c_unit_tests_with_sanitizers(tmp_path):
+    """`make check`: test_rcvlink.c against the vectors, built with -fsanitize=address,undefined."""
+    assert "-fsanitize=address,undefined -fno-sanitize-recover=all" in (C_DIR / "Makefile").read_text()
+    res = subprocess.run(["make", "-s", "-C", str(C_DIR), "check", f"BUILD={tmp_path}"], capture_output=True,
+                         text=True, timeout=180)
+    assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-4000:]
+    assert (tmp_path / "test_rcvlink").exists()
+    assert "ok " in res.stdout and "FAIL" not in res.stdout
+    assert "runtime error" not in res.stderr and "AddressSanitizer" not in res.stderr
+
+
+def test_pose_decoder_decodes_every_message_vector(decoder_bin):
+    vectors = load("messages.json")["vectors"]
+    data = b"".join(bytes.fromhex(v["hex"]) for v in vectors)
+    msgs, counters = run_decoder(decoder_bin, data)
+    assert len(msgs) == len(vectors)
+    for got, v in zip(msgs, vectors):
+        assert same_fields(got, v["message"]), (v["name"], got)
+    assert counters["frames_ok"] == len(vectors) and counters["frames_bad"] == 0
+    assert counters["bytes"] == len(data) and counters["exit"] == "eof"
+
+
+def test_pose_decoder_refuses_every_rejected_vector(decoder_bin):
+    for v in load("rejected.json")["vectors"]:
+        msgs, counters = run_decoder(decoder_bin, bytes.fromhex(v["hex"]))
+        assert msgs == [], v["name"]
+        assert counters["frames_bad"] == 1 and counters[v["reason"]] == 1, (v["name"], counters)
+
+
+def test_pose_decoder_streams(decoder_bin):
+    for v in load("streams.json")["vectors"]:
+        msgs, counters = run_decoder(decoder_bin, bytes.fromhex(v["hex"]))
+        assert [m["seq"] for m in msgs] == v["seqs"], v["name"]
+        assert {k: counters[k] for k in v["counters"]} == v["counters"], v["name"]
+
+
+def test_pose_decoder_counter_names_match_python(decoder_bin):
+    _, counters = run_decoder(decoder_bin, b"")
+    assert set(counters) - {"type", "exit"} == set(P.Decoder().counters)
+
+
+def test_pose_decoder_max_frames(decoder_bin):
+    data = b"".join(P.encode(P.Ping(i, seq=i)) for i in range(10))
+    msgs, counters = run_decoder(decoder_bin, data, "--max-frames", "3")
+    assert [m["seq"] for m in msgs] == [0, 1, 2] and counters["exit"] == "max_frames"
+
+
+def test_pose_decoder_idle_exit_and_sigterm(decoder_bin):
+    r, w = os.pipe()
+    p = subprocess.Popen([str(decoder_bin), "--idle-exit", "0.3"], stdin=r, stdout=subprocess.PIPE)
+    os.close(r)
+    os.write(w, P.encode(P.Ping(5, seq=5)))
+    out, _ = p.communicate(timeout=10)
+    os.close(w)
+    lines = [json.loads(x) for x in out.decode().splitlines()]
+    assert p.returncode == 0 and lines[0]["nonce"] == 5 and lines[-1]["exit"] == "idle"
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        r, w = os.pipe()
+        p = subprocess.Popen([str(decoder_bin)], stdin=r, stdout=subprocess.PIPE)
+        os.close(r)
+        os.write(w, P.encode(P.Ping(6, seq=6)))
+        time.sleep(0.2)
+        p.send_signal(sig)
+        out, _ = p.communicate(timeout=10)
+        os.close(w)
+        lines = [json.loads(x) for x in out.decode().splitlines()]
+        assert p.returncode == 0 and lines[0]["seq"] == 6 and lines[-1]["exit"] == "signal", sig
+
+
+def test_pose_decoder_reads_a_tty_path_until_hangup(decoder_bin):
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    os.close(slave)
+    p = subprocess.Popen([str(decoder_bin), path], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    time.sleep(0.3)  # let it open the tty and set it raw
+    frames = b"".join(P.encode(P.Pose(i, seq=i, t=(0.0, 0.0, 0.5))) for i in range(20))
+    os.write(master, frames)
+    time.sleep(0.3)
+    os.close(master)  # hang up -> EIO -> counters line
+    out, err = p.communicate(timeout=10)
+    lines = [json.loads(x) for x in out.decode().splitlines()]
+    assert p.returncode == 0, err
+    assert [m["obj_id"] for m in lines[:-1]] == list(range(20))
+    assert lines[-1]["frames_ok"] == 20 and lines[-1]["frames_bad"] == 0
+
+
+def test_pose_decoder_bad_usage(decoder_bin):
+    assert subprocess.run([str(decoder_bin), "--max-frames", "x"], capture_output=True).returncode == 2
+    assert subprocess.run([str(decoder_bin), "--bogus"], capture_output=True).returncode == 2
+    res = subprocess.run([str(decoder_bin), "/nonexistent/tty"], capture_output=True)
+    assert res.returncode == 1 and b"cannot open" in res.stderr

@@ -1,0 +1,129 @@
+"""firmware_bridge.protocol: messages, encode, validate, streaming Decoder."""
+import math
+import struct
+
+import pytest
+
+from firmware_bridge import protocol as P
+from firmware_bridge.vector_set import f32, valid_messages
+
+ALL = [m for _, m in valid_messages()]
+
+
+def test_pose_frame_is_64_bytes_and_every_frame_fits():
+    pose = P.Pose(1, t=(0.1, 0.2, 0.3), q=(0.5, 0.5, 0.5, 0.5), seq=1, timestamp_us=2)
+    assert len(P.encode(pose)) == P.MAX_FRAME == 64
+    for m in ALL:
+        assert len(P.encode(m)) <= P.MAX_FRAME
+    big = P.SelectObjects(tuple(range(P.MAX_SELECTED_OBJECTS)))
+    assert len(P.encode(big)) == 64
+
+
+def test_frame_layout_header_and_crc():
+    m = P.Ping(0x01020304, seq=0x0506, timestamp_us=0x0708090A)
+    body = P.encode_body(m)
+    assert body[:8] == bytes([1, 0x10, 0x06, 0x05, 0x0A, 0x09, 0x08, 0x07])
+    assert body[8:12] == bytes([4, 3, 2, 1])
+    from firmware_bridge.crc import crc32c
+    assert struct.unpack("<I", body[12:])[0] == crc32c(body[:12])
+    frame = P.encode(m)
+    assert frame[0] == 0 and frame[-1] == 0 and 0 not in frame[1:-1]
+
+
+@pytest.mark.parametrize("msg", ALL, ids=[n for n, _ in valid_messages()])
+def test_round_trip(msg):
+    assert P.decode(P.encode(msg)) == msg
+
+
+def test_round_trip_rounds_to_wire_precision():
+    p = P.Pose(2, P.Status.OK, 0.3, 1, 2, 3, (0.1, 0.2, 0.3), (0.6, 0.8, 0.0, 0.0))
+    d = P.decode(P.encode(p))
+    assert d.t == tuple(f32(v) for v in p.t) and d.q == tuple(f32(v) for v in p.q)
+    assert d.confidence == math.floor(0.3 * 65535 + 0.5) / 65535
+    assert abs(d.confidence - 0.3) <= 0.5 / 65535
+
+
+@pytest.mark.parametrize("msg, field", [
+    (P.Pose(1, q=(1.0, 0.0, 0.0, 0.1)), "q="),
+    (P.Pose(1, q=(0.0, 0.0, 0.0, 0.0)), "q="),
+    (P.Pose(1, t=(float("nan"), 0.0, 0.0)), r"t\[0\]"),
+    (P.Pose(1, t=(0.0, 1e39, 0.0)), r"t\[1\]"),
+    (P.Pose(1, confidence=1.5), "confidence"),
+    (P.Pose(1, confidence=float("nan")), "confidence"),
+    (P.Pose(70000), "obj_id"),
+    (P.Pose(1, frame_seq=-1), "frame_seq"),
+    (P.Pose(1, capture_ts_us=2**64), "capture_ts_us"),
+    (P.Pose(1, latency_us=2**32), "latency_us"),
+    (P.Pose(1, seq=65536), "seq"),
+    (P.Pose(1, timestamp_us=2**32), "timestamp_us"),
+    (P.Pose(1, status=7), "status"),
+    (P.Heartbeat(rate_limit_hz=-1.0), "rate_limit_hz"),
+    (P.Heartbeat(state=9), "state"),
+    (P.SetRate(float("inf")), "rate_hz"),
+    (P.SetRate(-2.0), "rate_hz"),
+    (P.SelectObjects(tuple(range(25))), "at most 24"),
+    (P.SelectObjects((1, 70000)), r"obj_ids\[1\]"),
+    (P.Ping(-1), "nonce"),
+])
+def test_encode_refuses_bad_fields_by_name(msg, field):
+    with pytest.raises(ValueError, match=field):
+        P.encode(msg)
+
+
+def test_encode_refuses_non_messages():
+    with pytest.raises(TypeError):
+        P.encode("POSE")
+
+
+def test_pose_needs_3_and_4_values():
+    with pytest.raises(ValueError, match="t needs 3"):
+        P.Pose(1, t=(1.0, 2.0))
+    with pytest.raises(ValueError, match="q needs 4"):
+        P.Pose(1, q=(1.0, 0.0, 0.0))
+
+
+def test_decoder_any_chunking_gives_the_same_messages():
+    stream = b"".join(P.encode(m) for m in ALL) + b"\x13\x37" + P.encode(ALL[0])
+    whole = P.Decoder().feed(stream)
+    assert whole == ALL + [ALL[0]]
+    for step in (1, 2, 3, 7, 63, 64, 65):
+        d = P.Decoder()
+        out = []
+        for i in range(0, len(stream), step):
+            out += d.feed(stream[i:i + step])
+        assert out == whole, step
+        assert d.counters["bytes"] == len(stream)
+        assert d.frames_ok == len(ALL) + 1 and d.frames_bad == 1
+
+
+def test_decoder_counts_and_bounds_a_long_run():
+    d = P.Decoder()
+    assert d.feed(b"\x01" * 100_000) == []
+    assert len(d._buf) <= P.MAX_ENCODED and d.frames_bad == 0
+    out = d.feed(P.encode(ALL[0]))
+    assert out == [ALL[0]]
+    assert d.counters["bad_too_long"] == 1 and d.frames_bad == 1
+    assert "62" in d.last_error
+
+
+def test_decoder_ignores_empty_frames():
+    d = P.Decoder()
+    assert d.feed(b"\x00" * 50) == []
+    assert d.frames_bad == 0 and d.frames_ok == 0
+
+
+def test_decode_single_frame_errors():
+    with pytest.raises(P.DecodeError, match="bad_cobs"):
+        P.decode(P.encode(ALL[0]) + P.encode(ALL[1]))
+    frame = bytearray(P.encode(ALL[0]))
+    frame[10] ^= 1
+    with pytest.raises(P.DecodeError) as e:
+        P.decode(bytes(frame))
+    assert e.value.reason in ("bad_crc", "bad_cobs")
+
+
+def test_message_fields_use_protocol_names():
+    d = P.message_fields(ALL[1])
+    assert d["type"] == "POSE" and set(d) == {"type", "obj_id", "status", "confidence", "frame_seq", "capture_ts_us",
+                                               "latency_us", "t", "q", "seq", "timestamp_us"}
+    assert isinstance(d["status"], int) and isinstance(d["t"], list)
