@@ -60,6 +60,7 @@ class Summary:
     statuses: dict[str, int] = field(default_factory=lambda: {s: 0 for s in STATUSES})
     stage_s: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in ("read",) + STAGES})
     frame_s: float = 0.0  # estimator time over all frames
+    estimated: int = 0  # frames that reached the estimator
     targets: list[Target] = field(default_factory=list)
     error_reasons: dict[str, int] = field(default_factory=dict)
     started: float = field(default_factory=time.perf_counter)
@@ -75,9 +76,11 @@ class Summary:
     def add(self, results: list[PoseResult], read_s: float, est_s: float, gt: list | None = None) -> list[Target]:
         """Count one estimated frame; score against gt (list of GroundTruth) when given."""
         self.frames += 1
+        self.estimated += 1
         self.stage_s["read"] += read_s
         self.frame_s += est_s
-        if results and all(r.status == ERROR and r.reason.startswith("bad frame") for r in results):
+        bad = bool(results) and all(r.status == ERROR and r.reason.startswith("bad frame") for r in results)
+        if bad:
             self.frame_errors += 1
             key = results[0].reason[:60]
             self.error_reasons[key] = self.error_reasons.get(key, 0) + 1
@@ -85,7 +88,8 @@ class Summary:
             self.statuses[r.status] = self.statuses.get(r.status, 0) + 1
             for s, v in r.timings.items():
                 self.stage_s[s] = self.stage_s.get(s, 0.0) + v
-        return self._score(results, gt) if gt is not None else []
+        # frame errors are counted as such, not as missed objects (like unreadable frames)
+        return self._score(results, gt) if gt is not None and not bad else []
 
     def _score(self, results: list[PoseResult], gt: list) -> list[Target]:
         out = []
@@ -112,12 +116,13 @@ class Summary:
         self.wall_s = time.perf_counter() - self.started
 
     def as_dict(self) -> dict:
-        """The summary; ms are per frame (per object for the network stages summed over objects)."""
+        """The summary. ms: per estimated frame for the stages (summed over objects) and
+        for "estimate" (the estimator's whole call); "total" is wall time per frame read."""
         wall = self.wall_s if self.wall_s is not None else time.perf_counter() - self.started
-        n = max(self.frames, 1)
+        n = max(self.estimated, 1)
         ms = {s: round(v / n * 1000, 2) for s, v in self.stage_s.items()}
         ms["estimate"] = round(self.frame_s / n * 1000, 2)
-        ms["total"] = round(wall / n * 1000, 2)
+        ms["total"] = round(wall / max(self.frames, 1) * 1000, 2)
         errs = [t.error for t in self.targets]
         kps = [t.keypoint_error for t in self.targets if t.keypoint_error is not None]
         d = {

@@ -123,6 +123,13 @@ class Estimator:
         self.config = config or EstimatorConfig()
         self.objects = [ObjectModel(b, self.config) for b in bundles]
 
+    def warm_up(self) -> None:
+        """Load the numba kernels and run each session once, so the first frame is not slow."""
+        voting.warm_up()
+        for obj in self.objects:
+            s = obj.bundle.input
+            obj.networks.run(np.zeros((1, 3, s.height, s.width), np.float32))
+
     @property
     def bundles(self) -> list[Bundle]:
         return [o.bundle for o in self.objects]

@@ -48,6 +48,16 @@ def _overlay_poses(results: list[PoseResult], gt: list, bundles: list[Bundle]) -
     return poses
 
 
+def _count_frames(scenes: list[Path]) -> int:
+    n = 0
+    for s in scenes:
+        try:
+            n += len(json.loads((Path(s) / "scene_camera.json").read_text()))
+        except (OSError, ValueError):
+            pass
+    return n
+
+
 def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = None,
            overlays: str | None = None, serial: SerialOut | None = None, progress: bool = True,
            limit: int = 0, stop: StopFlag | None = None, on_frame=None) -> Summary:
@@ -59,13 +69,15 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
     from edge import overlay
     from edge.results import ResultsWriter
 
+    estimator.warm_up()
     summary = Summary(estimator.bundles)
     writer = ResultsWriter(results_csv) if results_csv else None
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True, leave=False)
+        bar = tqdm(total=_count_frames(scenes) or None, unit="frame", file=sys.stderr, dynamic_ncols=True,
+                   leave=False)
     seq = 0
     try:
         for scene in scenes:
@@ -82,7 +94,7 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
                     break
                 if isinstance(item, FrameError):
                     summary.frame_error(f"{item.reason}")
-                    if bar:
+                    if bar is not None:
                         bar.update(1)
                     continue
                 frame = item
@@ -90,6 +102,8 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
                     depth_m = frame.depth_m()
                 except Exception as e:  # noqa: BLE001
                     summary.frame_error(f"depth: {e}")
+                    if bar is not None:
+                        bar.update(1)
                     continue
                 t0 = time.perf_counter()
                 results = estimator.estimate(frame.rgb, depth_m, frame.K)
@@ -107,7 +121,7 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
                     serial.submit(results, seq, captured)
                 if on_frame:
                     on_frame(frame, results, targets)
-                if bar:
+                if bar is not None:
                     bar.update(1)
                     d = summary.statuses
                     bar.set_postfix(ok=d["ok"], err=summary.frame_errors, refresh=False)
@@ -117,7 +131,7 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
                 break
     finally:
         summary.finish()
-        if bar:
+        if bar is not None:
             bar.close()
         if writer:
             writer.close()

@@ -1,0 +1,114 @@
+"""Replay of recorded BOP scenes: the main job. Scenes are written with the
+simulation's SceneWriter from ray-cast frames; the bundle is a tiny real one."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge import synthetic as synth
+from edge.bundle import load_bundle
+from edge.estimator import Estimator, EstimatorConfig
+from edge.replay import replay
+from edge.results import read_results
+
+bop = pytest.importorskip("edge.sources.bop_scene")
+ROOT = Path(__file__).resolve().parents[2]
+BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
+
+
+def write_scene(root: Path, n: int = 4) -> Path:
+    rgb, depth, masks = synth.render([BOX])
+    w = bop.SceneWriter(root, 1)
+    for i in range(n):
+        w.add(i, rgb, depth, synth.K_DEFAULT, 1.0, gt=[bop.GroundTruth(1, BOX.R, BOX.t)], masks=[masks[0]],
+              masks_visib=[masks[0]])
+    w.close()
+    return root
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory):
+    return synth.make_bundle(tmp_path_factory.mktemp("rb") / "box")
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return write_scene(tmp_path_factory.mktemp("rs") / "000001")
+
+
+def _cli(*args, timeout=120):
+    env = dict(os.environ, DEPTHAI_PROTOCOL="usb", DEPTHAI_TELEMETRY="0")
+    return subprocess.run([sys.executable, "-m", "edge.cli", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=timeout, cwd=ROOT)
+
+
+def test_replay_scores_the_scene(scene, bundle_dir, tmp_path):
+    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
+    s = replay([scene], est, results_csv=tmp_path / "r.csv", overlays=tmp_path / "ov", progress=False)
+    d = s.as_dict()
+    assert d["frames"] == 4 and d["errors"] == 0 and d["statuses"]["ok"] == 4
+    assert d["add_accuracy"] == 1.0 and d["auc"] > 0.95 and d["keypoint_error_mm"] < 3
+    assert set(d["ms"]) >= {"read", "infer", "vote", "horn", "icp", "total"}
+    rows = read_results(tmp_path / "r.csv")
+    assert [(r["scene_id"], r["im_id"], r["obj_id"]) for r in rows] == [(1, i, 1) for i in range(4)]
+    np.testing.assert_allclose(rows[0]["t"], BOX.t, atol=0.003)
+    np.testing.assert_allclose(rows[0]["R"], BOX.R, atol=0.05)
+    assert sorted(p.name for p in (tmp_path / "ov").iterdir()) == [f"000001_{i:06d}.png" for i in range(4)]
+
+
+def test_results_csv_is_bop_format(scene, bundle_dir, tmp_path):
+    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
+    replay([scene], est, results_csv=tmp_path / "r.csv", progress=False, limit=1)
+    lines = (tmp_path / "r.csv").read_text().splitlines()
+    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
+    f = lines[1].split(",")
+    assert len(f) == 7 and len(f[4].split(" ")) == 9 and len(f[5].split(" ")) == 3
+    assert abs(float(f[5].split(" ")[2]) - BOX.t[2] * 1000) < 3  # millimetres
+
+
+def test_bad_frames_are_counted_and_the_loop_goes_on(tmp_path, bundle_dir):
+    scene = write_scene(tmp_path / "000002", n=6)
+    depth_dir = next(p for p in (scene / "depth").iterdir()).parent
+    rgb_files = sorted((scene / "rgb").iterdir())
+    depth_files = sorted(depth_dir.iterdir())
+    rgb_files[1].write_bytes(b"\x89PNG\r\n\x1a\n not really a png")  # corrupt PNG
+    depth_files[2].unlink()  # missing file
+    import cv2
+    cv2.imwrite(str(depth_files[3]), np.zeros((480, 640), np.uint16))  # all-zero depth
+    cv2.imwrite(str(rgb_files[4]), np.zeros((100, 100, 3), np.uint8))  # wrong size
+    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
+    d = replay([scene], est, progress=False).as_dict()
+    assert d["frames"] == 6
+    assert d["errors"] == 4, d
+    assert d["statuses"]["ok"] == 2
+    assert d["targets"] == 2 and d["add_accuracy"] == 1.0  # frame errors are not scored as misses
+    assert sum(d["error_reasons"].values()) == 4
+
+
+def test_cli_replay_last_line_is_json(scene, bundle_dir, tmp_path):
+    p = _cli("replay", scene, "--bundle", bundle_dir, "--results", tmp_path / "out.csv", "--threads", "1",
+             "--no-progress", "--icp")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout.strip().splitlines()[-1])
+    for k in ("frames", "errors", "add_accuracy", "auc", "fps", "ms"):
+        assert k in d
+    assert d["frames"] == 4 and d["add_accuracy"] == 1.0 and d["fps"] > 0
+    assert (tmp_path / "out.csv").is_file()
+
+
+def test_cli_refuses_a_bad_bundle_before_start(scene, bundle_dir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(bundle_dir, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["radius_scale"] = 0.01  # contradicts units.radius = dm
+    (bad / "manifest.json").write_text(json.dumps(m))
+    p = _cli("replay", scene, "--bundle", bad, "--no-progress")
+    assert p.returncode == 2
+    assert "refusing bundle" in p.stderr and "radius_scale" in p.stderr
+    assert p.stdout.strip() == ""  # no frame was processed
