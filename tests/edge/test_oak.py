@@ -91,7 +91,8 @@ def test_record_writes_live_frames_as_a_bop_scene(tmp_path, bundle):
     writer.close()
     got = list(bop.read_scene(tmp_path / "rec"))
     assert len(got) == 3 and all(isinstance(f, bop.Frame) for f in got)
-    np.testing.assert_array_equal(got[0].depth_m(), depth.astype(np.float32) / 1000)
+    np.testing.assert_array_equal(got[0].depth_raw, depth)
+    np.testing.assert_array_equal(got[2].rgb, rgb)
     np.testing.assert_allclose(got[0].K, synth.K_DEFAULT)
 
 
