@@ -214,7 +214,9 @@ class PtyLink:
 
     def close(self, timeout: float = 5.0) -> dict | None:
         """Drain, hang up the controller pty (the decoder reads EIO = end of input),
-        collect its counters line; returns the counters."""
+        collect its counters line; returns the counters. Idempotent."""
+        if self._ctrl_slave < 0:
+            return self.counters
         deadline = time.monotonic() + timeout
         self.drain(timeout)
         if self._proc is not None and self._proc.poll() is None:
@@ -257,8 +259,7 @@ class PtyLink:
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._ctrl_slave >= 0:
-            self.close()
+        self.close()
 
 
 def _demo() -> None:

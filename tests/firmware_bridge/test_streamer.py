@@ -1,0 +1,137 @@
+"""PoseStreamer over a real pty cable into the C decoder (the controller simulator)."""
+import time
+
+import numpy as np
+import pytest
+
+from firmware_bridge import protocol as P
+from firmware_bridge.streamer import PoseStreamer
+from firmware_bridge.transform import CameraToBase, TransformError, matrix_from_quat, pose_from_rt
+
+
+def poses(n, obj_id=1, start=0):
+    return [P.Pose(obj_id, P.Status.OK, 0.9, start + i, 1000 * (start + i), 500, (0.01 * i, 0.0, 0.5)) for i in range(n)]
+
+
+def is_pose(m):
+    return m["type"] == "POSE"
+
+
+def wait_until(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+def test_streams_poses_heartbeats_and_closes_cleanly(link):
+    s = PoseStreamer(link.port, heartbeat_hz=20.0).start()
+    for p in poses(10):
+        assert s.submit(p)
+    got = link.wait_for(is_pose, 10)
+    assert [m["frame_seq"] for m in got] == list(range(10))
+    time.sleep(0.15)
+    s.close()
+    counters = link.close()
+    hb = [m for m in link.messages if m["type"] == "HEARTBEAT"]
+    assert len(hb) >= 2 and hb[0]["state"] == P.LinkState.RUNNING
+    assert hb[-1]["state"] == P.LinkState.STOPPING  # clean close announces itself
+    seqs = [m["seq"] for m in link.messages]
+    assert seqs == list(range(len(seqs)))  # one counter for all frames, none lost
+    st = s.stats()
+    assert st["sent"] == 10 and st["dropped"] == 0 and not st["connected"]
+    assert counters["frames_ok"] == len(link.messages) and counters["frames_bad"] == 0
+    assert st["bytes_written"] == counters["bytes"]
+
+
+def test_queue_drops_the_oldest_and_sends_the_newest(link):
+    link.unplug()  # no port yet: everything waits in the queue
+    s = PoseStreamer(link.port, queue_size=8, heartbeat_hz=0).start()
+    t0 = time.monotonic()
+    for p in poses(100):
+        s.submit(p)
+    assert time.monotonic() - t0 < 1.0  # never waits for the port
+    st = s.stats()
+    assert st["dropped"] == 92 and st["queue_len"] == 8 and not st["connected"]
+    assert wait_until(lambda: s.stats()["open_failures"] >= 1) and "open" in s.stats()["last_error"]
+    link.replug()
+    got = link.wait_for(is_pose, 8)
+    assert [m["frame_seq"] for m in got] == list(range(92, 100))
+    s.close()
+
+
+def test_rate_limit_spaces_poses(link):
+    rate = 40.0
+    s = PoseStreamer(link.port, rate_hz=rate, heartbeat_hz=0, queue_size=64).start()
+    for p in poses(12):
+        s.submit(p)
+    got = link.wait_for(is_pose, 12, timeout=10)
+    s.close()
+    assert len(got) == 12
+    ts = np.array([m["timestamp_us"] for m in got], dtype=np.int64)
+    # token bucket of one: 11 gaps take at least 11 / rate (load only makes it slower)
+    assert (ts[-1] - ts[0]) >= 0.9 * 11 / rate * 1e6
+
+
+def test_ping_set_rate_select_objects_from_the_controller(link):
+    s = PoseStreamer(link.port, heartbeat_hz=0).start()
+    assert wait_until(lambda: s.stats()["connected"])
+    link.send_to_host(P.encode(P.Ping(0xC0FFEE, seq=1, timestamp_us=4242)))
+    (pong,) = link.wait_for(lambda m: m["type"] == "PONG", 1)
+    assert pong["nonce"] == 0xC0FFEE and pong["ping_timestamp_us"] == 4242
+
+    link.send_to_host(P.encode(P.SelectObjects((2,), seq=2)))
+    assert wait_until(lambda: s.stats()["selected"] == [2])
+    assert not s.submit(poses(1, obj_id=1)[0])
+    assert s.submit(poses(1, obj_id=2)[0])
+    (p2,) = link.wait_for(is_pose, 1)
+    assert p2["obj_id"] == 2 and s.stats()["filtered"] == 1
+
+    link.send_to_host(P.encode(P.SetRate(0.0, seq=3)))  # pause
+    assert wait_until(lambda: s.stats()["paused"])
+    s.submit(poses(1, obj_id=2, start=50)[0])
+    time.sleep(0.1)
+    assert s.stats()["queue_len"] == 1 and len(link.wait_for(is_pose, 2, timeout=0.05)) == 1
+    link.send_to_host(P.encode(P.SetRate(25.0, seq=4)))  # resume at 25 Hz
+    got = link.wait_for(is_pose, 2)
+    assert got[-1]["frame_seq"] == 50
+    assert s.stats()["rate_hz"] == 25.0 and not s.stats()["paused"]
+
+    link.send_to_host(b"\x00\x42\x42\x42\x00")  # line noise from the controller
+    assert wait_until(lambda: s.stats()["rx"]["frames_bad"] == 1)
+    assert s.stats()["rx"]["frames_ok"] == 4 and s.stats()["commands"] == 4
+    s.close()
+
+
+def test_camera_to_base_applied_before_sending(link):
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 deg about z
+    T[:3, 3] = [0.5, 0.0, 0.2]
+    s = PoseStreamer(link.port, camera_to_base=T, heartbeat_hz=0).start()
+    s.submit(pose_from_rt(3, np.eye(3), [0.1, 0.2, 0.3]))
+    (m,) = link.wait_for(is_pose, 1)
+    s.close()
+    assert np.allclose(m["t"], [0.5 - 0.2, 0.1, 0.5], atol=1e-6)
+    assert np.allclose(matrix_from_quat(m["q"]), T[:3, :3], atol=1e-6)
+
+
+def test_bad_configuration_and_bad_poses_are_refused_clearly(tmp_path):
+    with pytest.raises(TransformError, match="det"):
+        PoseStreamer("/dev/null", camera_to_base=np.diag([1.0, 1.0, -1.0, 1.0]))
+    with pytest.raises(TransformError, match="cannot read"):
+        PoseStreamer("/dev/null", camera_to_base=str(tmp_path / "missing.json"))
+    with pytest.raises(ValueError, match="queue_size"):
+        PoseStreamer("/dev/null", queue_size=0)
+    with pytest.raises(ValueError, match="rate_hz"):
+        PoseStreamer("/dev/null", rate_hz=-1)
+    s = PoseStreamer(str(tmp_path / "no_such_port"), heartbeat_hz=0)
+    with pytest.raises(ValueError, match="q="):
+        s.submit(P.Pose(1, q=(2.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(TypeError):
+        s.submit(P.Ping(1))
+    s.start()
+    s.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        s.submit(P.Pose(1))
