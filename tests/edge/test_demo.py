@@ -1,4 +1,5 @@
 """`make demo` end to end (python -m edge.demo), and the shipped bundle's accuracy floor."""
+import ast
 import json
 import os
 import subprocess
@@ -29,7 +30,9 @@ def test_demo_streams_poses_into_the_c_decoder():
     assert p.returncode == 0, p.stderr[-2000:]
     out = p.stdout
     assert "controller (C pose_decoder on a pty) received" in out
-    assert "'POSE': 3" in out or "'POSE':" in out
+    line = next(x for x in out.splitlines() if "received {" in x)
+    kinds = ast.literal_eval(line[line.index("{"):line.index("}") + 1])
+    assert kinds.get("POSE", 0) + kinds.get("STATUS", 0) == 3  # one per frame and object
     assert "POSE obj " in out and '"frames_bad": 0' in out
     d = json.loads(out.strip().splitlines()[-1])
     assert d["frames"] == 3 and d["errors"] == 0 and d["statuses"]["ok"] >= 1
