@@ -66,7 +66,7 @@ def procedural_texture(rng: np.random.Generator, size: int = 256, pattern: str |
         t = np.zeros((size, size), np.float32)
     pal = _palette(rng, 2)
     img = pal[0] * (1 - t[..., None]) + pal[1] * t[..., None]
-    img += rng.normal(0, rng.uniform(0, 12), img.shape).astype(np.float32)  # grain
+    img += rng.normal(0, rng.uniform(0, 6), img.shape).astype(np.float32)  # grain
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -88,8 +88,9 @@ def random_light(rng: np.random.Generator, up=(0.0, 0.0, 1.0)) -> Light:
                  specular=float(rng.uniform(0.0, 0.4)), shadow=False)
 
 
-def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
-    """Camera-like variation: gain, offset, gamma, white balance, sensor noise, slight blur.
+def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0,
+                sensor_noise: bool = True) -> np.ndarray:
+    """Camera-like variation: gain, offset, gamma, white balance, slight blur, sensor noise.
 
     strength scales every term (0 = identity). (H,W,3) uint8 -> (H,W,3) uint8.
     """
@@ -103,5 +104,7 @@ def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0
     if rng.random() < 0.3 * s:
         k = float(rng.uniform(0.3, 1.0))
         img = cv2.GaussianBlur(img, (0, 0), k)
-    img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.002, 0.015) * s)
+    sigma = np.float32(rng.uniform(0.002, 0.015) * s)
+    if sensor_noise:
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * sigma
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)

@@ -170,6 +170,25 @@ def _bake_face_colours(vertices, faces, face_rgb):
     return verts, np.arange(3 * nf, dtype=np.int32).reshape(nf, 3), uv, tex
 
 
+def _load_trimesh(path: Path):
+    """One Trimesh from a file; several parts are merged by hand (trimesh's own merge
+    copies materials, which needs PIL), keeping UVs only when there is one part."""
+    import trimesh
+
+    m = trimesh.load(str(path), process=False)
+    if isinstance(m, trimesh.Trimesh):
+        return m
+    parts = [g for g in getattr(m, "geometry", {}).values() if isinstance(g, trimesh.Trimesh)]
+    if not parts:
+        raise ValueError(f"{path}: no triangle mesh inside")
+    if len(parts) == 1:
+        return parts[0]
+    offs = np.cumsum([0] + [len(g.vertices) for g in parts[:-1]])
+    v = np.concatenate([g.vertices for g in parts])
+    f = np.concatenate([g.faces + o for g, o in zip(parts, offs)])
+    return trimesh.Trimesh(v, f, process=False)
+
+
 def load_mesh_object(path: str | os.PathLike, scale: float = 1.0, name: str | None = None,
                      obj_id: int = 1, rgba=None, texture: str | os.PathLike | None = None) -> MeshObject:
     """Load a PLY/OBJ/STL mesh; scale converts file units to metres (0.001 for mm files).
@@ -183,8 +202,8 @@ def load_mesh_object(path: str | os.PathLike, scale: float = 1.0, name: str | No
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"mesh file not found: {path}")
-    mesh = trimesh.load(str(path), force="mesh", process=False)
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+    mesh = _load_trimesh(path)
+    if len(mesh.faces) == 0:
         raise ValueError(f"{path}: no triangles")
     if getattr(mesh.visual, "kind", None) is None:
         mesh.merge_vertices()  # STL: one vertex per corner otherwise

@@ -1,0 +1,144 @@
+"""`rcvpose-export render`: write synthetic OAK-D-like RGB-D scenes as a BOP dataset.
+
+    rcvpose-export render --preset sim_inputs --out sim_inputs/duck
+        the committed set: models/ + scene 000001 (duck alone on a table, 24 frames)
+        + scene 000002 (duck among 7 dropped distractors, 24 frames, visib_fract 0.3-0.9)
+    rcvpose-export render --out DIR --kind table|clutter|training --frames N --seed S
+        [--mesh PATH --scale S --name NAME --obj-id I] [--camera oak|linemod] [--width W --height H]
+
+Depth on disk is the stereo-noise depth (uint16 mm, depth_scale 1.0); with
+--clean-depth the noise-free depth also goes to depth_clean/ (not a BOP folder).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from edge.sources.bop_scene import GroundTruth, SceneWriter
+
+from .camera import LINEMOD_K, default_K
+from .depth_noise import StereoNoise, to_uint16_mm
+from .objects import MeshObject, duck, load_mesh_object, write_models
+from .scenes import TableScene, TableSceneConfig
+from .training import SceneConfig, iter_training_samples
+
+# The committed sim_inputs/duck set. Changing anything here changes its bytes: regenerate and commit.
+SIM_INPUTS = {
+    1: dict(seed=1, frames=24, config=TableSceneConfig()),
+    2: dict(seed=2, frames=24, config=TableSceneConfig(n_distractors=7, distractor_ring=(0.05, 0.14),
+                                                       visib_range=(0.3, 0.9))),
+}
+
+
+def camera_K(name: str, width: int, height: int) -> np.ndarray:
+    if name == "linemod":
+        if (width, height) != (640, 480):
+            raise SystemExit("--camera linemod is defined for 640x480 only")
+        return LINEMOD_K.copy()
+    if name == "oak":
+        return default_K(width, height)
+    raise SystemExit(f"unknown --camera {name!r} (oak or linemod)")
+
+
+def _write_extra_depth(scene_dir: Path, im_id: int, depth_m: np.ndarray) -> None:
+    d = scene_dir / "depth_clean"
+    d.mkdir(exist_ok=True)
+    cv2.imwrite(str(d / f"{im_id:06d}.png"), to_uint16_mm(depth_m), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+
+
+def write_table_scene(out: Path, scene_id: int, obj: MeshObject, frames: int, seed: int,
+                      config: TableSceneConfig, K: np.ndarray, width: int, height: int,
+                      noise: StereoNoise = StereoNoise(), clean_depth: bool = False, progress: bool = True) -> Path:
+    """Render one table-top scene into out/<scene_id:06d>/ (BOP)."""
+    from tqdm import tqdm
+
+    scene_dir = out / f"{scene_id:06d}"
+    scene = TableScene(obj, width, height, K, seed, config, noise)
+    try:
+        with SceneWriter(scene_dir, scene_id) as w:
+            it = scene.frames(frames)
+            for im_id, f in enumerate(tqdm(it, total=frames, desc=f"scene {scene_id:06d}", disable=not progress,
+                                           file=sys.stderr)):
+                gt = GroundTruth(obj.obj_id, f.R, f.t)
+                w.add(im_id, f.rgb, to_uint16_mm(f.depth_noisy), f.K, 1.0, gt=[gt],
+                      masks=[f.mask], masks_visib=[f.mask_visib])
+                if clean_depth:
+                    _write_extra_depth(scene_dir, im_id, f.depth)
+    finally:
+        scene.close()
+    return scene_dir
+
+
+def write_training_scene(out: Path, scene_id: int, obj: MeshObject, frames: int, seed: int, K: np.ndarray,
+                         width: int, height: int, clutter: bool = True, clean_depth: bool = False,
+                         progress: bool = True) -> Path:
+    """Training-mode samples (floating object, random views and clutter) as one BOP scene."""
+    scene_dir = out / f"{scene_id:06d}"
+    with SceneWriter(scene_dir, scene_id) as w:
+        for s in iter_training_samples(obj, frames, seed, width, height, K, config=SceneConfig(clutter=clutter),
+                                       progress=progress):
+            w.add(s.index, s.rgb, to_uint16_mm(s.depth_noisy), s.K, 1.0,
+                  gt=[GroundTruth(obj.obj_id, s.R, s.t)], masks=[s.mask], masks_visib=[s.mask_visib])
+            if clean_depth:
+                _write_extra_depth(scene_dir, s.index, s.depth)
+    return scene_dir
+
+
+def render_sim_inputs(out: Path, camera: str = "oak", progress: bool = True, clean_depth: bool = False) -> None:
+    """The committed sim_inputs/duck set (see SIM_INPUTS)."""
+    obj = duck(obj_id=1)
+    write_models([obj], out / "models")
+    K = camera_K(camera, 640, 480)
+    for sid, spec in SIM_INPUTS.items():
+        write_table_scene(out, sid, obj, spec["frames"], spec["seed"], spec["config"], K, 640, 480,
+                          clean_depth=clean_depth, progress=progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="rcvpose-export render", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, type=Path, help="dataset folder (models/ and scene folders go here)")
+    ap.add_argument("--preset", choices=["sim_inputs"], help="render a fixed, committed set")
+    ap.add_argument("--kind", choices=["table", "clutter", "training"], default="clutter")
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scene-id", type=int, default=1)
+    ap.add_argument("--mesh", type=Path, help="target mesh (PLY/OBJ/STL); default: the duck")
+    ap.add_argument("--scale", type=float, default=1.0, help="mesh units -> metres (0.001 for mm)")
+    ap.add_argument("--name", default=None)
+    ap.add_argument("--obj-id", type=int, default=1)
+    ap.add_argument("--camera", default="oak", help="oak (OAK-D colour, scaled to the size) or linemod (640x480)")
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--distractors", type=int, default=7, help="for --kind clutter")
+    ap.add_argument("--clean-depth", action="store_true", help="also write noise-free depth to depth_clean/")
+    ap.add_argument("--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    progress = not a.quiet
+    if a.preset == "sim_inputs":
+        render_sim_inputs(a.out, a.camera, progress, a.clean_depth)
+        print(f"wrote {a.out}")
+        return 0
+    if a.frames < 1:
+        raise SystemExit("--frames must be >= 1")
+    obj = (load_mesh_object(a.mesh, a.scale, a.name, a.obj_id) if a.mesh else duck(obj_id=a.obj_id))
+    K = camera_K(a.camera, a.width, a.height)
+    write_models([obj], a.out / "models")
+    if a.kind == "training":
+        d = write_training_scene(a.out, a.scene_id, obj, a.frames, a.seed, K, a.width, a.height,
+                                 clean_depth=a.clean_depth, progress=progress)
+    else:
+        cfg = TableSceneConfig() if a.kind == "table" else TableSceneConfig(
+            n_distractors=a.distractors, distractor_ring=(0.05, 0.14), visib_range=(0.3, 0.9))
+        d = write_table_scene(a.out, a.scene_id, obj, a.frames, a.seed, cfg, K, a.width, a.height,
+                              clean_depth=a.clean_depth, progress=progress)
+    print(f"wrote {d}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Stereo noise model: sigma_Z ~ Z^2, range limits, occlusion shadows, dropouts."""
+import numpy as np
+import pytest
+
+from export.sim.depth_noise import (NO_NOISE, StereoNoise, apply_stereo_noise, discontinuities, occlusion_shadow,
+                                    to_uint16_mm)
+
+QUIET = StereoNoise(shadow=False, edge_drop_prob=0.0, dropout_prob=0.0, blob_rate=0.0, depth_step_m=0.0)
+
+
+def _std_at(z: float, params: StereoNoise, n=200) -> float:
+    depth = np.full((n, n), z, np.float32)
+    out = apply_stereo_noise(depth, np.random.default_rng(0), params)
+    return float((out[out > 0] - z).std())
+
+
+def test_sigma_z_grows_as_z_squared():
+    zs = np.array([0.5, 0.8, 1.2, 2.0])
+    sig = np.array([_std_at(z, QUIET) for z in zs])
+    # Gaussian + uniform quantisation (step 1/8 px) in disparity
+    p = QUIET
+    sd = np.sqrt(p.subpixel_sigma_px ** 2 + (1 / p.subpixel_levels) ** 2 / 12)
+    pred = zs ** 2 * sd / (p.focal_at(200) * p.baseline_m)
+    np.testing.assert_allclose(sig, pred, rtol=0.1)
+    slope = np.polyfit(np.log(zs), np.log(sig), 1)[0]
+    assert slope == pytest.approx(2.0, abs=0.1)
+
+
+def test_sigma_z_formula():
+    p = StereoNoise()
+    assert p.sigma_z(1.0, 640) == pytest.approx(p.subpixel_sigma_px / (441.25 * 0.075))
+
+
+def test_near_and_far_limits_invalid():
+    p = QUIET
+    f = p.focal_at(640)
+    z_min = f * p.baseline_m / p.max_disparity_px  # ~0.348 m
+    depth = np.zeros((100, 640), np.float32)
+    depth[:50] = z_min * 0.95
+    depth[50:] = z_min * 1.05
+    out = apply_stereo_noise(depth, np.random.default_rng(1), p)
+    assert (out[:50] == 0).all()
+    assert (out[50:] > 0).mean() > 0.999
+    far = apply_stereo_noise(np.full((10, 640), 40.0, np.float32), np.random.default_rng(1), p)
+    assert (far == 0).all()
+
+
+def test_occlusion_shadow_band_width():
+    """Foreground box in front of a wall: the band left of the box (second camera at +x) is
+    f B (1/Z_fg - 1/Z_bg) pixels wide."""
+    f, B = 441.25, 0.075
+    depth = np.full((10, 300), 2.0)
+    depth[:, 150:200] = 0.5
+    d = f * B / depth
+    shadow = occlusion_shadow(d, side=1)
+    width = f * B * (1 / 0.5 - 1 / 2.0)  # 49.6 px
+    row = np.nonzero(shadow[5])[0]
+    assert row.max() == 149 and abs(len(row) - width) <= 1
+    assert not shadow[:, 150:].any()
+    right = np.nonzero(occlusion_shadow(d, side=-1)[5])[0]
+    assert right.min() == 200 and abs(len(right) - width) <= 1
+
+
+def test_discontinuities_mark_both_sides():
+    z = np.full((5, 10), 1.0)
+    z[:, 5:] = 2.0
+    e = discontinuities(z, 0.03)
+    assert e[:, 4].all() and e[:, 5].all() and not e[:, :4].any() and not e[:, 6:].any()
+
+
+def test_dropouts_and_determinism():
+    depth = np.full((200, 300), 0.8, np.float32)
+    p = StereoNoise(dropout_prob=0.05, blob_rate=0.0, shadow=False, edge_drop_prob=0.0)
+    a = apply_stereo_noise(depth, np.random.default_rng(5), p)
+    b = apply_stereo_noise(depth, np.random.default_rng(5), p)
+    np.testing.assert_array_equal(a, b)
+    assert (a == 0).mean() == pytest.approx(0.05, abs=0.01)
+    blobs = apply_stereo_noise(depth, np.random.default_rng(5), StereoNoise(dropout_prob=0, blob_rate=20.0))
+    assert 0.01 < (blobs == 0).mean() < 0.5
+
+
+def test_quantisation_steps_and_mm_output():
+    p = StereoNoise(subpixel_sigma_px=0.0, shadow=False, edge_drop_prob=0, dropout_prob=0, blob_rate=0,
+                    depth_step_m=0.0)
+    z = np.linspace(0.5, 1.0, 640 * 6, dtype=np.float32).reshape(6, 640)
+    out = apply_stereo_noise(z, np.random.default_rng(0), p)
+    assert (out > 0).all()
+    disp = p.focal_at(640) * p.baseline_m / out.astype(np.float64)
+    np.testing.assert_allclose(disp * 8, np.round(disp * 8), atol=1e-3)
+    mm = apply_stereo_noise(z, np.random.default_rng(0), StereoNoise(subpixel_sigma_px=0.0, edge_drop_prob=0, dropout_prob=0))
+    assert (mm > 0).mean() > 0.95
+    np.testing.assert_allclose(mm[mm > 0] * 1000, np.round(mm[mm > 0] * 1000), atol=1e-3)
+
+
+def test_no_noise_is_identity_and_uint16():
+    z = np.array([[0.0, 0.3, 1.234, 70.0]], np.float32)
+    np.testing.assert_array_equal(apply_stereo_noise(z, np.random.default_rng(0), NO_NOISE), z)
+    np.testing.assert_array_equal(to_uint16_mm(z), [[0, 300, 1234, 65535]])
+    np.testing.assert_array_equal(to_uint16_mm(z, 0.1), [[0, 3000, 12340, 65535]])

@@ -1,0 +1,76 @@
+"""Mesh objects: the duck, any PLY/OBJ with a scale, BOP models/."""
+import json
+
+import numpy as np
+import pytest
+
+from export.sim.objects import (cluster_vertices, diameter, distractor_catalogue, load_distractor,
+                                load_mesh_object, sample_surface, write_models, write_ply_mm)
+
+
+def test_duck_dimensions(duck_obj):
+    np.testing.assert_allclose(duck_obj.bbox_size * 1000, [82.7, 77.0, 57.6], atol=0.1)
+    assert duck_obj.diameter * 1000 == pytest.approx(96.5, abs=0.1)
+    assert duck_obj.uv is not None and duck_obj.texture.shape[2] == 3
+
+
+def test_diameter_is_max_pairwise_distance():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(300, 3))
+    d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)).max()
+    assert diameter(p) == pytest.approx(d)
+
+
+def test_bop_ply_round_trip_mm(duck_obj, tmp_path):
+    """models/obj_000001.ply is in mm; loading it with scale 0.001 gives the same model in metres."""
+    info = write_models([duck_obj], tmp_path / "models")
+    back = load_mesh_object(tmp_path / "models" / "obj_000001.ply", scale=0.001, obj_id=1)
+    np.testing.assert_allclose(back.vertices, duck_obj.vertices, atol=1e-6)
+    np.testing.assert_array_equal(back.faces, duck_obj.faces)
+    assert back.texture is not None  # TextureFile comment + texture_u/v
+    e = json.loads(info.read_text())["1"]
+    assert e["diameter"] == pytest.approx(96.46, abs=0.01)
+    assert e["min_y"] == pytest.approx(duck_obj.vertices[:, 1].min() * 1000, abs=1e-3)
+    assert e["size_z"] == pytest.approx(57.63, abs=0.01)
+
+
+def test_vertex_coloured_ply_gets_a_texture(tmp_path):
+    import trimesh
+
+    m = trimesh.creation.box(extents=(40, 30, 20))  # mm
+    m.visual.vertex_colors = np.tile([[255, 0, 0, 255], [0, 0, 255, 255]], (4, 1))
+    m.export(tmp_path / "box.ply")
+    o = load_mesh_object(tmp_path / "box.ply", scale=0.001, name="box", obj_id=3)
+    np.testing.assert_allclose(o.bbox_size, [0.04, 0.03, 0.02], atol=1e-7)
+    v, f, uv, tex = o.render_mesh
+    assert len(v) == 3 * len(o.faces) and tex.shape[2] == 3
+    assert {tuple(c) for c in tex.reshape(-1, 3)} >= {(255, 0, 0)}
+
+
+def test_missing_mesh_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no_such.ply"):
+        load_mesh_object(tmp_path / "no_such.ply")
+
+
+def test_cluster_vertices_simplifies_within_a_voxel():
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    v, f = cluster_vertices(np.asarray(s.vertices, np.float32), np.asarray(s.faces), 0.01)
+    assert len(f) < len(s.faces) / 4
+    assert np.abs(np.linalg.norm(v, axis=1) - 0.05).max() < 0.01
+
+
+def test_sample_surface_on_the_mesh(duck_obj):
+    p = sample_surface(duck_obj.vertices, duck_obj.faces, 500, seed=1)
+    assert p.shape == (500, 3) and p.dtype == np.float32
+    assert (p >= duck_obj.vertices.min(0) - 1e-6).all() and (p <= duck_obj.vertices.max(0) + 1e-6).all()
+
+
+def test_distractors_load():
+    cat = distractor_catalogue()
+    kinds = {k for k, _ in cat}
+    assert kinds == {"ycb", "urdf"} and sum(k == "ycb" for k, _ in cat) == 78
+    for kind, ref in (cat[0], [c for c in cat if c[0] == "urdf"][0]):
+        d = load_distractor(kind, ref)
+        assert 0.01 < d.diameter < 0.6 and len(d.faces) > 0
