@@ -23,21 +23,16 @@ from edge.estimator import Estimator, EstimatorConfig
 from edge.replay import DEMO_BUNDLE, DEMO_SCENES, replay, scene_dirs
 
 
-def fallback_inputs(root: Path, frames: int = 8) -> tuple[list[Path], Path]:
+def fallback_inputs(root: Path, frames: int = 4) -> tuple[list[Path], Path]:
     """A ray-cast box scene (BOP layout, with GT) and a tiny bundle baked from it."""
-    import numpy as np
-
     from edge import synthetic as synth
     from edge.sources.bop_scene import GroundTruth, SceneWriter
 
     box = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
-    rgb, depth, masks = synth.render([box])
+    rgb, depth, _ = synth.render([box])
     w = SceneWriter(root / "000001", 1)
-    rng = np.random.default_rng(0)
     for i in range(frames):
-        noisy = depth.astype(np.int32) + rng.integers(-1, 2, depth.shape)  # +-1 mm sensor noise
-        w.add(i, rgb, np.clip(noisy, 0, 65535).astype(np.uint16), synth.K_DEFAULT, 1.0,
-              gt=[GroundTruth(1, box.R, box.t)], masks=masks, masks_visib=masks)
+        w.add(i, rgb, depth, synth.K_DEFAULT, 1.0, gt=[GroundTruth(1, box.R, box.t)])
     w.close()
     return [root / "000001"], synth.make_bundle(root / "bundle")
 

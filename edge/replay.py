@@ -216,7 +216,7 @@ def bench(argv: list[str]) -> int:
 
             print(f"bench replay: shipped bundle {DEMO_BUNDLE} absent; timing a ray-cast box scene with a "
                   f"baked-map bundle instead (network cost not representative)")
-            scenes, bdir = fallback_inputs(Path(tmp), frames=20)
+            scenes, bdir = fallback_inputs(Path(tmp), frames=10)
             a.scene, a.bundle = str(scenes[0]), [str(bdir)]
         return _bench(a)
 
