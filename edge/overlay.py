@@ -25,14 +25,14 @@ def _draw_pose(img: np.ndarray, K, R, t, corners: np.ndarray, axis_len: float, c
         return
     uv = np.round(geometry.project(cam, K)).astype(np.int64)
     for a, b in BOX_EDGES:
-        cv2.line(img, tuple(map(int, uv[a])), tuple(map(int, uv[b])), colour, thickness, cv2.LINE_AA)
+        cv2.line(img, tuple(map(int, uv[a])), tuple(map(int, uv[b])), colour, thickness, cv2.LINE_8)
     axes = np.vstack([np.zeros(3), np.eye(3) * axis_len])
     cam = geometry.transform(axes, R, t)
     if np.any(cam[:, 2] <= 1e-3):
         return
     o, *ends = np.round(geometry.project(cam, K)).astype(np.int64)
     for end, c in zip(ends, ((0, 0, 255), (0, 255, 0), (255, 0, 0))):  # x red, y green, z blue
-        cv2.line(img, tuple(map(int, o)), tuple(map(int, end)), c, thickness, cv2.LINE_AA)
+        cv2.line(img, tuple(map(int, o)), tuple(map(int, end)), c, thickness, cv2.LINE_8)
 
 
 def draw(rgb: np.ndarray, K: np.ndarray, poses: list[dict]) -> np.ndarray:
@@ -48,7 +48,7 @@ def draw(rgb: np.ndarray, K: np.ndarray, poses: list[dict]) -> np.ndarray:
         axis_len = 0.5 * float(np.linalg.norm(pts.max(0) - pts.min(0)))
         colour = GT_COLOUR if p.get("kind") == "gt" else EST_COLOUR
         _draw_pose(img, K, p["R"], p["t"], corners, axis_len, colour, 1 if p.get("kind") == "gt" else 2)
-        cv2.putText(img, p.get("label", ""), (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        cv2.putText(img, p.get("label", ""), (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_8)
         y += 16
     return img
 
