@@ -39,7 +39,7 @@ from .depth_noise import StereoNoise, apply_stereo_noise
 from .objects import MeshObject, distractor_catalogue, load_distractor, render_mesh
 from .render import Renderer
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 _PARK = np.array([0.0, 0.0, -100.0])  # behind the camera: never rendered
 
 
@@ -90,7 +90,7 @@ class SceneConfig:
     clutter: bool = True
     max_distractors: int = 6
     max_occluders: int = 2
-    min_visib: float = 0.25                       # occluders are removed until visible >= this
+    min_visib: float = 0.25                       # distractors are removed until visible >= this
     backdrop_prob: float = 0.85                   # else an image background with no depth
     backdrop_gap: tuple[float, float] = (0.0, 0.6)
     backdrop_max_tilt_deg: float = 70.0
@@ -256,7 +256,7 @@ class TrainingScene:
         self.scene.set_pose(self.body, R, t)
         self.solo.set_pose(self.solo_body, R, t)
         self._backdrop(rng, c)
-        occluders = self._place_distractors(rng, c)
+        self._place_distractors(rng, c)
         light = random_light(rng, up=(0.0, -0.5, -1.0) / np.linalg.norm([0.0, -0.5, -1.0]))
         bg = self._image_background(rng)
         noise_seed = int(rng.integers(2**63))
@@ -267,9 +267,14 @@ class TrainingScene:
         while True:
             res = self.scene.render(np.eye(3), np.zeros(3), light)
             vis = (res.seg == self.body) & mask
-            if vis.sum() / n_all >= self.cfg.min_visib or not occluders:
+            if vis.sum() / n_all >= self.cfg.min_visib:
                 break
-            b = occluders.pop(0)
+            # too hidden: take away the distractor covering most of the object, render again
+            hidden = res.seg[mask & ~vis]
+            cover = [(int((hidden == b).sum()), b) for b in self._live]
+            if not cover or max(cover)[0] == 0:
+                break
+            b = max(cover)[1]
             self.scene.remove(b)
             self._live.remove(b)
         rgb = np.where((res.seg < 0)[..., None], bg, res.rgb)

@@ -1,0 +1,68 @@
+"""`rcvpose-export render`: BOP output readable by edge, labels consistent, bit-for-bit repeatable."""
+import hashlib
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from edge.sources.bop_scene import Frame, read_models_info, read_scene
+from export.sim import generate
+from export.sim.objects import duck
+
+from .helpers import iou, projected_silhouette
+
+SMALL = ["--width", "160", "--height", "120", "--quiet"]
+
+
+def _hashes(root):
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_cluttered_scene_round_trip(tmp_path):
+    out = tmp_path / "ds"
+    assert generate.main(["--out", str(out), "--kind", "clutter", "--frames", "2", "--seed", "3",
+                          "--clean-depth", *SMALL]) == 0
+    info = read_models_info(out / "models" / "models_info.json")
+    assert info[1].diameter == pytest.approx(0.09646, abs=1e-5)
+    obj = duck()
+    frames = list(read_scene(out / "000001"))
+    assert len(frames) == 2 and all(isinstance(f, Frame) for f in frames)
+    for f in frames:
+        (g,) = f.gt
+        assert 0.3 <= g.visib_fract <= 0.9
+        full, vis = f.mask(0), f.mask_visib(0)
+        sil = projected_silhouette(obj.vertices, obj.faces, g.R, g.t, f.K, full.shape)
+        assert iou(sil, full) > 0.99
+        assert g.visib_fract == pytest.approx(vis.sum() / full.sum(), abs=1e-6)
+        clean = cv2.imread(str(out / "000001" / "depth_clean" / f"{f.im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+        ok = (f.depth_raw > 0) & (clean > 0)
+        assert ok.mean() > 0.5
+        assert np.median(np.abs(f.depth_raw[ok].astype(int) - clean[ok])) <= 5  # mm
+    gt_info = json.loads((out / "000001" / "scene_gt_info.json").read_text())
+    assert gt_info["0"][0]["px_count_valid"] <= gt_info["0"][0]["px_count_all"]
+
+
+def test_table_scene_is_bit_for_bit_repeatable(tmp_path):
+    for name in ("a", "b"):
+        assert generate.main(["--out", str(tmp_path / name), "--kind", "table", "--frames", "2",
+                              "--seed", "5", *SMALL]) == 0
+    ha, hb = _hashes(tmp_path / "a"), _hashes(tmp_path / "b")
+    assert ha == hb and any(k.startswith("000001/rgb/") for k in ha)
+    frames = list(read_scene(tmp_path / "a" / "000001"))
+    assert all(f.gt[0].visib_fract == 1.0 for f in frames)
+
+
+def test_training_kind_and_linemod_camera(tmp_path):
+    assert generate.main(["--out", str(tmp_path), "--kind", "training", "--frames", "1", "--camera", "linemod",
+                          "--quiet"]) == 0
+    (f,) = list(read_scene(tmp_path / "000001"))
+    assert f.K[0, 0] == 572.4114 and f.rgb.shape == (480, 640, 3)
+
+
+def test_bad_arguments():
+    with pytest.raises(SystemExit):
+        generate.main(["--out", "/tmp/x", "--camera", "linemod", "--width", "320", "--height", "240"])
+    with pytest.raises(SystemExit):
+        generate.main(["--out", "/tmp/x", "--frames", "0"])

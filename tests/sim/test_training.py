@@ -1,0 +1,86 @@
+"""Training-sample stream: deterministic, sharded, cached, and its labels agree with the pose."""
+import numpy as np
+import pytest
+
+from export.sim.camera import project
+from export.sim.training import SceneConfig, Sample, iter_training_samples
+
+from .helpers import iou, projected_silhouette
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def samples(duck_obj):
+    return list(iter_training_samples(duck_obj, 6, seed=7, width=W, height=H, progress=False))
+
+
+def test_sample_fields(samples, small_K):
+    for s in samples:
+        assert s.rgb.shape == (H, W, 3) and s.rgb.dtype == np.uint8
+        for a in (s.depth, s.depth_noisy):
+            assert a.shape == (H, W) and a.dtype == np.float32
+        assert s.mask.dtype == bool and s.mask_visib.dtype == bool
+        assert s.R.shape == (3, 3) and s.t.shape == (3,)
+        np.testing.assert_allclose(s.R @ s.R.T, np.eye(3), atol=1e-9)
+        np.testing.assert_allclose(s.K, small_K)
+
+
+def test_labels_agree_with_pose(samples, duck_obj):
+    for s in samples:
+        sil = projected_silhouette(duck_obj.vertices, duck_obj.faces, s.R, s.t, s.K, (H, W))
+        assert iou(sil, s.mask) > 0.98  # silhouettes of ~100 px: 1-2 px of edge ties
+        assert not (s.mask_visib & ~s.mask).any()
+        assert s.visib_fract >= 0.25
+        pc = duck_obj.vertices @ s.R.T + s.t
+        uv = project(pc, s.K)
+        assert (uv >= 0).all() and (uv[:, 0] <= W - 1).all() and (uv[:, 1] <= H - 1).all()
+        zc = (duck_obj.bbox_center @ s.R.T + s.t)[2]
+        assert 0.35 <= zc <= 1.2
+        z = s.depth[s.mask_visib]
+        assert z.min() >= pc[:, 2].min() - 1e-3 and z.max() <= pc[:, 2].max() + 1e-3
+        ok = s.mask_visib & (s.depth_noisy > 0)
+        if ok.sum() >= 20:  # tiny silhouettes are all edge band / shadow at 160x120
+            err = np.abs(s.depth_noisy[ok] - s.depth[ok])
+            assert np.median(err) < 0.01
+
+
+def test_clutter_occludes_sometimes(duck_obj):
+    vis = [s.visib_fract for s in iter_training_samples(duck_obj, 12, seed=1, width=W, height=H, progress=False)]
+    assert min(vis) < 0.95 and max(vis) == 1.0
+
+
+def test_deterministic_and_sharded(samples, duck_obj):
+    again = list(iter_training_samples(duck_obj, 2, seed=7, width=W, height=H, start=3, progress=False))
+    for a, b in zip(samples[3:5], again):
+        assert a.index == b.index
+        for k in Sample._ARRAYS:
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert not np.array_equal(samples[0].rgb, samples[1].rgb)
+
+
+def test_cache_round_trip(duck_obj, tmp_path):
+    first = list(iter_training_samples(duck_obj, 2, seed=3, width=W, height=H, clutter=False,
+                                       cache_dir=tmp_path, progress=False))
+    files = sorted(tmp_path.rglob("*.npz"))
+    assert [f.name for f in files] == ["000000.npz", "000001.npz"]
+    with np.load(files[0], allow_pickle=False) as z:  # no pickled objects inside
+        assert set(z.files) >= set(Sample._ARRAYS)
+    second = list(iter_training_samples(duck_obj, 2, seed=3, width=W, height=H, clutter=False,
+                                        cache_dir=tmp_path, progress=False))
+    for a, b in zip(first, second):
+        for k in Sample._ARRAYS:
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    other = list(iter_training_samples(duck_obj, 1, seed=4, width=W, height=H, clutter=False,
+                                       cache_dir=tmp_path, progress=False))
+    assert len(list(tmp_path.iterdir())) == 2 and not np.array_equal(other[0].rgb, first[0].rgb)
+    assert all(s.visib_fract == 1.0 for s in first)  # no clutter: nothing occludes
+
+
+def test_custom_K_and_config(duck_obj):
+    K = np.array([[150.0, 0, 80.0], [0, 150.0, 60.0], [0, 0, 1]])
+    cfg = SceneConfig(distance=(0.5, 0.6), clutter=False, backdrop_prob=0.0)
+    s = next(iter(iter_training_samples(duck_obj, 1, seed=0, width=W, height=H, K=K, config=cfg, progress=False)))
+    np.testing.assert_array_equal(s.K, K)
+    assert 0.5 <= (duck_obj.bbox_center @ s.R.T + s.t)[2] <= 0.6
+    assert (s.depth[~s.mask] == 0).all()  # no backdrop: depth only on the object
