@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from edge import geometry, horn, icp, voting
@@ -61,7 +62,9 @@ class PoseResult:
 
 @dataclass
 class EstimatorConfig:
-    threads: int = 2
+    threads: int = 2  # onnxruntime intra-op threads per session
+    vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
+    # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
     icp: bool = False
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
@@ -143,6 +146,7 @@ class Estimator:
             K = check_frame(rgb, depth_m, K)
         except FrameInputError as e:
             return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, f"bad frame: {e}") for o in self.objects]
+        numba.set_num_threads(max(1, min(self.config.vote_threads, numba.config.NUMBA_NUM_THREADS)))
         tensors: dict = {}  # bundles with the same input spec share the preprocessing
         out = []
         for obj in self.objects:

@@ -204,6 +204,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--icp", action="store_true")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points)
+    p.add_argument("--vote-threads", type=int, default=EstimatorConfig.vote_threads)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
@@ -233,7 +234,8 @@ def _bench(a) -> int:
         return 2
     for b in bundles:
         print(b.summary())
-    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points))
+    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
+                                                   vote_threads=a.vote_threads))
     scenes = scene_dirs(a.scene)
     replay(scenes, estimator, progress=False, limit=a.warmup)
     shapes = set()
@@ -244,6 +246,7 @@ def _bench(a) -> int:
         sums.append(s.as_dict())
     best = max(sums, key=lambda d: d["fps"] or 0)
     print(f"frames {best['frames']} at {sorted(shapes)} (HxW), icp={a.icp}, threads={a.threads}, "
+          f"vote_threads={a.vote_threads}, "
           f"max_points={a.max_points}, best of {a.repeat}")
     for k, v in best["ms"].items():
         print(f"  {k:<10} {v:8.2f} ms/frame")
