@@ -182,3 +182,54 @@ def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np
     }
     write_manifest(out, manifest)
     return out
+
+
+def bake_bundle_from_frame(out: Path, frame, gt_index: int, model_points: np.ndarray, diameter: float,
+                           obj_id: int, name: str = "baked", mask: np.ndarray | None = None,
+                           resize=(160, 120)) -> Path:
+    """A tiny bundle whose maps are baked from a recorded frame's ground truth.
+
+    seg = the visible mask on the output grid; radius = distance from each
+    output pixel's back-projected depth point to the GT keypoints. It checks
+    the recorded-data conventions (K, depth scale, GT units and frames) end
+    to end; the estimate is only as good as the GT and the depth it reads.
+    """
+    from edge.geometry import select_keypoints
+    from edge.infer import output_to_frame_pixels, scale_intrinsics
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    g = frame.gt[gt_index]
+    mask = frame.mask_visib(gt_index) if mask is None else mask
+    if mask is None:
+        raise ValueError("frame has no mask_visib for this object")
+    w, h = resize
+    rows, cols = output_to_frame_pixels((h, w), mask.shape)
+    depth = frame.depth_m()[rows][:, cols]
+    seg = mask[rows][:, cols].astype(np.float32)
+    Ks = scale_intrinsics(frame.K, (h, w), mask.shape)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    pts = np.stack([(u - Ks[0, 2]) / Ks[0, 0] * depth, (v - Ks[1, 2]) / Ks[1, 1] * depth, depth], -1)
+    kps = select_keypoints(model_points)
+    kp_cam = kps @ np.asarray(g.R).T + np.asarray(g.t)
+    radius = np.stack([np.linalg.norm(pts - k, axis=-1) for k in kp_cam]) / 0.1
+    f = onnx_constant_net(out / "kp0.onnx", seg, radius.astype(np.float32), in_hw=(-(-h // 32) * 32, -(-w // 32) * 32))
+    np.save(out / "model_points.npy", np.asarray(model_points, np.float32))
+    manifest = {
+        "schema_version": 1,
+        "object": {"name": name, "obj_id": int(obj_id), "diameter": float(diameter), "symmetric": False,
+                   "symmetries_discrete": [], "symmetries_continuous": []},
+        "units": {"length": "m", "radius": "dm"}, "radius_scale": 0.1, "keypoints": kps.tolist(),
+        "input": {"width": -(-w // 32) * 32, "height": -(-h // 32) * 32, "resize": {"width": w, "height": h},
+                  "pad": "bottom_right", "channel_order": "RGB",
+                  "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
+        "seg_threshold": 0.5,
+        "networks": [{"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": [0, 1, 2],
+                      "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}}],
+        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
+                         "count": int(len(model_points))},
+        "training": {"note": f"test bundle baked from scene {frame.scene_id} image {frame.im_id} GT"},
+        "quantization": {},
+    }
+    write_manifest(out, manifest)
+    return out
