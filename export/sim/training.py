@@ -15,10 +15,11 @@ fraction >= min_visib); random light and camera photometrics. Sample i
 depends only on (seed, i) and the arguments, never on n or start, so shards
 (start, n) and caches agree.
 
-Speed, measured on this project's 2-vCPU EPYC host with the other core busy
-(single-threaded; one full TinyRenderer pass + one window pass around the
-object for its full silhouette per sample), `python -m export.sim.training --bench`:
-  640x480: 5.1 samples/s with clutter, 9.5 without;  320x240: 14.1 samples/s with clutter.
+Speed, measured on this project's 2-vCPU EPYC host while other jobs kept it at
+load 2-4 (single-threaded; one full TinyRenderer pass + one window pass around
+the object for its full silhouette per sample), `python -m export.sim.training --bench`:
+  640x480: 4-5 samples/s with clutter, 8-10 without;  320x240: 14-21 samples/s with clutter.
+Roughly half of a 640x480 sample is getCameraImage, the rest depth noise and photometrics.
 """
 from __future__ import annotations
 
