@@ -1,1 +1,25 @@
-"""The serial pose link: protocol codec, streamer, C99 decoder."""
+"""The serial pose link: protocol codec, streamer, C99 decoder.
+
+    from firmware_bridge import PoseStreamer, Pose, Status, pose_from_rt
+    s = PoseStreamer("/dev/ttyACM0", baudrate=115200, rate_hz=30, heartbeat_hz=1.0,
+                     queue_size=64, camera_to_base=None)   # or a 4x4 / .json / .npy
+    s.start()
+    s.submit(pose_from_rt(obj_id, R, t, Status.OK, confidence, frame_seq, capture_ts_us, latency_us))
+    s.stats(); s.close()
+
+Wire format: PROTOCOL.md. Controller side: c/rcvlink.h, c/pose_decoder.
+"""
+import os
+
+# Never let depthai search the network for devices (see ARCHITECTURE.md).
+os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
+
+from .protocol import (Decoder, Heartbeat, LinkState, ErrorFlag, MsgType, ObjectStatus, Ping, Pong, Pose,  # noqa: E402
+                       SelectObjects, SetRate, Status, decode, encode)
+from .streamer import PoseStreamer, monotonic_us  # noqa: E402
+from .transform import CameraToBase, TransformError, pose_from_rt  # noqa: E402
+
+__all__ = ["Decoder", "Heartbeat", "LinkState", "ErrorFlag", "MsgType", "ObjectStatus", "Ping", "Pong", "Pose",
+           "SelectObjects", "SetRate", "Status", "decode", "encode", "PoseStreamer", "monotonic_us",
+           "CameraToBase", "TransformError", "pose_from_rt"]

@@ -32,7 +32,7 @@ $(BUILD)/fuzz_parser: fuzz_parser.c rcvlink.h
 	clang -O1 -g $(WARN) -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o $@ fuzz_parser.c
 
 fuzz: $(BUILD)/fuzz_parser
-	@mkdir -p $(BUILD)/corpus
+	$(PYTHON) gen_vectors.py ../vectors --corpus $(BUILD)/corpus
 	$(BUILD)/fuzz_parser -max_total_time=$(FUZZ_SECONDS) -print_final_stats=1 $(BUILD)/corpus
 
 clean:

@@ -1,8 +1,12 @@
 /*
  * libFuzzer target for rcvlink.h (clang -fsanitize=fuzzer,address,undefined).
- * Input: arbitrary bytes fed to the parser one at a time. Every message it
- * accepts must pass the field rules, re-encode to at most RCVL_MAX_FRAME
- * bytes, and decode again to the same bytes; the counters must add up.
+ * Input: data[0] picks the mode. Even: the rest is raw line bytes. Odd: the
+ * rest is cut into chunks (a length byte, then header+payload bytes) that
+ * get a correct CRC and COBS framing, so the fuzzer reaches the checks
+ * behind the CRC (version, type, length, values). Either way every message
+ * the parser accepts must pass the field rules, re-encode to at most
+ * RCVL_MAX_FRAME bytes and decode again to the same bytes, and the counters
+ * must add up.
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -12,7 +16,34 @@
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
 
+/* Odd mode: build CRC-correct frames from the input; returns the stream length. */
+static size_t make_frames(const uint8_t *data, size_t size, uint8_t *out, size_t cap) {
+    size_t i = 0, o = 0;
+    uint8_t body[RCVL_MAX_BODY + 8];
+    while (i < size && o + RCVL_MAX_FRAME + 16 <= cap) {
+        size_t n = data[i++] % (RCVL_MAX_BODY - RCVL_CRC_SIZE + 4); /* up to 3 bytes too long */
+        if (n > size - i) n = size - i;
+        memcpy(body, data + i, n);
+        i += n;
+        rcvl_wr32(body + n, rcvl_crc32c(body, n));
+        o += rcvl_frame(body, n + RCVL_CRC_SIZE, out + o);
+    }
+    return o;
+}
+
+static void check_stream(const uint8_t *data, size_t size);
+
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
+    static uint8_t framed[1 << 16];
+    if (size == 0) return 0;
+    if (data[0] & 1)
+        check_stream(framed, make_frames(data + 1, size - 1, framed, sizeof framed));
+    else
+        check_stream(data + 1, size - 1);
+    return 0;
+}
+
+static void check_stream(const uint8_t *data, size_t size) {
     rcvl_parser_t p, p2;
     rcvl_message_t m, m2;
     uint8_t frame[RCVL_MAX_FRAME], frame2[RCVL_MAX_FRAME];
@@ -41,5 +72,4 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
         if (sum != p.counters.frames_bad || p.counters.bad[RCVL_OK] != 0) abort();
     }
     if (p.len > RCVL_MAX_BODY || p.encoded_len > RCVL_MAX_ENCODED) abort();
-    return 0;
 }

@@ -2,6 +2,7 @@
 """vectors/*.json -> a C header of the same vectors, for test_rcvlink.c.
 
     python3 gen_vectors.py ../vectors > build/rcvlink_vectors.h
+    python3 gen_vectors.py ../vectors --corpus build/corpus   # libFuzzer seeds
 
 Standard library only, so `make check` needs nothing but python3.
 """
@@ -94,5 +95,19 @@ def main(vector_dir):
     sys.stdout.write("\n".join(out))
 
 
+def write_corpus(vector_dir, corpus_dir):
+    """One seed file per vector, prefixed with mode byte 0 (raw bytes, see fuzz_parser.c)."""
+    out = Path(corpus_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("messages", "rejected", "streams"):
+        for i, v in enumerate(json.loads((Path(vector_dir) / f"{name}.json").read_text())["vectors"]):
+            (out / f"seed-{name}-{i}").write_bytes(b"\x00" + bytes.fromhex(v["hex"]))
+
+
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else str(Path(__file__).resolve().parent.parent / "vectors"))
+    args = sys.argv[1:]
+    vdir = args[0] if args and not args[0].startswith("--") else str(Path(__file__).resolve().parent.parent / "vectors")
+    if "--corpus" in args:
+        write_corpus(vdir, args[args.index("--corpus") + 1])
+    else:
+        main(vdir)

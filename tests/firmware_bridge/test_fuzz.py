@@ -112,11 +112,11 @@ def test_c_parser_libfuzzer_bounded_run(tmp_path):
         pytest.skip(f"clang has no libFuzzer runtime: {res.stderr.strip()[-200:]}")
     assert res.returncode == 0, res.stderr
     corpus = tmp_path / "corpus"
-    corpus.mkdir()
-    for name in ("messages.json", "rejected.json", "streams.json"):
-        for i, v in enumerate(load(name)["vectors"]):
-            (corpus / f"{name}-{i}").write_bytes(bytes.fromhex(v["hex"]))
-    run = subprocess.run([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=512",
+    subprocess.run(["python3", str(C_DIR / "gen_vectors.py"), str(C_DIR.parent / "vectors"), "--corpus", str(corpus)],
+                   check=True)
+    assert len(list(corpus.iterdir())) == sum(len(load(n)["vectors"]) for n in
+                                              ("messages.json", "rejected.json", "streams.json"))
+    run = subprocess.run([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=2048",
                           str(corpus)], capture_output=True, text=True, timeout=FUZZ_SECONDS + 120)
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-4000:]
