@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from export.sim.objects import (cluster_vertices, diameter, distractor_catalogue, load_distractor,
-                                load_mesh_object, sample_surface, write_models, write_ply_mm)
+from export.sim.objects import (cluster_vertices, diameter, distractor_catalogue, load_distractor, load_mesh_object,
+                                sample_surface, write_models)
 
 
 def test_duck_dimensions(duck_obj):

@@ -1,7 +1,6 @@
 """Rendered masks and depth agree with the GT pose and K."""
 import cv2
 import numpy as np
-import pytest
 
 from export.sim.camera import project
 from export.sim.render import Renderer
