@@ -38,7 +38,7 @@ class TrainConfig:
     crops_per_frame: int = 1  # crops per cached frame per epoch
     val_fraction: float = 0.05
     seed: int = 0
-    threads: int = 2
+    threads: int = 1  # 2 threads ran 4-5x slower than 1 on this shared 2-core host
     augment: bool = True
 
     def decay_epochs(self) -> list[int]:

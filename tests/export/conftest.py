@@ -63,6 +63,12 @@ def make_work(work: Path, n: int = 24, seed: int = 0) -> Path:
 
 
 @pytest.fixture
+def work_factory():
+    """make_work, for tests that need their own work folder."""
+    return make_work
+
+
+@pytest.fixture
 def work(tmp_path: Path) -> Path:
     return make_work(tmp_path / "work")
 
@@ -75,7 +81,7 @@ def trained_work(tmp_path_factory) -> Path:
     from export.train import TrainConfig, train_all
 
     w = make_work(tmp_path_factory.mktemp("trained") / "work", n=32)
-    cfg = TrainConfig(epochs=6, batch=4, crop=32, lr=3e-3, val_fraction=0.125, threads=2, lr_decay_epochs=[5])
+    cfg = TrainConfig(epochs=4, batch=4, crop=32, lr=3e-3, val_fraction=0.125, lr_decay_epochs=[3])
     train_all(w, "shared", cfg, depth=18, width=0.125, progress=False)
     export_all(w, height=64, width=64)
     return w

@@ -1,0 +1,82 @@
+"""`rcvpose-export new-object`: mesh -> verified INT8 bundle, end to end.
+
+Steps (each also a subcommand, all resumable through the work folder):
+  1. object    object.json + model_points.npy from the mesh (keypoints: the
+               documented 3 corners of the x2 bounding box)
+  2. samples   render the training frames into WORK/cache (skipped if there)
+  3. train     one network per keypoint (default) or one shared backbone
+  4. onnx      opset 17, parity vs torch
+  5. quantize  U8S8 static QDQ + accuracy gate (fp32 kept where it fails)
+  6. bundle    manifest + ONNX + model points into --out, verified
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def main(argv: list[str]) -> int:
+    from export.train import add_train_args, config_from_args
+
+    p = argparse.ArgumentParser(prog="rcvpose-export new-object", description=__doc__.splitlines()[0])
+    p.add_argument("--mesh", required=True, help="PLY / OBJ / STL mesh of the object")
+    p.add_argument("--name", required=True)
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--obj-id", type=int, default=1)
+    p.add_argument("--scale", type=float, default=1.0, help="mesh units -> metres (0.001 for mm meshes)")
+    p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
+    p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
+    p.add_argument("--render-seed", type=int, default=0)
+    add_train_args(p)
+    a = p.parse_args(argv)
+    work = Path(a.work or Path("work_dirs") / a.name)
+    t0 = time.time()
+
+    from export.sim.objects import load_mesh_object
+    from export.workdir import define_object
+
+    print(f"[1/6] object {a.name!r} from {a.mesh} (scale {a.scale}) -> {work}")
+    obj = define_object(work, load_mesh_object(a.mesh, scale=a.scale, name=a.name, obj_id=a.obj_id))
+    print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
+
+    from export.dataset import cache_info
+
+    have = cache_info(work / "cache").get("count", 0)
+    print(f"[2/6] training frames: {have} cached, {a.frames} wanted")
+    if have < a.frames:
+        from export.samples import render_cache
+
+        render_cache(work, a.frames - have, seed=a.render_seed, start=have)
+
+    from export.train import train_all
+
+    cfg, net = config_from_args(a)
+    print(f"[3/6] train {a.layout} networks, {cfg.epochs} epochs")
+    for s in train_all(work, a.layout, cfg, **net):
+        print(f"      {s['name']}: {s['minutes_per_epoch']} min/epoch, final {json.dumps(s['final'])}")
+
+    from export.onnx_export import export_all
+
+    print("[4/6] ONNX export")
+    for r in export_all(work):
+        print(f"      {r['name']}: parity max abs {r['parity_max_abs']:.2e}")
+
+    from export.quantize import quantize_all
+
+    print("[5/6] INT8 quantization + gate")
+    for r in quantize_all(work):
+        g = r["gate"]
+        print(f"      {r['name']}: {'int8' if g['passed'] else 'fp32 kept: ' + '; '.join(g['reasons'])} "
+              f"(radius +{g['radius_increase']:.4f}, mask IoU vs fp32 {g['mask_iou_vs_fp32']:.3f}, "
+              f"{r['latency_ms']['fp32']} -> {r['latency_ms']['int8']} ms)")
+
+    from edge.bundle import load_bundle
+    from export.bundle_writer import write_bundle
+
+    print(f"[6/6] bundle -> {a.out}")
+    write_bundle(work, a.out)
+    print(load_bundle(a.out).summary())
+    print(f"done in {(time.time() - t0) / 60:.1f} min")
+    return 0

@@ -1,0 +1,132 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch", reason="torch (the train extra) is not installed")
+onnx = pytest.importorskip("onnx", reason="onnx is not installed")
+
+from edge.bundle import BundleError, load_bundle, write_manifest  # noqa: E402
+from export import verify  # noqa: E402
+from export.bundle_writer import write_bundle  # noqa: E402
+from export.gate import compare  # noqa: E402
+from export.onnx_export import ort_forward, ort_session  # noqa: E402
+from export.quantize import gate_frames, head_nodes, quantize_all  # noqa: E402
+
+SIZE = dict(height=64, width=64)
+
+
+@pytest.fixture(scope="module")
+def quantized(trained_work):
+    reps = quantize_all(trained_work, calibration=8, **SIZE)
+    return trained_work, reps
+
+
+def test_quantize_writes_int8_and_a_verdict(quantized):
+    work, reps = quantized
+    (r,) = reps
+    q = work / "onnx" / "shared.int8.onnx"
+    m = onnx.load(str(q))
+    ops = {n.op_type for n in m.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops  # QDQ format
+    zp = [i for i in m.graph.initializer if i.name.endswith("_zero_point")]
+    assert any(i.data_type == onnx.TensorProto.UINT8 for i in zp)  # uint8 activations
+    assert any(i.data_type == onnx.TensorProto.INT8 for i in zp)  # int8 weights
+    g = r["gate"]
+    assert r["ship"] == ("int8" if g["passed"] else "fp32")
+    assert np.isfinite(g["radius_increase"]) and 0 <= g["mask_iou_vs_fp32"] <= 1
+    saved = json.loads((work / "onnx" / "shared.quant.json").read_text())
+    assert saved["ship"] == r["ship"] and saved["fp32_nodes"]  # the head stays fp32
+
+
+def test_gate_passes_identity_and_catches_a_broken_model(quantized, tmp_path):
+    work, _ = quantized
+    summary = json.loads((work / "nets" / "shared" / "summary.json").read_text())
+    frames = gate_frames(work, summary, **SIZE)
+    fp32 = ort_forward(ort_session(work / "onnx" / "shared.fp32.onnx"))
+    same = compare(fp32, fp32, frames)
+    assert same["passed"] and same["radius_increase"] == 0 and same["mask_iou_vs_fp32"] == 1
+    # break the int8 model: flip and scale the fp32 head's weights
+    m = onnx.load(str(work / "onnx" / "shared.int8.onnx"))
+    heads = set(head_nodes(m))
+    conv = next(n for n in m.graph.node if n.name in heads and n.op_type == "Conv")
+    w = next(i for i in m.graph.initializer if i.name == conv.input[1])
+    arr = onnx.numpy_helper.to_array(w) * -3.0
+    w.CopyFrom(onnx.numpy_helper.from_array(arr.astype(np.float32), w.name))
+    onnx.save(m, str(tmp_path / "broken.onnx"))
+    bad = compare(fp32, ort_forward(ort_session(tmp_path / "broken.onnx")), frames)
+    assert not bad["passed"] and bad["reasons"]
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(quantized, tmp_path_factory):
+    work, _ = quantized
+    out = tmp_path_factory.mktemp("bundle") / "square"
+    write_bundle(work, out, width=64, height=64, resize_width=64, resize_height=48)
+    return out
+
+
+def test_written_bundle_loads_and_verifies(bundle_dir, capsys):
+    b = load_bundle(bundle_dir)
+    assert b.name == "square" and len(b.networks) == 1 and b.networks[0].keypoints == (0, 1, 2)
+    m = json.loads((bundle_dir / "manifest.json").read_text())
+    q = m["quantization"]["networks"]["shared"]
+    assert q["shipped"] == b.networks[0].precision and "radius_increase" in q
+    assert m["training"]["networks"]["shared"]["minutes_per_epoch"] is not None
+    assert m["training"]["layout"] == "shared"
+    assert verify.main([str(bundle_dir)]) == 0
+    assert capsys.readouterr().out.startswith("OK")
+
+
+def _copy(src, tmp_path):
+    dst = tmp_path / "b"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_verify_refuses_tampered_network(bundle_dir, tmp_path, capsys):
+    b = _copy(bundle_dir, tmp_path)
+    f = b / "shared.onnx"
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    assert verify.main([str(b)]) == 1
+    assert "sha256 mismatch" in capsys.readouterr().out
+
+
+def test_verify_refuses_missing_file(bundle_dir, tmp_path, capsys):
+    b = _copy(bundle_dir, tmp_path)
+    (b / "model_points.npy").unlink()
+    assert verify.main([str(b)]) == 1
+    assert "missing file" in capsys.readouterr().out
+
+
+def test_verify_refuses_inconsistent_manifest(bundle_dir, tmp_path, capsys):
+    b = _copy(bundle_dir, tmp_path)
+    m = json.loads((b / "manifest.json").read_text())
+    m["networks"][0]["keypoints"] = [0, 1]  # keypoint 2 predicted by no network
+    write_manifest(b, m)
+    assert verify.main([str(b)]) == 1
+    assert "each keypoint exactly once" in capsys.readouterr().out
+    m["networks"][0]["keypoints"] = [0, 1, 2]
+    m["radius_scale"] = 0.01  # says cm while units say dm
+    write_manifest(b, m)
+    with pytest.raises(BundleError, match="radius_scale"):
+        load_bundle(b)
+
+
+def test_per_keypoint_layout_bundle(tmp_path, work_factory):
+    from export.onnx_export import export_all
+    from export.train import TrainConfig, train_all
+
+    w = work_factory(tmp_path / "w", n=12)
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, val_fraction=0.25)
+    sums = train_all(w, "per_keypoint", cfg, width=0.125, progress=False)
+    assert [s["keypoints"] for s in sums] == [[0], [1], [2]]
+    export_all(w, **SIZE)
+    out = tmp_path / "bundle"
+    write_bundle(w, out, prefer="fp32", width=64, height=64, resize_width=64, resize_height=48)
+    b = load_bundle(out)
+    assert [n.keypoints for n in b.networks] == [(0,), (1,), (2,)]
+    assert all(n.precision == "fp32" for n in b.networks)

@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="torch (the train extra) is not installed")
+
+from export.dataset import load_cache  # noqa: E402
+from export.losses import radius_l1, rcvpose_loss, seg_l1  # noqa: E402
+from export.network import NetworkConfig  # noqa: E402
+from export.onnx_export import ParityError, export_checked, ort_forward, ort_session, parity  # noqa: E402
+from export.train import TrainConfig, load_network, train_network  # noqa: E402
+
+
+def test_losses_are_l1():
+    logit = torch.zeros(1, 1, 2, 2)  # sigmoid 0.5
+    mask = torch.tensor([[[[1.0, 0], [0, 0]]]])
+    assert float(seg_l1(logit, mask)) == pytest.approx(0.5)
+    r = torch.tensor([[[[1.0, 2], [3, 4]]]])
+    t = torch.tensor([[[[1.5, 0], [0, 0]]]])
+    assert float(radius_l1(r, t, mask)) == pytest.approx(0.5)  # only the object pixel counts
+    total, parts = rcvpose_loss(logit, r, mask, t, mask, radius_weight=2.0)
+    assert float(total) == pytest.approx(1.5) and parts["radius"] == pytest.approx(0.5)
+
+
+def test_training_loss_falls_and_resumes(work):
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.06, 0.0, 0.0], [0.0, 0.06, 0.0], [0.0, 0.0, 0.06]])
+    cfg = TrainConfig(epochs=2, batch=4, crop=32, lr=3e-3, val_fraction=0.125)
+    nc = NetworkConfig(18, 0.125, 1)
+    out = work / "nets" / "kp0"
+    train_network(cache, kp, [0], nc, cfg, out, progress=False)
+    first = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert len(first) == 2
+    # interrupted after 2 epochs; rerun with more epochs resumes (no epoch repeated)
+    cfg.epochs = 5
+    s = train_network(cache, kp, [0], nc, cfg, out, progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2, 3, 4, 5]
+    assert log[-1]["loss"] < log[0]["loss"]
+    assert s["epochs"] == 5 and s["final"]["val_radius_l1"] is not None and s["held_out"]
+    state = torch.load(out / "last.pt", weights_only=True)  # no arbitrary pickle needed
+    assert state["epoch"] == 5
+    with pytest.raises(ValueError, match="another network config"):
+        train_network(cache, kp, [0], NetworkConfig(18, 0.25, 1), cfg, out, progress=False)
+
+
+def test_seeded_training_is_repeatable(work):
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.06, 0.0, 0.0]])
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, lr=1e-3, val_fraction=0.125, seed=3)
+    a = train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, work / "nets" / "a", progress=False)
+    b = train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, work / "nets" / "b", progress=False)
+    assert a["final"]["loss"] == pytest.approx(b["final"]["loss"], rel=1e-4)
+
+
+def test_export_parity(trained_work, tmp_path):
+    net, _ = load_network(trained_work / "nets" / "shared")
+    x = np.random.default_rng(0).normal(size=(2, 3, 64, 64)).astype(np.float32)
+    rep = export_checked(net, tmp_path / "n.onnx", x, tolerance=1e-3)
+    assert rep["parity_max_abs"] < 1e-3 and rep["opset"] == 17
+    assert not (tmp_path / "n.onnx.data").exists()  # weights inside the file
+    seg, rad = ort_forward(ort_session(tmp_path / "n.onnx"))(x[:1])
+    assert seg.shape == (1, 1, 64, 64) and rad.shape == (1, 3, 64, 64)
+    # another network's graph does not pass for this one
+    other = type(net)(net.config).eval()
+    assert parity(other, tmp_path / "n.onnx", x[:1]) > 1e-3
+    with pytest.raises(ParityError):
+        export_checked(net, tmp_path / "m.onnx", x[:1], tolerance=-1.0)
