@@ -129,7 +129,8 @@ class PoseStreamer:
             raise TypeError(f"submit takes Pose or ObjectStatus, got {type(msg).__name__}")
         if self._stop.is_set():
             raise RuntimeError("PoseStreamer is closed")
-        if isinstance(msg, P.Pose) and self.camera_to_base is not None:
+        if (isinstance(msg, P.Pose) and self.camera_to_base is not None
+                and msg.status in (P.Status.OK, P.Status.LOW_CONFIDENCE)):  # no pose otherwise: t, q stay 0, 1
             msg = self.camera_to_base.apply(msg)
         P.validate(msg)
         with self._lock:

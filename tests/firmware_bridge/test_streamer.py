@@ -111,10 +111,12 @@ def test_camera_to_base_applied_before_sending(link):
     T[:3, 3] = [0.5, 0.0, 0.2]
     s = PoseStreamer(link.port, camera_to_base=T, heartbeat_hz=0).start()
     s.submit(pose_from_rt(3, np.eye(3), [0.1, 0.2, 0.3]))
-    (m,) = link.wait_for(is_pose, 1)
+    s.submit(P.Pose(4, P.Status.NOT_FOUND))  # no pose: sent as is, not moved to t_bc
+    m, nf = link.wait_for(is_pose, 2)
     s.close()
     assert np.allclose(m["t"], [0.5 - 0.2, 0.1, 0.5], atol=1e-6)
     assert np.allclose(matrix_from_quat(m["q"]), T[:3, :3], atol=1e-6)
+    assert nf["obj_id"] == 4 and nf["t"] == [0, 0, 0] and nf["q"] == [1, 0, 0, 0]
 
 
 def test_bad_configuration_and_bad_poses_are_refused_clearly(tmp_path):
