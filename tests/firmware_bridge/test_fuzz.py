@@ -1,7 +1,7 @@
 """Fuzzing: hypothesis on the Python decoder, libFuzzer (clang) on the C parser.
 
-A longer C run: make -C firmware_bridge/c fuzz FUZZ_SECONDS=600
-(or FB_FUZZ_SECONDS=600 pytest tests/firmware_bridge/test_fuzz.py).
+Longer runs: make -C firmware_bridge/c fuzz FUZZ_SECONDS=600, or
+FB_FUZZ_SECONDS=600 FB_FUZZ_EXAMPLES=20000 pytest tests/firmware_bridge/test_fuzz.py.
 """
 import math
 import os
@@ -17,6 +17,7 @@ from firmware_bridge.vector_set import load
 
 C_DIR = DECODER_PATH.parent
 FUZZ_SECONDS = int(os.environ.get("FB_FUZZ_SECONDS", "3"))
+EXAMPLES = int(os.environ.get("FB_FUZZ_EXAMPLES", "300"))  # hypothesis examples per fuzz test
 
 u = lambda bits: st.integers(0, 2**bits - 1)  # noqa: E731
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
@@ -62,11 +63,12 @@ def test_any_valid_message_round_trips_in_64_bytes(msg):
     assert P.encode(d) == frame  # decoding loses nothing the wire carries
 
 
-@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.one_of(messages.map(P.encode), st.binary(max_size=80)), max_size=12),
+@settings(max_examples=EXAMPLES, suppress_health_check=[HealthCheck.too_slow], deadline=None)
+@given(st.lists(st.one_of(messages.map(lambda m: (m, P.encode(m))), st.binary(max_size=80).map(lambda b: (None, b))),
+                max_size=12),
        st.lists(st.integers(1, 70), min_size=1, max_size=8))
 def test_decoder_never_raises_on_any_stream(parts, chunks):
-    data = b"".join(parts)
+    data = b"".join(b for _, b in parts)
     d = P.Decoder()
     out, i, k = [], 0, 0
     while i < len(data):
@@ -74,14 +76,13 @@ def test_decoder_never_raises_on_any_stream(parts, chunks):
         out += d.feed(data[i:i + n])
         i, k = i + n, k + 1
     check_decoder_invariants(d, out, len(data))
-    # every frame that arrived intact (own delimiters, no garbage inside) came out
-    framed = [P.decode(p) for p in parts if p[:1] == b"\x00" and p[-1:] == b"\x00" and 0 not in p[1:-1]
-              and len(p) > 2]
-    for m in framed:
-        assert m in out
+    # every encoded message came out, in order, whatever garbage surrounds it
+    sent = [P.decode(b) for m, b in parts if m is not None]
+    it = iter(out)
+    assert all(any(m == o for o in it) for m in sent)
 
 
-@settings(max_examples=300)
+@settings(max_examples=EXAMPLES, deadline=None)
 @given(messages, st.lists(st.tuples(st.sampled_from(["flip", "drop", "insert"]), st.integers(1, 62),
                                     st.integers(0, 255)), min_size=1, max_size=4))
 def test_damaged_frame_is_never_accepted_as_something_else(msg, edits):
