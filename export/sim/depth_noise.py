@@ -7,8 +7,9 @@ Steps (all parameters in `StereoNoise`):
   1. d = f B / Z, f = focal_px * W / stereo_width (disparity at the colour resolution)
   2. d += N(0, subpixel_sigma_px^2), then quantise to 1/subpixel_levels px
   3. invalid (0) where d > max_disparity_px (too close) or d < min_disparity_px (too far)
-  4. invalid where the second camera cannot see the point (occlusion shadow:
-     a band beside each foreground edge, as wide as the disparity jump)
+  4. invalid where the second camera cannot see the point: occlusion shadows (a
+     band beside each foreground edge, as wide as the disparity jump) and the
+     image border strip, d pixels wide, that falls outside the second camera's view
   5. invalid, with probability edge_drop_prob, within edge_band_px of depth discontinuities
   6. random dropouts: single pixels (dropout_prob) and elliptic blobs (Poisson blob_rate)
   7. Z = f B / d, rounded to depth_step_m (OAK-D gives uint16 mm)
@@ -74,7 +75,8 @@ def occlusion_shadow(disp: np.ndarray, side: int = 1) -> np.ndarray:
     """(H,W) bool: pixels the second camera cannot see.
 
     With the second camera at +x, pixel u is seen there at x = u - d(u); it is
-    hidden when some pixel u' > u lands at or left of it: x(u) > min_{u'>u} x(u').
+    hidden when some pixel u' > u lands at or left of it: x(u) > min_{u'>u} x(u'),
+    and outside that camera's image when x < -0.5 (the left border strip).
     """
     d = np.asarray(disp, dtype=np.float64)
     if side < 0:
@@ -85,7 +87,7 @@ def occlusion_shadow(disp: np.ndarray, side: int = 1) -> np.ndarray:
     runmin = np.minimum.accumulate(rev, axis=1)[:, ::-1]  # min over u' >= u
     after = np.full_like(x, np.inf)
     after[:, :-1] = runmin[:, 1:]                          # min over u' > u
-    return (x > after + 1e-6) & (d > 0)
+    return ((x > after + 1e-6) | (x < -0.5)) & (d > 0)
 
 
 def discontinuities(depth: np.ndarray, rel_jump: float) -> np.ndarray:

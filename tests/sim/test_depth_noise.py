@@ -55,9 +55,13 @@ def test_occlusion_shadow_band_width():
     shadow = occlusion_shadow(d, side=1)
     width = f * B * (1 / 0.5 - 1 / 2.0)  # 49.6 px
     row = np.nonzero(shadow[5])[0]
+    border = int(np.ceil(f * B / 2.0 - 0.5))  # left strip the second camera never sees
+    assert (row[:border] == np.arange(border)).all()
+    row = row[border:]
     assert row.max() == 149 and abs(len(row) - width) <= 1
     assert not shadow[:, 150:].any()
     right = np.nonzero(occlusion_shadow(d, side=-1)[5])[0]
+    right = right[right < 300 - border]
     assert right.min() == 200 and abs(len(right) - width) <= 1
 
 
@@ -87,7 +91,7 @@ def test_quantisation_steps_and_mm_output():
     assert (out > 0).all()
     disp = p.focal_at(640) * p.baseline_m / out.astype(np.float64)
     np.testing.assert_allclose(disp * 8, np.round(disp * 8), atol=1e-3)
-    mm = apply_stereo_noise(z, np.random.default_rng(0), StereoNoise(subpixel_sigma_px=0.0, edge_drop_prob=0, dropout_prob=0))
+    mm = apply_stereo_noise(z, np.random.default_rng(0), StereoNoise(subpixel_sigma_px=0.0, edge_drop_prob=0, dropout_prob=0, shadow=False))
     assert (mm > 0).mean() > 0.95
     np.testing.assert_allclose(mm[mm > 0] * 1000, np.round(mm[mm > 0] * 1000), atol=1e-3)
 

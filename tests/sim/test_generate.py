@@ -38,7 +38,7 @@ def test_cluttered_scene_round_trip(tmp_path):
         assert g.visib_fract == pytest.approx(vis.sum() / full.sum(), abs=1e-6)
         clean = cv2.imread(str(out / "000001" / "depth_clean" / f"{f.im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
         ok = (f.depth_raw > 0) & (clean > 0)
-        assert ok.mean() > 0.5
+        assert ok.sum() > 0.3 * (clean > 0).sum()  # holes: border strip, shadows, edges at 160x120
         assert np.median(np.abs(f.depth_raw[ok].astype(int) - clean[ok])) <= 5  # mm
     gt_info = json.loads((out / "000001" / "scene_gt_info.json").read_text())
     assert gt_info["0"][0]["px_count_valid"] <= gt_info["0"][0]["px_count_all"]
