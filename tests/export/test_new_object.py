@@ -1,0 +1,28 @@
+"""End to end: a mesh file -> rendered frames -> training -> ONNX -> INT8 + gate -> verified bundle."""
+import json
+
+import pytest
+
+pytest.importorskip("torch", reason="torch (the train extra) is not installed")
+pytest.importorskip("pybullet", reason="pybullet (the renderer) is not installed")
+trimesh = pytest.importorskip("trimesh", reason="trimesh is not installed")
+
+from edge.bundle import load_bundle  # noqa: E402
+from export import new_object, verify  # noqa: E402
+
+
+@pytest.mark.slow
+def test_new_object_end_to_end(tmp_path, capsys):
+    mesh = tmp_path / "box.ply"
+    trimesh.creation.box(extents=(0.06, 0.04, 0.03)).export(str(mesh))
+    out = tmp_path / "bundle"
+    rc = new_object.main(["--mesh", str(mesh), "--name", "box", "--obj-id", "5", "--out", str(out),
+                          "--work", str(tmp_path / "work"), "--frames", "10", "--epochs", "1", "--batch", "4",
+                          "--crop", "64", "--width", "0.125", "--shared"])
+    assert rc == 0
+    b = load_bundle(out)
+    assert b.name == "box" and b.obj_id == 5 and abs(b.diameter - 0.0781) < 1e-3
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["training"]["data"]["count"] == 10 and m["input"]["resize"] == {"width": 320, "height": 240}
+    assert verify.main([str(out)]) == 0
+    assert "OK" in capsys.readouterr().out
