@@ -154,8 +154,22 @@ def _read_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(im[:, :, ::-1])
 
 
+# pybullet refuses visual meshes above 2^17 vertices; keep baked meshes well below.
+MAX_RENDER_VERTICES = 120_000
+
+
 def _bake_face_colours(vertices, faces, face_rgb):
-    """Per-face colours -> (vertices, faces, uv, texture): one texel per face, 3 vertices per face."""
+    """Per-face colours -> (vertices, faces, uv, texture): one texel per face, 3 vertices per face.
+
+    Meshes with more than MAX_RENDER_VERTICES / 3 faces are first simplified by vertex
+    clustering (render geometry only; the model's own vertices stay as loaded)."""
+    voxel = float(np.ptp(vertices, axis=0).max()) / 1000.0
+    while 3 * len(faces) > MAX_RENDER_VERTICES:
+        v2, f2, idx = cluster_vertices(vertices, faces, voxel, return_face_index=True)
+        if 3 * len(f2) <= MAX_RENDER_VERTICES:
+            vertices, faces, face_rgb = v2, f2, face_rgb[idx]
+            break
+        voxel *= 1.25
     nf = len(faces)
     side = int(np.ceil(np.sqrt(nf)))
     tex = np.zeros((side * side, 3), np.uint8)
@@ -298,8 +312,11 @@ def load_distractor(kind: str, ref: str, voxel: float = 0.004) -> MeshObject:
     return obj
 
 
-def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex-clustering simplification: merge vertices sharing a voxel, drop degenerate faces."""
+def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, voxel: float,
+                     return_face_index: bool = False):
+    """Vertex-clustering simplification: merge vertices sharing a voxel, drop degenerate faces.
+
+    Returns (vertices (M,3) float32, faces (G,3) int32[, index (G,) of each kept face in `faces`])."""
     q = np.floor(vertices / voxel).astype(np.int64)
     _, inv = np.unique(q, axis=0, return_inverse=True)
     inv = inv.ravel()
@@ -308,12 +325,15 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, voxel: float) -> t
     np.add.at(v, inv, vertices)
     v /= np.bincount(inv, minlength=n)[:, None]
     f = inv[faces]
-    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
-    f = np.unique(f, axis=0)
+    keep = np.nonzero((f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2]))[0]
+    _, first = np.unique(f[keep], axis=0, return_index=True)
+    keep = keep[np.sort(first)]
+    f = f[keep]
     used = np.unique(f)
     remap = np.full(n, -1, np.int64)
     remap[used] = np.arange(len(used))
-    return v[used].astype(np.float32), remap[f].astype(np.int32)
+    out = (v[used].astype(np.float32), remap[f].astype(np.int32))
+    return out + (keep,) if return_face_index else out
 
 
 # --- BOP models/ -------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from .camera import gl_projection, gl_view, linearize_depth, to_bullet
-from .objects import MeshObject, render_mesh
+from .objects import MAX_RENDER_VERTICES, MeshObject, cluster_vertices, render_mesh
 
 
 @dataclass(frozen=True)
@@ -89,14 +89,26 @@ class Renderer:
             v, f, uv, _ = render_mesh(obj)
             import trimesh
 
+            if len(v) > MAX_RENDER_VERTICES:
+                if uv is not None:
+                    raise ValueError(f"mesh {obj.name}: {len(v)} UV vertices; pybullet renders at most "
+                                     f"{MAX_RENDER_VERTICES}: decimate it first")
+                voxel = float(np.ptp(v, axis=0).max()) / 1000.0
+                while len(v) > MAX_RENDER_VERTICES:  # render geometry only; the model stays as loaded
+                    v, f = cluster_vertices(v, f, voxel)
+                    voxel *= 1.25
+
             normals = trimesh.Trimesh(v, f, process=False).vertex_normals
             kw = {}
             if uv is not None:
                 kw["uvs"] = uv.astype(np.float64).tolist()
-            vs = pb.createVisualShape(pb.GEOM_MESH, vertices=v.astype(np.float64).tolist(),
-                                      indices=f.astype(np.int32).ravel().tolist(),
-                                      normals=normals.tolist(), meshScale=[1, 1, 1],
-                                      physicsClientId=self.cid, **kw)
+            try:
+                vs = pb.createVisualShape(pb.GEOM_MESH, vertices=v.astype(np.float64).tolist(),
+                                          indices=f.astype(np.int32).ravel().tolist(),
+                                          normals=normals.tolist(), meshScale=[1, 1, 1],
+                                          physicsClientId=self.cid, **kw)
+            except Exception as e:
+                raise RuntimeError(f"pybullet refused mesh {obj.name} ({len(v)} vertices): {e}") from e
             if vs < 0:
                 raise RuntimeError(f"pybullet refused mesh {obj.name} ({len(v)} vertices)")
             self._visual[key] = vs

@@ -74,3 +74,26 @@ def test_distractors_load():
     for kind, ref in (cat[0], [c for c in cat if c[0] == "urdf"][0]):
         d = load_distractor(kind, ref)
         assert 0.01 < d.diameter < 0.6 and len(d.faces) > 0
+
+
+def test_huge_meshes_still_render(tmp_path, small_K):
+    """pybullet refuses > 2^17 vertices: a dense vertex-coloured mesh (baked to 3 vertices per face)
+    gets a simplified render mesh; the model's own vertices stay as loaded."""
+    import trimesh
+
+    from export.sim.objects import MAX_RENDER_VERTICES
+    from export.sim.render import Renderer
+
+    from .helpers import iou, projected_silhouette
+
+    m = trimesh.creation.icosphere(subdivisions=6, radius=50.0)  # 40962 vertices, 81920 faces, mm
+    m.visual.vertex_colors = np.tile([[200, 30, 30, 255]], (len(m.vertices), 1))
+    m.visual.vertex_colors[::2] = [30, 30, 200, 255]
+    m.export(tmp_path / "coloured.ply")
+    o = load_mesh_object(tmp_path / "coloured.ply", scale=0.001)
+    assert len(o.vertices) == 40962 and len(o.render_mesh[0]) <= MAX_RENDER_VERTICES
+    with Renderer(160, 120, small_K) as r:
+        b = r.add(o, np.eye(3), [0.0, 0.0, 0.4])
+        mask = r.render(np.eye(3), np.zeros(3)).seg == b
+    sil = projected_silhouette(o.vertices, o.faces, np.eye(3), np.array([0, 0, 0.4]), small_K, (120, 160))
+    assert iou(mask, sil) > 0.95
