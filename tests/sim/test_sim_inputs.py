@@ -49,3 +49,23 @@ def test_scene_within_spec(scene, visib, model):
         sil = projected_silhouette(model.vertices, model.faces, g.R, g.t, f.K, (480, 640))
         assert iou(sil, f.mask(0)) > 0.99
         assert not (f.mask_visib(0) & ~f.mask(0)).any()
+
+
+@pytest.mark.parametrize("scene_id, n", [(1, 2), (2, 1)])
+def test_first_frames_regenerate_bit_for_bit(tmp_path, scene_id, n):
+    """The preset's first frames (frames come from one sequential generator) equal the committed bytes."""
+    import json
+
+    from export.sim.camera import default_K
+    from export.sim.generate import SIM_INPUTS, write_table_scene
+    from export.sim.objects import duck
+
+    spec = SIM_INPUTS[scene_id]
+    d = write_table_scene(tmp_path, scene_id, duck(), n, spec["seed"], spec["config"], default_K(640, 480),
+                          640, 480, progress=False)
+    ref = ROOT / f"{scene_id:06d}"
+    for im in range(n):
+        for rel in (f"rgb/{im:06d}.png", f"depth/{im:06d}.png", f"mask_visib/{im:06d}_000000.png"):
+            assert (d / rel).read_bytes() == (ref / rel).read_bytes(), rel
+        for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"):
+            assert json.loads((d / name).read_text())[str(im)] == json.loads((ref / name).read_text())[str(im)]
