@@ -226,8 +226,9 @@ def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
     if "count" in mp and mp["count"] != len(pts):
         raise BundleError(f"model points: manifest says {mp['count']} points, file has {len(pts)}")
     pts = pts.astype(np.float32)
+    # bounding-box diagonal: diameter <= diagonal <= sqrt(3) * diameter for any point set
     extent = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    if not (0.3 * diameter <= extent <= 1.05 * diameter + 1e-6):
+    if not (0.3 * diameter <= extent <= 1.75 * diameter + 1e-6):
         raise BundleError(f"model points span {extent * 1000:.1f} mm, inconsistent with diameter "
                           f"{diameter * 1000:.1f} mm (units?)")
 
