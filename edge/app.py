@@ -213,6 +213,14 @@ def load_extrinsic(path: str | None) -> np.ndarray | None:
     return T
 
 
+def stopped(stop) -> bool:
+    """stop: None, a threading.Event, or anything with a truth value (edge.app.StopFlag)."""
+    if stop is None:
+        return False
+    is_set = getattr(stop, "is_set", None)
+    return bool(is_set()) if callable(is_set) else bool(stop)
+
+
 class StopFlag:
     """Set by Ctrl-C or SIGTERM; the loops poll it and stop cleanly."""
 
@@ -262,27 +270,41 @@ def run_main(argv: list[str]) -> int:
         return 3
     serial = SerialOut(a.serial, a.baudrate, extrinsic) if a.serial else None
     summary = Summary(bundles)
+    show = None if a.quiet else (lambda f, rs: print(format_results(f.seq, rs), flush=True))
+    rc = 0
     try:
         with source:
-            for frame in source.frames(stop):
-                t0 = time.perf_counter()
-                results = estimator.estimate(frame.rgb, frame.depth_m(), frame.K)
-                summary.add(results, frame.read_s, time.perf_counter() - t0)
-                if serial:
-                    serial.submit(results, frame.seq, frame.capture_s)
-                if not a.quiet:
-                    print(format_results(frame.seq, results), flush=True)
-                if a.frames and summary.frames >= a.frames:
-                    break
+            live_loop(source.frames(stop), estimator, summary, serial, show, a.frames)
     except oak.OakError as e:
         print(f"rcvpose-edge run: {e}", file=sys.stderr)
-        return 3
+        rc = 3
     finally:
         if serial:
             serial.close()
         summary.finish()
     summary.print()
-    return 0
+    return rc
+
+
+def live_loop(frames, estimator, summary: Summary, serial: SerialOut | None = None, on_frame=None,
+              limit: int = 0) -> Summary:
+    """frames (LiveFrame iterator) -> estimator -> summary, serial, on_frame(frame, results).
+
+    The estimator never raises for a bad frame; the loop ends when frames ends
+    (stop flag, OakError from the source) or after limit frames.
+    """
+    estimator.warm_up()
+    for frame in frames:
+        t0 = time.perf_counter()
+        results = estimator.estimate(frame.rgb, frame.depth_m(), frame.K)
+        summary.add(results, frame.read_s, time.perf_counter() - t0)
+        if serial:
+            serial.submit(results, frame.seq, frame.capture_s)
+        if on_frame:
+            on_frame(frame, results)
+        if limit and summary.frames >= limit:
+            break
+    return summary
 
 
 def format_results(seq: int, results: list[PoseResult]) -> str:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.app import SerialOut, StopFlag, Summary, load_bundles, load_extrinsic
+from edge.app import SerialOut, StopFlag, Summary, load_bundles, load_extrinsic, stopped
 from edge.bundle import Bundle, BundleError
 from edge.estimator import Estimator, EstimatorConfig, PoseResult
 
@@ -82,7 +82,7 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
     try:
         for scene in scenes:
             it = iter(read_scene(scene))
-            while not (stop is not None and stop):
+            while not stopped(stop):
                 t_read = time.perf_counter()
                 captured = time.monotonic()
                 try:

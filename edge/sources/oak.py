@@ -24,6 +24,8 @@ from dataclasses import dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from edge.app import stopped  # noqa: E402
+
 RGB_STREAM, DEPTH_STREAM = "rgb", "depth"
 STEREO_SIZE = (640, 400)
 NO_FRAME_TIMEOUT_S = 5.0
@@ -238,7 +240,7 @@ class OakSource:
         A group that cannot be converted is counted in bad_groups and skipped.
         """
         last = time.perf_counter()
-        while not (stop is not None and stop):
+        while not stopped(stop):
             if not self.pipeline.isRunning():
                 raise OakError("the pipeline stopped (device disconnected?)")
             try:

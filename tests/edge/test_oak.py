@@ -104,3 +104,36 @@ def test_run_without_a_camera_fails_clearly_and_fast(tmp_path, bundle):
     assert p.returncode == 3, p.stderr
     assert "no OAK camera found" in p.stderr
     assert time.perf_counter() - t0 < 20
+
+
+def test_live_loop_streams_poses_to_the_controller(bundle):
+    """Host-only pipeline -> estimator -> PoseStreamer -> pty -> C decoder, as `run` does."""
+    pty_link = pytest.importorskip("firmware_bridge.pty_link")
+    if not pty_link.DECODER_PATH.exists():
+        pytest.skip("C pose_decoder not built (make c)")
+    import threading
+
+    from edge.app import SerialOut, Summary, live_loop
+
+    rgb, depth, _ = synth.render([BOX])
+    est = Estimator([bundle], EstimatorConfig(threads=1))
+    src = oak.OakSource.host_only(synth.K_DEFAULT, no_frame_timeout_s=1.0)
+    stop = threading.Event()
+
+    def camera():  # a 15 fps camera in its own thread
+        for seq in range(4):
+            src.send(seq, 50.0 + seq / 15, rgb, depth)
+            time.sleep(1 / 15)
+
+    with pty_link.PtyLink() as link, src:
+        serial = SerialOut(link.port)
+        cam = threading.Thread(target=camera)
+        cam.start()
+        s = live_loop(src.frames(stop), est, Summary([bundle]), serial, limit=3)
+        cam.join()
+        serial.close()
+        got = link.wait_for(lambda m: m["type"] == "POSE", 3, timeout=5)
+    assert s.frames == 3 and s.statuses["ok"] == 3
+    assert len(got) == 3 and all(m["obj_id"] == 1 and m["status"] == 0 for m in got)
+    np.testing.assert_allclose(got[0]["t"], BOX.t, atol=0.003)
+    assert [m["frame_seq"] for m in got] == sorted(m["frame_seq"] for m in got)

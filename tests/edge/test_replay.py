@@ -112,3 +112,26 @@ def test_cli_refuses_a_bad_bundle_before_start(scene, bundle_dir, tmp_path):
     assert p.returncode == 2
     assert "refusing bundle" in p.stderr and "radius_scale" in p.stderr
     assert p.stdout.strip() == ""  # no frame was processed
+
+
+def test_sigterm_stops_replay_cleanly_with_a_summary(tmp_path, bundle_dir):
+    import signal
+
+    scene = write_scene(tmp_path / "000003", n=3)
+    # a split folder with the same scene many times: long enough to interrupt
+    split = tmp_path / "split"
+    split.mkdir()
+    for i in range(40):
+        (split / f"{i:06d}").symlink_to(scene, target_is_directory=True)
+    env = dict(os.environ, DEPTHAI_PROTOCOL="usb", DEPTHAI_TELEMETRY="0")
+    p = subprocess.Popen([sys.executable, "-m", "edge.cli", "replay", str(split), "--bundle", str(bundle_dir),
+                          "--no-progress", "--per-frame", "--icp", "--results", str(tmp_path / "r.csv")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    first = p.stdout.readline()  # the first frame is done
+    assert first.startswith("frame "), first + p.stderr.read()
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    d = json.loads(out.strip().splitlines()[-1])
+    assert 1 <= d["frames"] < 120
+    assert len(read_results(tmp_path / "r.csv")) == d["statuses"]["ok"]  # every estimate was written
