@@ -10,7 +10,7 @@ import pytest
 
 from edge import metrics
 from edge import synthetic as synth
-from edge.bundle import BundleError, load_bundle
+from edge.bundle import load_bundle
 from edge.estimator import OK, Estimator, EstimatorConfig
 from edge.replay import DEMO_SCENES, replay
 
@@ -47,22 +47,13 @@ def duck_points():
     return np.asarray(pts, np.float32) / 1000.0, info["diameter"] / 1000.0
 
 
-def _load(root):
-    try:
-        return load_bundle(root)
-    except BundleError as e:
-        if "model points span" in str(e):  # bbox diagonal vs diameter: the duck's is 1.32x
-            pytest.xfail(f"edge/bundle.py refuses the duck's model points: {e}")
-        raise
-
-
 @pytest.mark.parametrize("scene, im_id", [("000001", 0), ("000002", 3), ("000002", 10)])
 def test_baked_bundle_recovers_the_recorded_pose(tmp_path, duck_points, scene, im_id):
     pts, diameter = duck_points
     frame = next(iter(bop.read_scene(DEMO_SCENES / scene, im_ids=[im_id])))
     assert isinstance(frame, bop.Frame), frame
     gi = next(i for i, g in enumerate(frame.gt) if g.obj_id == 1)
-    b = _load(synth.bake_bundle_from_frame(tmp_path / "b", frame, gi, pts, diameter, 1, "duck", resize=(320, 240)))
+    b = load_bundle(synth.bake_bundle_from_frame(tmp_path / "b", frame, gi, pts, diameter, 1, "duck", resize=(320, 240)))
     est = Estimator([b], EstimatorConfig(threads=1, icp=True))
     (r,) = est.estimate(frame.rgb, frame.depth_m(), frame.K)
     assert r.status == OK, r.reason
@@ -73,7 +64,7 @@ def test_baked_bundle_recovers_the_recorded_pose(tmp_path, duck_points, scene, i
 def test_replay_counts_every_recorded_frame(tmp_path, duck_points):
     pts, diameter = duck_points
     frame = next(iter(bop.read_scene(DEMO_SCENES / "000001", im_ids=[0])))
-    b = _load(synth.bake_bundle_from_frame(tmp_path / "b", frame, 0, pts, diameter, 1, "duck"))
+    b = load_bundle(synth.bake_bundle_from_frame(tmp_path / "b", frame, 0, pts, diameter, 1, "duck"))
     d = replay([DEMO_SCENES / "000001"], Estimator([b], EstimatorConfig(threads=1)), progress=False,
                limit=6).as_dict()
     assert d["frames"] == 6 and d["errors"] == 0 and d["targets"] == 6
