@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numba
 import numpy as np
 
@@ -71,8 +72,10 @@ class EstimatorConfig:
     min_confidence: float = 0.3
     inlier_distance: float = 0.01  # metres, for the confidence
     voxel_size: float = 0.005
-    icp_points: int = 1500
-    icp_iterations: int = 15
+    icp_points: int = 800
+    icp_iterations: int = 12
+    icp_max_distance: float = 0.1  # first pair threshold, fraction of the diameter
+    icp_dilate_px: int = 8  # segmentation dilation at 640 px width
     providers: list[str] | None = None
 
 
@@ -180,8 +183,10 @@ class Estimator:
         scene_kps = np.zeros((3, 3))
         scores = np.zeros(3)
         all_points = []
+        masks = []
         for o in outputs:
             mask = o.seg > b.seg_threshold
+            masks.append(mask)
             points, pixels = geometry.backproject(depth_small, Ks, mask)
             res.n_points = max(res.n_points, len(points))
             if len(points) < cfg.min_points:
@@ -203,16 +208,11 @@ class Estimator:
         tm["horn"] = t4 - t3
 
         tm["icp"] = 0.0
+        pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         if cfg.icp:
-            scene = self._icp_scene(depth_m, K, R, t, b)
-            if len(scene) >= cfg.min_points:
-                r = icp.refine(scene, obj.surface, R, t, max_distance=0.2 * b.diameter,
-                               iterations=cfg.icp_iterations)
-                if r.converged or r.inlier_fraction > 0:
-                    R, t, res.icp_applied = r.R, r.t, True
+            R, t, res.icp_applied = self._refine(obj, depth_m, K, masks, hw, pts, R, t)
             tm["icp"] = time.perf_counter() - t4
 
-        pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         res.R, res.t = R, t
         res.confidence = surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance)
         if res.confidence < cfg.min_confidence:
@@ -222,25 +222,44 @@ class Estimator:
             res.status = OK
         return res
 
-    def _icp_scene(self, depth_m, K, R, t, b: Bundle) -> np.ndarray:
-        """Full-resolution depth points inside the projected model's box, near its depth."""
-        model_cam = geometry.transform(b.model_points, R, t)
-        if np.any(model_cam[:, 2] <= 0):
-            return np.zeros((0, 3), np.float32)
-        uv = geometry.project(model_cam, K)
+    def _refine(self, obj: ObjectModel, depth_m, K, masks, hw, seg_points, R, t):
+        """ICP on the depth pixels around the segmented object; kept only when the
+        segmented points fit the model better afterwards (no ground truth)."""
+        cfg, b = self.config, obj.bundle
+        scene = self._icp_scene(depth_m, K, masks, hw, R, t, b)
+        if len(scene) < cfg.min_points:
+            return R, t, False
+        r = icp.refine(scene, obj.surface, R, t, max_distance=cfg.icp_max_distance * b.diameter,
+                       iterations=cfg.icp_iterations)
+        if not np.isfinite(r.rms) or np.linalg.norm(r.t - t) > 0.25 * b.diameter:
+            return R, t, False
+        before = fit_residual(seg_points, obj.surface, R, t)
+        after = fit_residual(seg_points, obj.surface, r.R, r.t)
+        return (r.R, r.t, True) if after <= before else (R, t, False)
+
+    def _icp_scene(self, depth_m, K, masks, hw, R, t, b: Bundle) -> np.ndarray:
+        """Full-resolution depth points in the dilated segmentation, near the posed model's depth."""
         H, W = depth_m.shape
-        margin = 4
-        u0, v0 = np.floor(uv.min(0)).astype(int) - margin
-        u1, v1 = np.ceil(uv.max(0)).astype(int) + margin
-        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
-        if u1 <= u0 or v1 <= v0:
-            return np.zeros((0, 3), np.float32)
-        roi = np.zeros_like(depth_m, dtype=bool)
-        roi[v0:v1, u0:u1] = True
-        zmin, zmax = model_cam[:, 2].min() - 0.5 * b.diameter, model_cam[:, 2].max() + 0.5 * b.diameter
-        roi &= (depth_m > zmin) & (depth_m < zmax)
+        seg = np.zeros(hw, np.uint8)
+        for m in masks:
+            seg |= m.astype(np.uint8)
+        seg = cv2.resize(seg, (W, H), interpolation=cv2.INTER_NEAREST)
+        r = max(1, int(round(self.config.icp_dilate_px * W / 640)))
+        seg = cv2.dilate(seg, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+        zc = float((R @ b.model_points.mean(0) + t)[2])
+        roi = seg & (depth_m > zc - b.diameter) & (depth_m < zc + b.diameter)
         pts, _ = geometry.backproject(depth_m, K, roi)
         return pts[_subsample(len(pts), self.config.icp_points)]
+
+
+def fit_residual(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,
+                 keep: float = 0.8) -> float:
+    """Trimmed mean distance (the best `keep` fraction) of camera-frame points to the posed model points."""
+    if len(points) == 0:
+        return float("inf")
+    d, _ = surface.tree.query((np.asarray(points, np.float64) - t) @ R)
+    d = np.sort(d)[:max(1, int(keep * len(d)))]
+    return float(d.mean())
 
 
 def surface_agreement(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,

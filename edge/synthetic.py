@@ -104,15 +104,20 @@ def keypoints_of(extent: np.ndarray = EXTENT) -> np.ndarray:
 
 
 def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarray,
-               resize=(160, 120), size=(FRAME_W, FRAME_H), radius_scale: float = 0.1):
-    """seg (h,w) in {0,1} and radius (3,h,w) in radius units on the output grid."""
+               resize=(160, 120), size=(FRAME_W, FRAME_H), radius_scale: float = 0.1, kp_pose=None):
+    """seg (h,w) in {0,1} and radius (3,h,w) in radius units on the output grid.
+
+    kp_pose: (R, t) placing the keypoints (default: the box's own pose); another
+    pose gives radius maps of a biased network, for ICP tests.
+    """
     (w, h), (W, H) = resize, size
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
     u = (uu + 0.5) * W / w - 0.5
     v = (vv + 0.5) * H / h - 0.5
     _, hit, pts = raycast(boxes, K, u, v)
     bx = boxes[which]
-    kp_cam = keypoints @ bx.R.T + bx.t
+    R, t = kp_pose if kp_pose is not None else (bx.R, bx.t)
+    kp_cam = keypoints @ np.asarray(R).T + np.asarray(t)
     seg = (hit == which).astype(np.float32)
     radius = np.stack([np.linalg.norm(pts - kp, axis=-1) for kp in kp_cam]) / radius_scale
     return seg, radius.astype(np.float32)
@@ -147,7 +152,7 @@ def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(12
 
 
 def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
-                shared: bool = True, obj_id: int | None = None, name: str = "box") -> Path:
+                shared: bool = True, obj_id: int | None = None, name: str = "box", kp_pose=None) -> Path:
     """Write a verified tiny bundle for boxes[which] into out; returns out."""
     boxes = boxes or [Box(EXTENT, R_DEFAULT, T_DEFAULT)]
     bx = boxes[which]
@@ -155,7 +160,7 @@ def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np
     out.mkdir(parents=True, exist_ok=True)
     pts = box_points(bx.extent)
     kps = keypoints_of(bx.extent)
-    seg, radius = baked_maps(boxes, which, K, kps)
+    seg, radius = baked_maps(boxes, which, K, kps, kp_pose=kp_pose)
     nets = []
     groups = [[0, 1, 2]] if shared else [[0], [1], [2]]
     for i, g in enumerate(groups):

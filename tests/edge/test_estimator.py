@@ -108,3 +108,16 @@ def test_depth_that_disagrees_with_the_nets_is_low_confidence(estimator, scene):
     (r,) = estimator.estimate(rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
     assert r.status == LOW_CONFIDENCE, (r.status, r.reason)
     assert r.confidence < 0.3 and r.has_pose
+
+
+def test_icp_corrects_a_biased_network(tmp_path, scene):
+    # radius maps made for a pose 6 mm and ~2 degrees off: the voted pose inherits the bias
+    R_b = synth.rotation(0.03, -0.02, 0.02) @ BOX.R
+    t_b = BOX.t + np.array([0.004, -0.003, 0.003])
+    b = load_bundle(synth.make_bundle(tmp_path / "biased", kp_pose=(R_b, t_b)))
+    (plain,) = Estimator([b], EstimatorConfig(threads=1)).estimate(*scene, synth.K_DEFAULT)
+    (refined,) = Estimator([b], EstimatorConfig(threads=1, icp=True)).estimate(*scene, synth.K_DEFAULT)
+    assert plain.status == OK and refined.status == OK and refined.icp_applied
+    e_plain, e_ref = _add(plain, b), _add(refined, b)
+    assert e_plain > 0.004
+    assert e_ref < 0.3 * e_plain and e_ref < 0.002, (e_plain, e_ref)
