@@ -22,6 +22,7 @@ import datetime  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from edge.app import stopped  # noqa: E402
@@ -100,7 +101,11 @@ def frame_from_group(group, K_fallback: np.ndarray | None = None) -> LiveFrame:
     if d.dtype != np.uint16 or d.ndim != 2:
         raise OakError(f"depth frame is {d.dtype} {d.shape}, expected uint16 (H,W)")
     if d.shape != bgr.shape[:2]:
-        raise OakError(f"depth {d.shape} not aligned to colour {bgr.shape[:2]}")
+        (h, w), (H, W) = d.shape, bgr.shape[:2]
+        if abs(w * H - h * W) > 0.01 * w * H:
+            raise OakError(f"depth {d.shape} not aligned to colour {bgr.shape[:2]}")
+        # aligned but scaled (StereoDepth output size): nearest keeps depths unmixed
+        d = cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST)
     K = intrinsics_from_frame(colour)
     if K is None:
         K = K_fallback
@@ -170,6 +175,7 @@ class OakSource:
                 colour.link(align.inputAlignTo)
                 align.outputAligned.link(sync.inputs[DEPTH_STREAM])
             else:
+                stereo.setOutputSize(W, H)  # RVC2 scales the aligned depth to the colour size
                 colour.link(stereo.inputAlignTo)
                 stereo.depth.link(sync.inputs[DEPTH_STREAM])
             colour.link(sync.inputs[RGB_STREAM])

@@ -137,3 +137,15 @@ def test_live_loop_streams_poses_to_the_controller(bundle):
     assert len(got) == 3 and all(m["obj_id"] == 1 and m["status"] == 0 for m in got)
     np.testing.assert_allclose(got[0]["t"], BOX.t, atol=0.003)
     assert [m["frame_seq"] for m in got] == sorted(m["frame_seq"] for m in got)
+
+
+def test_aligned_but_smaller_depth_is_scaled_to_the_colour_size(bundle):
+    rgb, depth, _ = synth.render([BOX])
+    src = oak.OakSource.host_only(synth.K_DEFAULT)
+    with src:
+        src.send(0, 60.0, rgb, depth[::2, ::2].copy())
+        f = src.next_frame(timeout_s=3.0)
+    assert f.depth_raw.shape == (480, 640)
+    np.testing.assert_array_equal(f.depth_raw[::2, ::2], depth[::2, ::2])
+    (r,) = Estimator([bundle], EstimatorConfig(threads=1)).estimate(f.rgb, f.depth_m(), f.K)
+    assert r.status == OK and metrics.add(r.R, r.t, BOX.R, BOX.t, bundle.model_points) < 0.02 * bundle.diameter
