@@ -24,6 +24,7 @@ from edge import geometry, horn, icp, voting
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
 
+# "vote" includes masking and back-projection (a few % of it)
 STAGES = ("preprocess", "infer", "vote", "horn", "icp")
 OK, NOT_FOUND, LOW_CONFIDENCE, ERROR = "ok", "not_found", "low_confidence", "error"
 
@@ -153,16 +154,20 @@ class Estimator:
         tensors: dict = {}  # bundles with the same input spec share the preprocessing
         out = []
         for obj in self.objects:
+            res = PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR)
             try:
-                out.append(self._estimate_one(obj, rgb, depth_m, K, tensors))
+                self._estimate_one(obj, rgb, depth_m, K, tensors, res)
             except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
-                out.append(PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR, f"{type(e).__name__}: {e}"))
+                res.status, res.reason = ERROR, f"{type(e).__name__}: {e}"
+                res.R = res.t = None
+            out.append(res)
         return out
 
-    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict) -> PoseResult:
+    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, res: PoseResult) -> PoseResult:
+        """Fills res (timings as each stage ends, so a failure keeps what was measured)."""
         b, cfg = obj.bundle, self.config
-        res = PoseResult(b.obj_id, b.name, ERROR)
         tm = res.timings
+        tm.update({st: 0.0 for st in STAGES})
         t0 = time.perf_counter()
         key = b.input
         if key not in tensors:
@@ -184,23 +189,24 @@ class Estimator:
         scores = np.zeros(3)
         all_points = []
         masks = []
-        for o in outputs:
-            mask = o.seg > b.seg_threshold
-            masks.append(mask)
-            points, pixels = geometry.backproject(depth_small, Ks, mask)
-            res.n_points = max(res.n_points, len(points))
-            if len(points) < cfg.min_points:
-                tm["vote"] = time.perf_counter() - t2
-                res.status, res.reason = NOT_FOUND, f"{len(points)} segmented pixels with depth (< {cfg.min_points})"
-                return res
-            radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
-            sel = _subsample(len(points), cfg.max_points)
-            kp, sc = voting.vote_keypoints(points[sel], np.ascontiguousarray(radii[sel]), voxel_size=cfg.voxel_size)
-            scene_kps[list(o.keypoints)] = kp
-            scores[list(o.keypoints)] = sc
-            all_points.append(points)
+        try:
+            for o in outputs:
+                mask = o.seg > b.seg_threshold
+                masks.append(mask)
+                points, pixels = geometry.backproject(depth_small, Ks, mask)
+                res.n_points = max(res.n_points, len(points))
+                if len(points) < cfg.min_points:
+                    res.status, res.reason = NOT_FOUND, f"{len(points)} segmented pixels with depth (< {cfg.min_points})"
+                    return res
+                radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
+                sel = _subsample(len(points), cfg.max_points)
+                kp, sc = voting.vote_keypoints(points[sel], np.ascontiguousarray(radii[sel]), voxel_size=cfg.voxel_size)
+                scene_kps[list(o.keypoints)] = kp
+                scores[list(o.keypoints)] = sc
+                all_points.append(points)
+        finally:
+            tm["vote"] = time.perf_counter() - t2
         t3 = time.perf_counter()
-        tm["vote"] = t3 - t2
         res.keypoints, res.vote_scores = scene_kps, scores
 
         R, t = horn.absolute_orientation(b.keypoints, scene_kps)

@@ -58,12 +58,77 @@ def _count_frames(scenes: list[Path]) -> int:
     return n
 
 
+class _ReaderError:
+    def __init__(self, reason: str):
+        self.reason = reason
+
+
+def _items(scenes: list[Path], read_scene):
+    """Frames and FrameErrors of every scene; a scene the reader refuses becomes one _ReaderError."""
+    for scene in scenes:
+        try:
+            yield from read_scene(scene)
+        except Exception as e:  # noqa: BLE001 - a reader bug must not lose the run
+            yield _ReaderError(f"{scene}: {type(e).__name__}: {e}")
+
+
+class Prefetch:
+    """Iterate `items` in a daemon thread, up to `depth` ahead; next() returns None at the end."""
+
+    _END = object()
+
+    def __init__(self, items, depth: int = 2):
+        import queue
+        import threading
+
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(items,), name="replay-reader", daemon=True)
+        self._thread.start()
+
+    def _run(self, items) -> None:
+        import queue
+
+        try:
+            for it in items:
+                while not self._stop.is_set():
+                    try:
+                        self._q.put(it, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self._stop.is_set():
+                    return
+        finally:
+            while not self._stop.is_set():
+                try:
+                    self._q.put(self._END, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        it = self._q.get()
+        if it is self._END:
+            raise StopIteration
+        return it
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
 def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = None,
            overlays: str | None = None, serial: SerialOut | None = None, progress: bool = True,
-           limit: int = 0, stop: StopFlag | None = None, on_frame=None) -> Summary:
+           limit: int = 0, stop: StopFlag | None = None, on_frame=None, prefetch: int = 2) -> Summary:
     """Run the estimator over every frame of the scenes; returns the Summary.
 
     on_frame(frame, results, targets): optional callback per estimated frame.
+    prefetch: frames decoded ahead in a reader thread (0 = read inline); PNG
+    decoding releases the GIL, so it overlaps voting (one core).
     """
     from edge.sources.bop_scene import FrameError, read_scene
     from edge import overlay
@@ -79,57 +144,57 @@ def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = N
         bar = tqdm(total=_count_frames(scenes) or None, unit="frame", file=sys.stderr, dynamic_ncols=True,
                    leave=False)
     seq = 0
+    source = Prefetch(_items(scenes, read_scene), prefetch) if prefetch else _items(scenes, read_scene)
     try:
-        for scene in scenes:
-            it = iter(read_scene(scene))
-            while not stopped(stop):
-                t_read = time.perf_counter()
-                captured = time.monotonic()
-                try:
-                    item = next(it)
-                except StopIteration:
-                    break
-                except Exception as e:  # noqa: BLE001 - a reader bug must not lose the run
-                    summary.frame_error(f"reader: {type(e).__name__}: {e}")
-                    break
-                if isinstance(item, FrameError):
-                    summary.frame_error(f"{item.reason}")
-                    if bar is not None:
-                        bar.update(1)
-                    continue
-                frame = item
-                try:
-                    depth_m = frame.depth_m()
-                except Exception as e:  # noqa: BLE001
-                    summary.frame_error(f"depth: {e}")
-                    if bar is not None:
-                        bar.update(1)
-                    continue
-                t0 = time.perf_counter()
-                results = estimator.estimate(frame.rgb, depth_m, frame.K)
-                t1 = time.perf_counter()
-                targets = summary.add(results, t0 - t_read, t1 - t0, frame.gt if frame.gt else None)
-                seq += 1
-                if writer:
-                    for r in results:
-                        if r.has_pose:
-                            writer.add(frame.scene_id, frame.im_id, r.obj_id, r.confidence, r.R, r.t, t1 - t0)
-                if overlays:
-                    overlay.write(Path(overlays) / f"{frame.scene_id:06d}_{frame.im_id:06d}.png", frame.rgb,
-                                  frame.K, _overlay_poses(results, frame.gt, estimator.bundles))
-                if serial:
-                    serial.submit(results, seq, captured)
-                if on_frame:
-                    on_frame(frame, results, targets)
+        while not stopped(stop):
+            t_read = time.perf_counter()
+            captured = time.monotonic()
+            item = next(source, None)
+            if item is None:
+                break
+            if isinstance(item, _ReaderError):
+                summary.frame_error(f"reader: {item.reason}")
                 if bar is not None:
                     bar.update(1)
-                    d = summary.statuses
-                    bar.set_postfix(ok=d["ok"], err=summary.frame_errors, refresh=False)
-                if limit and summary.frames >= limit:
-                    break
+                continue
+            if isinstance(item, FrameError):
+                summary.frame_error(f"{item.reason}")
+                if bar is not None:
+                    bar.update(1)
+                continue
+            frame = item
+            try:
+                depth_m = frame.depth_m()
+            except Exception as e:  # noqa: BLE001
+                summary.frame_error(f"depth: {e}")
+                if bar is not None:
+                    bar.update(1)
+                continue
+            t0 = time.perf_counter()
+            results = estimator.estimate(frame.rgb, depth_m, frame.K)
+            t1 = time.perf_counter()
+            targets = summary.add(results, t0 - t_read, t1 - t0, frame.gt if frame.gt else None)
+            seq += 1
+            if writer:
+                for r in results:
+                    if r.has_pose:
+                        writer.add(frame.scene_id, frame.im_id, r.obj_id, r.confidence, r.R, r.t, t1 - t0)
+            if overlays:
+                overlay.write(Path(overlays) / f"{frame.scene_id:06d}_{frame.im_id:06d}.png", frame.rgb,
+                              frame.K, _overlay_poses(results, frame.gt, estimator.bundles))
+            if serial:
+                serial.submit(results, seq, captured)
+            if on_frame:
+                on_frame(frame, results, targets)
+            if bar is not None:
+                bar.update(1)
+                d = summary.statuses
+                bar.set_postfix(ok=d["ok"], err=summary.frame_errors, refresh=False)
             if limit and summary.frames >= limit:
                 break
     finally:
+        if isinstance(source, Prefetch):
+            source.close()
         summary.finish()
         if bar is not None:
             bar.close()
@@ -205,6 +270,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points)
     p.add_argument("--vote-threads", type=int, default=EstimatorConfig.vote_threads)
+    p.add_argument("--prefetch", type=int, default=2, help="frames decoded ahead in a reader thread (0 = inline)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
@@ -241,12 +307,12 @@ def _bench(a) -> int:
     shapes = set()
     sums = []
     for _ in range(a.repeat):
-        s = replay(scenes, estimator, progress=False, limit=a.limit,
+        s = replay(scenes, estimator, progress=False, limit=a.limit, prefetch=a.prefetch,
                    on_frame=lambda f, r, t: shapes.add(f.rgb.shape[:2]))
         sums.append(s.as_dict())
     best = max(sums, key=lambda d: d["fps"] or 0)
     print(f"frames {best['frames']} at {sorted(shapes)} (HxW), icp={a.icp}, threads={a.threads}, "
-          f"vote_threads={a.vote_threads}, "
+          f"vote_threads={a.vote_threads}, prefetch={a.prefetch}, "
           f"max_points={a.max_points}, best of {a.repeat}")
     for k, v in best["ms"].items():
         print(f"  {k:<10} {v:8.2f} ms/frame")
