@@ -173,6 +173,8 @@ class SerialOut:
         self.streamer = PoseStreamer(port, baudrate=baudrate, rate_hz=rate_hz, camera_to_base=camera_to_base)
         self.streamer.start()
         self.sent = 0
+        self.refused = 0
+        self.last_error: str | None = None
 
     def submit(self, results: list[PoseResult], frame_seq: int, capture_s: float | None = None) -> None:
         """capture_s: time.monotonic() at capture (latency = now - capture)."""
@@ -184,14 +186,19 @@ class SerialOut:
         lat_us = max(0, int((now - capture_s) * 1e6)) if capture_s is not None else 0
         for r in results:
             status = P.Status[r.status.upper()]
-            if r.has_pose:
-                msg = pose_from_rt(r.obj_id, r.R, r.t, status=status, confidence=min(max(r.confidence, 0.0), 1.0),
-                                   frame_seq=frame_seq & 0xFFFFFFFF, capture_ts_us=cap_us, latency_us=lat_us)
-            else:
-                msg = P.ObjectStatus(obj_id=r.obj_id, status=status, confidence=0.0,
-                                     frame_seq=frame_seq & 0xFFFFFFFF, capture_ts_us=cap_us)
-            if self.streamer.submit(msg):
-                self.sent += 1
+            try:
+                if r.has_pose:
+                    msg = pose_from_rt(r.obj_id, r.R, r.t, status=status,
+                                       confidence=min(max(r.confidence, 0.0), 1.0), frame_seq=frame_seq & 0xFFFFFFFF,
+                                       capture_ts_us=cap_us, latency_us=lat_us)
+                else:
+                    msg = P.ObjectStatus(obj_id=r.obj_id, status=status, confidence=0.0,
+                                         frame_seq=frame_seq & 0xFFFFFFFF, capture_ts_us=cap_us)
+                if self.streamer.submit(msg):
+                    self.sent += 1
+            except ValueError as e:  # a pose the codec refuses must not stop the loop
+                self.refused += 1
+                self.last_error = f"obj {r.obj_id}: {e}"
 
     def stats(self) -> dict:
         return self.streamer.stats()
