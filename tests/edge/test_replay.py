@@ -135,3 +135,23 @@ def test_sigterm_stops_replay_cleanly_with_a_summary(tmp_path, bundle_dir):
     d = json.loads(out.strip().splitlines()[-1])
     assert 1 <= d["frames"] < 120
     assert len(read_results(tmp_path / "r.csv")) == d["statuses"]["ok"]  # every estimate was written
+
+
+def test_cli_two_bundles_two_objects(tmp_path):
+    boxes = [synth.Box(synth.EXTENT, synth.R_DEFAULT, np.array([-0.07, 0.0, 0.55]), obj_id=1),
+             synth.Box(np.array([0.05, 0.05, 0.07]), synth.rotation(-0.3, 0.7, 1.0), np.array([0.08, 0.03, 0.6]),
+                       obj_id=2)]
+    rgb, depth, _ = synth.render(boxes)
+    w = bop.SceneWriter(tmp_path / "000004", 4)
+    for i in range(2):
+        w.add(i, rgb, depth, synth.K_DEFAULT, 1.0, gt=[bop.GroundTruth(b.obj_id, b.R, b.t) for b in boxes])
+    w.close()
+    dirs = [synth.make_bundle(tmp_path / f"b{i}", boxes, which=i) for i in range(2)]
+    p = _cli("replay", tmp_path / "000004", "--bundle", dirs[0], "--bundle", dirs[1], "--no-progress",
+             "--results", tmp_path / "r.csv", "--threads", "1")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout.strip().splitlines()[-1])
+    assert d["frames"] == 2 and d["statuses"]["ok"] == 4 and d["targets"] == 4 and d["add_accuracy"] == 1.0
+    rows = read_results(tmp_path / "r.csv")
+    assert sorted((r["im_id"], r["obj_id"]) for r in rows) == [(0, 1), (0, 2), (1, 1), (1, 2)]
+    assert {r["scene_id"] for r in rows} == {4}
