@@ -109,9 +109,9 @@ def check_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarr
 class ObjectModel:
     """A bundle with its sessions and what the estimator precomputes for it."""
 
-    def __init__(self, bundle: Bundle, cfg: EstimatorConfig):
+    def __init__(self, bundle: Bundle, cfg: EstimatorConfig, several: bool = False):
         self.bundle = bundle
-        self.networks = BundleNetworks(bundle, threads=cfg.threads, providers=cfg.providers)
+        self.networks = BundleNetworks(bundle, threads=cfg.threads, several=several, providers=cfg.providers)
         self.surface = icp.model_surface(bundle.model_points)
 
 
@@ -128,7 +128,9 @@ class Estimator:
         if not bundles:
             raise ValueError("need at least one bundle")
         self.config = config or EstimatorConfig()
-        self.objects = [ObjectModel(b, self.config) for b in bundles]
+        # more than one session in the process (per-keypoint nets or several objects): no spinning
+        several = sum(len(b.networks) for b in bundles) > 1
+        self.objects = [ObjectModel(b, self.config, several) for b in bundles]
 
     def warm_up(self) -> None:
         """Load the numba kernels and run each session once, so the first frame is not slow."""

@@ -76,3 +76,15 @@ def test_tampered_network_is_refused(tmp_path):
         load_bundle(root)
     m = json.loads((root / "manifest.json").read_text())
     assert m["networks"][0]["file"] == "kp0.onnx"
+
+
+def test_two_single_network_bundles_also_stop_spinning(tmp_path):
+    from edge.estimator import Estimator
+
+    bs = [load_bundle(synth.make_bundle(tmp_path / f"b{i}", obj_id=i + 1)) for i in range(2)]
+    est = Estimator(bs)
+    opts = [s.session.get_session_options() for o in est.objects for s in o.networks.sessions]
+    assert len(opts) == 2
+    assert all(o.get_session_config_entry("session.intra_op.allow_spinning") == "0" for o in opts)
+    single = Estimator(bs[:1]).objects[0].networks.sessions[0].session.get_session_options()
+    assert single.intra_op_num_threads == 2
