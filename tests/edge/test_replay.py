@@ -155,3 +155,13 @@ def test_cli_two_bundles_two_objects(tmp_path):
     rows = read_results(tmp_path / "r.csv")
     assert sorted((r["im_id"], r["obj_id"]) for r in rows) == [(0, 1), (0, 2), (1, 1), (1, 2)]
     assert {r["scene_id"] for r in rows} == {4}
+
+
+def test_bench_replay_reports_fps_and_stages(scene, bundle_dir):
+    p = _cli("bench", "replay", scene, "--bundle", bundle_dir, "--warmup", "1", "--repeat", "2", "--threads", "1")
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    d = json.loads(lines[-1])
+    assert d["bench"] == "replay" and d["frames"] == 4 and d["fps"] > 0
+    assert all(d["ms"][k] >= 0 for k in ("read", "preprocess", "infer", "vote", "horn", "icp", "total"))
+    assert any(line.strip().startswith("vote") and "ms/frame" in line for line in lines)
