@@ -149,3 +149,11 @@ def test_aligned_but_smaller_depth_is_scaled_to_the_colour_size(bundle):
     np.testing.assert_array_equal(f.depth_raw[::2, ::2], depth[::2, ::2])
     (r,) = Estimator([bundle], EstimatorConfig(threads=1)).estimate(f.rgb, f.depth_m(), f.K)
     assert r.status == OK and metrics.add(r.R, r.t, BOX.R, BOX.t, bundle.model_points) < 0.02 * bundle.diameter
+
+
+def test_record_without_a_camera_fails_clearly(tmp_path):
+    env = dict(os.environ, DEPTHAI_PROTOCOL="usb", DEPTHAI_TELEMETRY="0")
+    p = subprocess.run([sys.executable, "-m", "edge.cli", "record", str(tmp_path / "rec")],
+                       capture_output=True, text=True, env=env, timeout=60)
+    assert p.returncode == 3 and "no OAK camera found" in p.stderr
+    assert not (tmp_path / "rec").exists()  # nothing half-written
