@@ -5,6 +5,10 @@
 
 The radius term averages over the object pixels only (the paper), so crops
 with little object do not dilute it; w_r (default 1) weighs the two terms.
+L1 on a sigmoid has vanishing gradients once the output saturates; with a
+small object in the crop (1-5% of pixels) and Adam at 1e-3 the network
+collapsed here to "background everywhere" (constant outputs, dead ReLUs), so
+binary cross-entropy is offered for the segmentation term (seg_loss="bce").
 """
 from __future__ import annotations
 
@@ -16,6 +20,11 @@ def seg_l1(logit: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (torch.sigmoid(logit) - mask).abs().mean()
 
 
+def seg_bce(logit: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean binary cross-entropy of sigmoid(logit) vs mask (does not saturate like L1 on a sigmoid)."""
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit, mask)
+
+
 def radius_l1(radius: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Mean |radius - target| over valid pixels and channels; radius, target (N,k,H,W), valid (N,1,H,W)."""
     n = valid.sum() * radius.shape[1]
@@ -23,8 +32,12 @@ def radius_l1(radius: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -
 
 
 def rcvpose_loss(logit: torch.Tensor, radius: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
-                 valid: torch.Tensor, radius_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
-    """Total loss and its parts (floats) for logging."""
-    ls, lr = seg_l1(logit, mask), radius_l1(radius, target, valid)
+                 valid: torch.Tensor, radius_weight: float = 1.0, seg_loss: str = "l1"
+                 ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss and its parts (floats) for logging; seg_loss 'l1' (the paper) or 'bce'."""
+    if seg_loss not in ("l1", "bce"):
+        raise ValueError(f"seg_loss must be l1 or bce, got {seg_loss!r}")
+    ls = seg_l1(logit, mask) if seg_loss == "l1" else seg_bce(logit, mask)
+    lr = radius_l1(radius, target, valid)
     total = ls + radius_weight * lr
     return total, {"loss": float(total.detach()), "seg": float(ls.detach()), "radius": float(lr.detach())}

@@ -34,6 +34,7 @@ class TrainConfig:
     lr_decay_epochs: list = field(default_factory=list)  # step decay x gamma at these epochs
     gamma: float = 0.1
     radius_weight: float = 1.0
+    seg_loss: str = "bce"  # the paper uses "l1"; it collapsed here (see export.losses)
     object_fraction: float = 0.8
     crops_per_frame: int = 1  # crops per cached frame per epoch
     val_fraction: float = 0.05
@@ -150,7 +151,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
             img, mask, rad, valid = (torch.from_numpy(a).to(device) for a in
                                      sampler.batch(order[s * cfg.batch:(s + 1) * cfg.batch], rng))
             logit, pred = net.forward_logits(img)
-            loss, parts = rcvpose_loss(logit, pred, mask, rad, valid, cfg.radius_weight)
+            loss, parts = rcvpose_loss(logit, pred, mask, rad, valid, cfg.radius_weight, cfg.seg_loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -223,6 +224,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--lr-decay", type=int, nargs="*", default=[], help="epochs of x0.1 decay (default 70%%, 90%%)")
     p.add_argument("--crops-per-frame", type=int, default=d.crops_per_frame)
+    p.add_argument("--seg-loss", choices=("l1", "bce"), default=d.seg_loss)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
@@ -231,7 +233,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(a) -> tuple[TrainConfig, dict]:
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, crop=a.crop, lr=a.lr, lr_decay_epochs=list(a.lr_decay),
-                      crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads)
+                      crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads, seg_loss=a.seg_loss)
     return cfg, {"depth": a.depth, "width": a.width}
 
 

@@ -23,6 +23,17 @@ def test_losses_are_l1():
     assert float(total) == pytest.approx(1.5) and parts["radius"] == pytest.approx(0.5)
 
 
+def test_seg_bce_option():
+    logit = torch.tensor([[[[0.0, 2.0]]]])
+    mask = torch.tensor([[[[1.0, 0.0]]]])
+    r = torch.zeros(1, 1, 1, 2)
+    total, parts = rcvpose_loss(logit, r, mask, r, mask, seg_loss="bce")
+    want = (np.log(2) + np.log(1 + np.exp(2.0))) / 2  # -log(sigmoid(0)), -log(1 - sigmoid(2))
+    assert parts["seg"] == pytest.approx(want, rel=1e-5)
+    with pytest.raises(ValueError, match="seg_loss"):
+        rcvpose_loss(logit, r, mask, r, mask, seg_loss="dice")
+
+
 def test_training_loss_falls_and_resumes(work):
     cache = load_cache(work / "cache")
     kp = np.array([[0.06, 0.0, 0.0], [0.0, 0.06, 0.0], [0.0, 0.0, 0.06]])
