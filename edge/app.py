@@ -253,7 +253,7 @@ def run_main(argv: list[str]) -> int:
     p.add_argument("--extrinsic", help="JSON with the camera_to_base 4x4 transform (metres)")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
-    p.add_argument("--fps", type=float, default=15.0, help="camera frame rate")
+    p.add_argument("--fps", type=float, default=30.0, help="camera frame rate (newest frame wins)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--icp", action="store_true")
     p.add_argument("--frames", type=int, default=0, help="stop after this many frames (0 = until Ctrl-C)")
