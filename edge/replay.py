@@ -244,7 +244,11 @@ def main(argv: list[str]) -> int:
         from edge.app import format_results
 
         def on_frame(frame, results, targets):
-            print(format_results(frame.im_id, results), flush=True)
+            line = format_results(frame.im_id, results)
+            if targets:
+                line += "  | ADD(-S) " + ", ".join(f"{t.error * 1000:.1f} mm{' ok' if t.correct else ''}"
+                                                 for t in targets)
+            print(line, flush=True)
     try:
         summary = replay(scene_dirs(a.scene), estimator, a.results, a.overlays, serial,
                          progress=not a.no_progress, limit=a.limit, stop=StopFlag().install(), on_frame=on_frame)
