@@ -246,8 +246,9 @@ def main(argv: list[str]) -> int:
         def on_frame(frame, results, targets):
             line = format_results(frame.im_id, results)
             if targets:
-                line += "  | ADD(-S) " + ", ".join(f"{t.error * 1000:.1f} mm{' ok' if t.correct else ''}"
-                                                 for t in targets)
+                line += "  | ADD(-S) " + ", ".join(
+                    "miss" if t.error == float("inf") else f"{t.error * 1000:.1f} mm{' ok' if t.correct else ''}"
+                    for t in targets)
             print(line, flush=True)
     try:
         summary = replay(scene_dirs(a.scene), estimator, a.results, a.overlays, serial,
