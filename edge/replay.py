@@ -15,7 +15,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from edge.app import SerialOut, StopFlag, Summary, load_bundles, load_extrinsic, stopped
 from edge.bundle import Bundle, BundleError
 from edge.estimator import Estimator, EstimatorConfig, PoseResult
