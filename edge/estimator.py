@@ -65,6 +65,9 @@ class PoseResult:
 @dataclass
 class EstimatorConfig:
     threads: int = 2  # onnxruntime intra-op threads per session
+    # onnxruntime threads spin between runs unless told not to; a spinning pool loses badly
+    # to any other busy thread (reader, DepthAI, streamer): 21 vs 35 fps replaying here
+    spinning: bool = False  # only ever honoured with a single session in the process
     vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
     icp: bool = False
@@ -128,8 +131,8 @@ class Estimator:
         if not bundles:
             raise ValueError("need at least one bundle")
         self.config = config or EstimatorConfig()
-        # more than one session in the process (per-keypoint nets or several objects): no spinning
-        several = sum(len(b.networks) for b in bundles) > 1
+        # no spinning with more than one session in the process (per-keypoint nets, several objects)
+        several = sum(len(b.networks) for b in bundles) > 1 or not self.config.spinning
         self.objects = [ObjectModel(b, self.config, several) for b in bundles]
 
     def warm_up(self) -> None:

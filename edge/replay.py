@@ -274,6 +274,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points)
     p.add_argument("--vote-threads", type=int, default=EstimatorConfig.vote_threads)
     p.add_argument("--prefetch", type=int, default=2, help="frames decoded ahead in a reader thread (0 = inline)")
+    p.add_argument("--spin", action="store_true", help="let onnxruntime threads spin (single session only)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
@@ -304,7 +305,8 @@ def _bench(a) -> int:
     for b in bundles:
         print(b.summary())
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
-                                                   vote_threads=a.vote_threads))
+                                                   vote_threads=a.vote_threads,
+                                                   spinning=a.spin))
     scenes = scene_dirs(a.scene)
     replay(scenes, estimator, progress=False, limit=a.warmup)
     shapes = set()
@@ -315,7 +317,7 @@ def _bench(a) -> int:
         sums.append(s.as_dict())
     best = max(sums, key=lambda d: d["fps"] or 0)
     print(f"frames {best['frames']} at {sorted(shapes)} (HxW), icp={a.icp}, threads={a.threads}, "
-          f"vote_threads={a.vote_threads}, prefetch={a.prefetch}, "
+          f"vote_threads={a.vote_threads}, prefetch={a.prefetch}, spin={a.spin}, "
           f"max_points={a.max_points}, best of {a.repeat}")
     for k, v in best["ms"].items():
         print(f"  {k:<10} {v:8.2f} ms/frame")

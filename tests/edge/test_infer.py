@@ -79,7 +79,7 @@ def test_tampered_network_is_refused(tmp_path):
 
 
 def test_two_single_network_bundles_also_stop_spinning(tmp_path):
-    from edge.estimator import Estimator
+    from edge.estimator import Estimator, EstimatorConfig
 
     bs = [load_bundle(synth.make_bundle(tmp_path / f"b{i}", obj_id=i + 1)) for i in range(2)]
     est = Estimator(bs)
@@ -88,3 +88,9 @@ def test_two_single_network_bundles_also_stop_spinning(tmp_path):
     assert all(o.get_session_config_entry("session.intra_op.allow_spinning") == "0" for o in opts)
     single = Estimator(bs[:1]).objects[0].networks.sessions[0].session.get_session_options()
     assert single.intra_op_num_threads == 2
+    assert single.get_session_config_entry("session.intra_op.allow_spinning") == "0"  # the default
+    spin = Estimator(bs[:1], EstimatorConfig(spinning=True)).objects[0].networks.sessions[0].session
+    with pytest.raises(Exception):  # not set at all: onnxruntime's default (spinning)
+        spin.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
+    two = Estimator(bs, EstimatorConfig(spinning=True)).objects[1].networks.sessions[0].session
+    assert two.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
