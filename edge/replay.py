@@ -227,6 +227,11 @@ def main(argv: list[str]) -> int:
     if not Path(a.scene).is_dir():
         print(f"rcvpose-edge replay: scene folder {a.scene} does not exist", file=sys.stderr)
         return 2
+    scenes = scene_dirs(a.scene)
+    if not any((s / "scene_camera.json").is_file() for s in scenes):
+        print(f"rcvpose-edge replay: {a.scene} is not a BOP scene (no scene_camera.json) nor a folder of scenes",
+              file=sys.stderr)
+        return 2
     try:
         bundles = load_bundles(a.bundle)
         extrinsic = load_extrinsic(a.extrinsic)
@@ -249,7 +254,7 @@ def main(argv: list[str]) -> int:
                     for t in targets)
             print(line, flush=True)
     try:
-        summary = replay(scene_dirs(a.scene), estimator, a.results, a.overlays, serial,
+        summary = replay(scenes, estimator, a.results, a.overlays, serial,
                          progress=not a.no_progress, limit=a.limit, stop=StopFlag().install(), on_frame=on_frame)
     finally:
         if serial:

@@ -165,3 +165,9 @@ def test_bench_replay_reports_fps_and_stages(scene, bundle_dir):
     assert d["bench"] == "replay" and d["frames"] == 4 and d["fps"] > 0
     assert all(d["ms"][k] >= 0 for k in ("read", "preprocess", "infer", "vote", "horn", "icp", "total"))
     assert any(line.strip().startswith("vote") and "ms/frame" in line for line in lines)
+
+
+def test_cli_refuses_a_folder_that_is_not_a_scene(tmp_path, bundle_dir):
+    (tmp_path / "empty").mkdir()
+    p = _cli("replay", tmp_path / "empty", "--bundle", bundle_dir, "--no-progress")
+    assert p.returncode == 2 and "not a BOP scene" in p.stderr
