@@ -223,19 +223,34 @@ class OakSource:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def close(self) -> None:
-        try:
-            if self.pipeline.isRunning():
-                self.pipeline.stop()
-        except Exception:  # noqa: BLE001 - closing must not mask the real error
-            pass
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the pipeline; a stop that hangs (device gone mid-transfer) is abandoned after timeout_s."""
+        import threading
+
+        def stop():
+            try:
+                if self.pipeline.isRunning():
+                    self.pipeline.stop()
+            except Exception:  # noqa: BLE001 - closing must not mask the real error
+                pass
+
+        t = threading.Thread(target=stop, name="oak-stop", daemon=True)
+        t.start()
+        t.join(timeout_s)
 
     def next_frame(self, timeout_s: float = 0.5) -> LiveFrame | None:
-        """The newest synchronised frame, or None after timeout_s without one."""
+        """The newest synchronised frame, or None after timeout_s without one.
+
+        Polls tryGet() (1 ms steps) so the timeout never depends on a native blocking wait.
+        """
         t0 = time.perf_counter()
-        group = self.queue.get(datetime.timedelta(seconds=timeout_s))
-        if group is None:
-            return None
+        deadline = t0 + timeout_s
+        group = self.queue.tryGet()
+        while group is None:
+            if time.perf_counter() >= deadline:
+                return None
+            time.sleep(0.001)
+            group = self.queue.tryGet()
         f = frame_from_group(group, self.K_fallback)
         f.read_s = time.perf_counter() - t0
         return f
