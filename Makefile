@@ -17,7 +17,7 @@ venv: $(BIN)/python
 c:
 	@if [ -f firmware_bridge/c/Makefile ]; then $(MAKE) -C firmware_bridge/c; fi
 
-demo: EXTRAS = test,oak
+demo: EXTRAS = oak
 demo: venv c
 	$(BIN)/python -m edge.demo
 
