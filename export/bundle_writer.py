@@ -84,6 +84,7 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
         quant["networks"][s["name"]] = {
             "shipped": precision,
             "reason": ("gate passed" if precision == "int8" else
+                       "fp32 requested" if prefer == "fp32" else
                        ("gate failed: " + "; ".join(g.get("reasons", [])) if qrep else "not quantized")),
             **({k: qrep[k] for k in ("method", "activations", "weights", "calibration_frames", "latency_ms")
                 if k in qrep}),

@@ -11,12 +11,79 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 from export.dataset import write_cache
+
+
+def stable_poses(obj, threshold: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (n,3,3) world-from-model of the object resting on a z-up plane, and their probabilities.
+
+    trimesh's quasi-static analysis of the mesh's convex hull (independent of any scene).
+    """
+    import trimesh
+
+    m = trimesh.Trimesh(np.asarray(obj.vertices, np.float64), np.asarray(obj.faces), process=True)
+    T, p = trimesh.poses.compute_stable_poses(m, n_samples=1, threshold=threshold)
+    if len(T) == 0:
+        return np.eye(3)[None], np.ones(1)
+    return np.asarray(T)[:, :3, :3], np.asarray(p) / np.sum(p)
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    a = np.asarray(axis, np.float64)
+    return Rotation.from_rotvec(a / np.linalg.norm(a) * angle).as_matrix()
+
+
+def resting_rotation(rng: np.random.Generator, rests: np.ndarray, probs: np.ndarray, elevation=(10.0, 85.0),
+                     tilt_deg: float = 12.0, roll_deg: float = 25.0, uniform_fraction: float = 0.2) -> np.ndarray:
+    """Model-to-camera rotation of a resting object seen from above (a table-top prior).
+
+    A stable pose (by probability), tilted up to tilt_deg, any yaw; the camera at
+    an elevation in `elevation` degrees above the support plane, rolled up to
+    roll_deg about its axis. uniform_fraction of the draws are uniform rotations.
+    """
+    from export.sim.camera import look_at
+    from export.sim.training import random_rotation
+
+    if rng.random() < uniform_fraction:
+        return random_rotation(rng)
+    R_wm = rests[rng.choice(len(rests), p=probs)]
+    tilt = _axis_angle(rng.normal(size=3), np.deg2rad(rng.uniform(0, tilt_deg)))
+    yaw = _axis_angle([0, 0, 1.0], rng.uniform(0, 2 * np.pi))
+    e = np.deg2rad(rng.uniform(*elevation))
+    eye = np.array([np.cos(e), 0.0, np.sin(e)])
+    R_cw, _ = look_at(eye, np.zeros(3), up=(0.0, 0.0, 1.0))
+    roll = _axis_angle([0, 0, 1.0], np.deg2rad(rng.uniform(-roll_deg, roll_deg)))
+    return roll @ R_cw @ yaw @ tilt @ R_wm
+
+
+def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.ndarray, start: int = 0,
+                         clutter: bool = True, **prior):
+    """export.sim's training scenes with the object's orientation from resting_rotation."""
+    from export.sim.training import SceneConfig, TrainingScene
+
+    rests, probs = stable_poses(obj)
+
+    class _Resting(TrainingScene):
+        def _object_pose(self, rng):
+            R, _, c = super()._object_pose(rng)  # keeps the distance and image position draws
+            R = resting_rotation(np.random.default_rng([seed, 77, int(rng.integers(2**62))]), rests, probs, **prior)
+            return R, c - R @ self.obj.bbox_center, c
+
+    scene = _Resting(obj, width, height, K, seed, SceneConfig(clutter=clutter))
+    try:
+        for i in range(start, start + n):
+            yield scene.sample(i)
+    finally:
+        scene.close()
 
 
 def render_cache(work: str | Path, count: int, seed: int = 0, width: int = 640, height: int = 480,
                  resize_width: int = 320, resize_height: int = 240, clutter: bool = True, start: int = 0,
-                 progress: bool = True, **sim_options) -> dict:
+                 progress: bool = True, poses: str = "uniform", **sim_options) -> dict:
     """Render count training frames of WORK's object into WORK/cache; returns cache.json's content."""
     from export.sim.camera import default_K
     from export.sim.training import iter_training_samples
@@ -25,9 +92,12 @@ def render_cache(work: str | Path, count: int, seed: int = 0, width: int = 640, 
     work = Path(work)
     obj = load_object_mesh(read_object(work))
     K = default_K(width, height)
-    samples = iter_training_samples(obj, count, seed=seed, width=width, height=height, K=K, clutter=clutter,
-                                    start=start, progress=False, **sim_options)
-    meta = {"seed": seed, "render_width": width, "render_height": height, "clutter": clutter,
+    if poses == "resting":
+        samples = iter_resting_samples(obj, count, seed, width, height, K, start=start, clutter=clutter)
+    else:
+        samples = iter_training_samples(obj, count, seed=seed, width=width, height=height, K=K, clutter=clutter,
+                                        start=start, progress=False, **sim_options)
+    meta = {"seed": seed, "poses": poses, "render_width": width, "render_height": height, "clutter": clutter,
             "sim_options": {k: repr(v) for k, v in sim_options.items()}}
     return write_cache(samples, work / "cache", resize_width, resize_height, count, meta=meta, progress=progress,
                        part=start)
@@ -40,7 +110,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--start", type=int, default=0, help="first sample index (parallel writers use disjoint ranges)")
     p.add_argument("--no-clutter", action="store_true")
+    p.add_argument("--poses", choices=("uniform", "resting"), default="uniform",
+                   help="object orientations: uniform over SO(3), or resting on a table seen from above "
+                        "(stable poses of the mesh, camera elevation 10-85 deg; 20%% uniform)")
     a = p.parse_args(argv)
-    info = render_cache(a.work, a.count, a.seed, clutter=not a.no_clutter, start=a.start)
+    info = render_cache(a.work, a.count, a.seed, clutter=not a.no_clutter, start=a.start, poses=a.poses)
     print(json.dumps(info))
     return 0

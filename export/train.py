@@ -132,6 +132,10 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optim"])
         sched.load_state_dict(state["sched"])
+        # the schedule follows the current command (e.g. decay earlier when time runs short)
+        from collections import Counter
+
+        sched.milestones = Counter(cfg.decay_epochs())
         start, history = int(state["epoch"]), json.loads(state["history"])
         if progress:
             print(f"resuming {out.name} after epoch {start}/{cfg.epochs}")
