@@ -29,6 +29,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
     p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
     p.add_argument("--render-seed", type=int, default=0)
+    p.add_argument("--poses", choices=("uniform", "resting"), default="uniform",
+                   help="training orientations: uniform, or resting on a table seen from above")
+    p.add_argument("--keypoints", choices=("corners", "mirror-plane"), default="corners",
+                   help="x2 bbox corners, or those corners moved onto the mesh's mirror plane if it has one")
     add_train_args(p)
     a = p.parse_args(argv)
     work = Path(a.work or Path("work_dirs") / a.name)
@@ -38,7 +42,8 @@ def main(argv: list[str]) -> int:
     from export.workdir import define_object
 
     print(f"[1/6] object {a.name!r} from {a.mesh} (scale {a.scale}) -> {work}")
-    obj = define_object(work, load_mesh_object(a.mesh, scale=a.scale, name=a.name, obj_id=a.obj_id))
+    obj = define_object(work, load_mesh_object(a.mesh, scale=a.scale, name=a.name, obj_id=a.obj_id),
+                        keypoints=a.keypoints)
     print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
 
     from export.dataset import cache_info
@@ -48,7 +53,7 @@ def main(argv: list[str]) -> int:
     if have < a.frames:
         from export.samples import render_cache
 
-        render_cache(work, a.frames - have, seed=a.render_seed, start=have)
+        render_cache(work, a.frames - have, seed=a.render_seed, start=have, poses=a.poses)
 
     from export.train import train_all
 

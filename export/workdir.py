@@ -20,13 +20,61 @@ OBJECT_JSON = "object.json"
 MODEL_POINTS = "model_points.npy"
 
 
-def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 2000) -> dict:
+def mirror_planes(vertices: np.ndarray, tolerance: float = 0.03) -> list[int]:
+    """Axes a whose plane x_a = bbox centre_a mirrors the shape onto itself.
+
+    Mean distance from the mirrored vertices to the nearest vertex below
+    tolerance * diameter (the duck: z at 1.7% of its diameter; x, y at 8-9%).
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    c = (v.min(0) + v.max(0)) / 2
+    tree, d = cKDTree(v), diameter(v)
+    out = []
+    for a in range(3):
+        w = v.copy()
+        w[:, a] = 2 * c[a] - w[:, a]
+        if tree.query(w)[0].mean() < tolerance * d:
+            out.append(a)
+    return out
+
+
+def mirror_plane_keypoints(vertices: np.ndarray, keypoints: np.ndarray, axis: int) -> np.ndarray:
+    """keypoints moved onto the mirror plane x_axis = bbox centre (still 3 non-collinear points).
+
+    Why: on a mirror-symmetric object the two mirror-image surface points look
+    alike, but their radii to an off-plane keypoint differ (the duck: 0.06 dm
+    L1 floor); to a keypoint on the plane they are equal.
+    """
+    v = np.asarray(vertices, np.float64)
+    k = np.array(keypoints, np.float64, copy=True)
+    k[:, axis] = (v[:, axis].min() + v[:, axis].max()) / 2
+    return k
+
+
+def diameter(points: np.ndarray) -> float:
+    """Largest distance between two points (over the convex hull's vertices), metres."""
+    from scipy.spatial import ConvexHull
+    from scipy.spatial.distance import pdist
+
+    p = np.asarray(points, np.float64)
+    try:
+        p = p[ConvexHull(p).vertices]
+    except Exception:  # noqa: BLE001 - flat point sets: use them all
+        pass
+    return float(pdist(p).max())
+
+
+def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 2000,
+                  keypoints: str = "corners") -> dict:
     """Write WORK/object.json and WORK/model_points.npy for a mesh object; returns the object dict.
 
     obj: an export.sim.objects.MeshObject (name, obj_id, vertices in metres in
     the model frame, diameter, model_points(n), symmetries). keypoints:
     edge.geometry.select_keypoints of the vertices (the documented 3 corners
-    of the x2 bounding box).
+    of the x2 bounding box); keypoints="mirror-plane" moves them onto a mirror
+    plane of the mesh when it has one (see mirror_plane_keypoints).
     """
     from edge.geometry import select_keypoints
 
@@ -37,10 +85,19 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
     scale_m = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}[radius_unit]
     sym_d = [list(map(float, np.asarray(x).ravel())) for x in getattr(obj, "symmetries_discrete", [])]
     sym_c = list(getattr(obj, "symmetries_continuous", []))
+    kps = select_keypoints(verts)
+    choice = "x2 bounding-box corners (edge.geometry.select_keypoints)"
+    if keypoints == "mirror-plane":
+        planes = mirror_planes(verts)
+        if planes:
+            kps = mirror_plane_keypoints(verts, kps, planes[0])
+            choice = f"x2 bounding-box corners moved onto the mirror plane {'xyz'[planes[0]]} = bbox centre"
+    elif keypoints != "corners":
+        raise ValueError(f"keypoints must be corners or mirror-plane, got {keypoints!r}")
     out = {"name": obj.name, "obj_id": int(obj.obj_id), "mesh": str(getattr(obj, "source", "")),
            "scale": float(getattr(obj, "scale", 1.0)), "diameter": float(obj.diameter),
            "symmetric": bool(sym_d or sym_c), "symmetries_discrete": sym_d, "symmetries_continuous": sym_c,
-           "keypoints": select_keypoints(verts).tolist(), "radius_unit": radius_unit, "radius_scale": scale_m,
+           "keypoints": kps.tolist(), "keypoint_choice": choice, "radius_unit": radius_unit, "radius_scale": scale_m,
            "model_points": MODEL_POINTS}
     np.save(work / MODEL_POINTS, pts, allow_pickle=False)
     (work / OBJECT_JSON).write_text(json.dumps(out, indent=2) + "\n")

@@ -29,3 +29,14 @@ def test_resting_rotation_sees_the_support_plane_from_above():
         up_cam = R @ np.array([0, 0, 1.0])  # the plane normal in the camera frame
         # facing the camera: -sin(elevation) along the optical axis
         assert -np.sin(np.deg2rad(85)) - 1e-9 <= up_cam[2] <= -np.sin(np.deg2rad(10)) + 1e-9
+
+
+def test_mirror_planes_and_keypoints_on_them():
+    from export.workdir import mirror_plane_keypoints, mirror_planes
+
+    box = _Box().vertices
+    assert mirror_planes(box) == [0, 1, 2]
+    wedge = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.05, 0], [0, 0, 0.02], [0.1, 0, 0.02], [0, 0.05, 0.02]], float)
+    assert 0 not in mirror_planes(wedge) and 1 not in mirror_planes(wedge) and 2 in mirror_planes(wedge)
+    k = mirror_plane_keypoints(wedge, np.array([[1.0, 2, 3], [4, 5, 6], [7, 8, 10]]), 2)
+    assert np.allclose(k[:, 2], 0.01) and np.allclose(k[:, :2], [[1, 2], [4, 5], [7, 8]])
