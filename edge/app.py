@@ -220,6 +220,27 @@ def load_extrinsic(path: str | None) -> np.ndarray | None:
     return T
 
 
+def load_startup(prog: str, bundle_dirs: list[str], extrinsic: str | None
+                 ) -> tuple[list[Bundle], np.ndarray | None] | None:
+    """What is refused before start (bundles, extrinsic): the pair, or None after printing why."""
+    try:
+        return load_bundles(bundle_dirs), load_extrinsic(extrinsic)
+    except (BundleError, ValueError, OSError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+
+
+def open_oak(prog: str, width: int, height: int, fps: float):
+    """The live OAK-D source, or None after printing why (no camera, bad settings)."""
+    from edge.sources import oak
+
+    try:
+        return oak.OakSource.open(size=(width, height), fps=fps)
+    except oak.OakError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+
+
 def stopped(stop) -> bool:
     """stop: None, a threading.Event, or anything with a truth value (edge.app.StopFlag)."""
     if stop is None:
@@ -259,21 +280,17 @@ def run_main(argv: list[str]) -> int:
     p.add_argument("--frames", type=int, default=0, help="stop after this many frames (0 = until Ctrl-C)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
-    try:
-        bundles = load_bundles(a.bundle)
-        extrinsic = load_extrinsic(a.extrinsic)
-    except (BundleError, ValueError, OSError) as e:
-        print(f"rcvpose-edge run: {e}", file=sys.stderr)
+    loaded = load_startup("rcvpose-edge run", a.bundle, a.extrinsic)
+    if loaded is None:
         return 2
+    bundles, extrinsic = loaded
     from edge.estimator import Estimator
     from edge.sources import oak
 
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
     stop = StopFlag().install()
-    try:
-        source = oak.OakSource.open(size=(a.width, a.height), fps=a.fps)
-    except oak.OakError as e:
-        print(f"rcvpose-edge run: {e}", file=sys.stderr)
+    source = open_oak("rcvpose-edge run", a.width, a.height, a.fps)
+    if source is None:
         return 3
     serial = SerialOut(a.serial, a.baudrate, extrinsic) if a.serial else None
     summary = Summary(bundles)

@@ -41,15 +41,13 @@ def main(argv: list[str]) -> int:
     if out.exists() and any(out.iterdir()):
         print(f"rcvpose-edge record: {out} exists and is not empty", file=sys.stderr)
         return 2
-    from edge.app import StopFlag
+    from edge.app import StopFlag, open_oak
     from edge.sources import oak
     from edge.sources.bop_scene import SceneWriter
 
     stop = StopFlag().install()
-    try:
-        source = oak.OakSource.open(size=(a.width, a.height), fps=a.fps)
-    except oak.OakError as e:
-        print(f"rcvpose-edge record: {e}", file=sys.stderr)
+    source = open_oak("rcvpose-edge record", a.width, a.height, a.fps)
+    if source is None:
         return 3
     writer = SceneWriter(out, a.scene_id)
     n = 0

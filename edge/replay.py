@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from edge.app import SerialOut, StopFlag, Summary, load_bundles, load_extrinsic, stopped
+from edge.app import SerialOut, StopFlag, Summary, load_bundles, load_startup, stopped
 from edge.bundle import Bundle, BundleError
 from edge.estimator import Estimator, EstimatorConfig, PoseResult
 
@@ -232,12 +232,10 @@ def main(argv: list[str]) -> int:
         print(f"rcvpose-edge replay: {a.scene} is not a BOP scene (no scene_camera.json) nor a folder of scenes",
               file=sys.stderr)
         return 2
-    try:
-        bundles = load_bundles(a.bundle)
-        extrinsic = load_extrinsic(a.extrinsic)
-    except (BundleError, ValueError, OSError) as e:
-        print(f"rcvpose-edge replay: {e}", file=sys.stderr)
+    loaded = load_startup("rcvpose-edge replay", a.bundle, a.extrinsic)
+    if loaded is None:
         return 2
+    bundles, extrinsic = loaded
     for b in bundles:
         print(b.summary(), file=sys.stderr)
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points))

@@ -7,7 +7,6 @@ import subprocess
 import time
 
 import numpy as np
-import pytest
 
 from firmware_bridge import protocol as P
 from firmware_bridge.vector_set import load

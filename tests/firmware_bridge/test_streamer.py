@@ -6,7 +6,7 @@ import pytest
 
 from firmware_bridge import protocol as P
 from firmware_bridge.streamer import PoseStreamer
-from firmware_bridge.transform import CameraToBase, TransformError, matrix_from_quat, pose_from_rt
+from firmware_bridge.transform import TransformError, matrix_from_quat, pose_from_rt
 
 
 def poses(n, obj_id=1, start=0):
