@@ -104,6 +104,25 @@ def torch_forward(net, device):
     return f
 
 
+def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Generator, crops: int = 64) -> None:
+    """Start the output layer at the data's prior: seg bias = logit(object fraction), radius bias = mean radius.
+
+    Adam moves a bias by at most ~lr per step: starting the radius at 0 instead
+    of ~1.3 dm costs the first ~1000 steps just to shift the output level.
+    """
+    import torch
+
+    _, mask, rad, valid = sampler.batch(rng.choice(indices, size=min(crops, len(indices))), rng)
+    n = valid.sum()
+    if n == 0:
+        return
+    frac = float(np.clip(mask.mean(), 1e-3, 0.5))
+    with torch.no_grad():
+        b = net.conv8.bias
+        b[0] = float(np.log(frac / (1 - frac)))
+        b[1:] = torch.from_numpy((rad * valid).sum(axis=(0, 2, 3)) / n).to(b)
+
+
 def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], net_config, cfg: TrainConfig,
                   out_dir: str | Path, radius_scale: float = 0.1, progress: bool = True) -> dict:
     """Train one network (resuming from out_dir/last.pt); returns its summary dict."""
@@ -142,6 +161,8 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
 
     train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
     sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
+    if start == 0:
+        init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]))
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
     for epoch in range(start, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])
