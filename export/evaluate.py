@@ -59,6 +59,52 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
             "precision": sorted({n.precision for n in b.networks}), "icp": icp}
 
 
+def oracle_radius(bundle_dir: str | Path, scene_dir: str | Path, max_points: int = 2000, limit: int = 0) -> dict:
+    """Which stage fails: the bundle's mask with exact radii, and the ground-truth mask with exact radii.
+
+    Exact radius r = ||X - R k - t|| from the recorded (noisy) depth and the
+    ground-truth pose; then voting + Horn as on the edge. Also the mean IoU of
+    the predicted mask against the visible ground-truth mask, on the network grid.
+    """
+    from edge import geometry, horn, metrics, voting
+    from edge.bundle import load_bundle
+    from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
+    from edge.sources.bop_scene import FrameError, read_scene
+
+    b = load_bundle(bundle_dir)
+    nets = BundleNetworks(b, threads=2)
+    hw = (b.input.resize_height, b.input.resize_width)
+    ious, ok = [], {"predicted_mask": 0, "gt_mask": 0}
+    n = 0
+    for k, fr in enumerate(read_scene(scene_dir)):
+        if limit and k >= limit:
+            break
+        if isinstance(fr, FrameError) or not any(g.obj_id == b.obj_id for g in fr.gt):
+            continue
+        gi = [g.obj_id for g in fr.gt].index(b.obj_id)
+        g, d = fr.gt[gi], fr.depth_m()
+        rows, cols = output_to_frame_pixels(hw, d.shape)
+        ds, Ks = d[rows][:, cols], scale_intrinsics(fr.K, hw, d.shape)
+        seg = nets.run(preprocess(fr.rgb, b.input))[0].seg
+        masks = {"predicted_mask": seg > b.seg_threshold, "gt_mask": fr.mask_visib(gi)[rows][:, cols]}
+        m_p, m_g = masks["predicted_mask"], masks["gt_mask"]
+        ious.append(float((m_p & m_g).sum() / max((m_p | m_g).sum(), 1)))
+        n += 1
+        kc = geometry.transform(b.keypoints, g.R, g.t)
+        for name, mask in masks.items():
+            pts, _ = geometry.backproject(ds, Ks, mask)
+            if len(pts) < 30:
+                continue
+            pts = pts[:: max(1, len(pts) // max_points)]
+            r = np.linalg.norm(pts[:, None] - kc[None], axis=2).astype(np.float32)
+            kp, _ = voting.vote_keypoints(pts, np.ascontiguousarray(r))
+            R, t = horn.absolute_orientation(b.keypoints, kp)
+            ok[name] += metrics.add(R, t, g.R, g.t, b.model_points) < 0.1 * b.diameter
+    return {"scene": str(scene_dir), "frames": n, "mask_iou": float(np.mean(ious)) if ious else 0.0,
+            "add_accuracy_exact_radii_predicted_mask": ok["predicted_mask"] / max(n, 1),
+            "add_accuracy_exact_radii_gt_mask": ok["gt_mask"] / max(n, 1)}
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="rcvpose-export evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--bundle", required=True)
@@ -67,12 +113,22 @@ def main(argv: list[str]) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--oracle-radius", action="store_true",
+                   help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
     out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit) for s in a.scenes]
+    if a.oracle_radius:
+        for r, s in zip(out, a.scenes):
+            r["oracle"] = oracle_radius(a.bundle, s, limit=a.limit)
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "
               f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{','.join(r['precision'])}]")
+        if "oracle" in r:
+            o = r["oracle"]
+            print(f"  mask IoU {o['mask_iou']:.3f}; with exact radii: ADD "
+                  f"{100 * o['add_accuracy_exact_radii_predicted_mask']:.0f}% on the predicted mask, "
+                  f"{100 * o['add_accuracy_exact_radii_gt_mask']:.0f}% on the ground-truth mask")
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
     return 0

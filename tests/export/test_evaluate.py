@@ -1,0 +1,36 @@
+"""The shipped demo bundle: it verifies, and the evaluation runs on the recorded scenes."""
+from pathlib import Path
+
+import pytest
+
+from edge.bundle import load_bundle
+
+ROOT = Path(__file__).resolve().parents[2]
+BUNDLE = ROOT / "sim_inputs" / "duck" / "bundle"
+SCENE = ROOT / "sim_inputs" / "duck" / "000002"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    if not (BUNDLE / "manifest.json").is_file() or not SCENE.is_dir():
+        pytest.skip("demo bundle or scenes not in this checkout")
+    return load_bundle(BUNDLE)
+
+
+def test_shipped_bundle_is_small_and_int8(shipped):
+    assert shipped.name == "duck" and all(n.precision == "int8" for n in shipped.networks)
+    assert all(n.file.stat().st_size < 8e6 for n in shipped.networks)
+    m = shipped.manifest
+    assert m["quantization"]["networks"]["shared"]["shipped"] == "int8"
+    assert m["training"]["networks"]["shared"]["minutes_per_epoch"] > 0
+
+
+def test_evaluation_runs_and_exact_radii_recover_the_pose(shipped):
+    from export.evaluate import evaluate_scene, oracle_radius
+
+    r = evaluate_scene(BUNDLE, SCENE, threads=1, limit=2)
+    assert r["frames"] == 2 and 0 <= r["add_accuracy"] <= 1 and r["precision"] == ["int8"]
+    o = oracle_radius(BUNDLE, SCENE, limit=2)
+    # the bundle's segmentation + exact radii through voting and Horn: the pose is right
+    assert o["frames"] == 2 and o["mask_iou"] > 0.5
+    assert o["add_accuracy_exact_radii_predicted_mask"] == 1.0
