@@ -93,14 +93,20 @@ def gate_frames(work: str | Path, summary: dict, height: int, width: int, count:
     pick = np.random.default_rng(seed).choice(pool, size=min(count, len(pool)), replace=False)
     frames = []
     for i in pick:
-        x = np.zeros((1, 3, height, width), np.float32)
-        t = frame_tensor(cache.rgb[i])
-        x[0, :, :t.shape[1], :t.shape[2]] = t[:, :height, :width]
+        x = padded_input(frame_tensor(cache.rgb[i]), height, width)
         m = cache.mask[i].astype(bool)
         r, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i],
                               obj["keypoints"][keypoint_ids], obj["radius_scale"])
         frames.append(GateFrame(x, m, r, v))
     return frames
+
+
+
+def padded_input(t: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(3,h,w) normalised frame -> (1,3,height,width), zero-padded bottom/right as the edge does."""
+    x = np.zeros((1, 3, height, width), np.float32)
+    x[0, :, :t.shape[1], :t.shape[2]] = t[:, :height, :width]
+    return x
 
 
 def calibration_inputs(work: str | Path, count: int, height: int, width: int, held_out=(),
@@ -114,10 +120,7 @@ def calibration_inputs(work: str | Path, count: int, height: int, width: int, he
     pick = np.random.default_rng(seed).choice(train, size=min(count, len(train)), replace=False)
     out = []
     for i in pick:
-        x = np.zeros((1, 3, height, width), np.float32)
-        t = frame_tensor(cache.rgb[i])
-        x[0, :, :t.shape[1], :t.shape[2]] = t[:, :height, :width]
-        out.append(x)
+        out.append(padded_input(frame_tensor(cache.rgb[i]), height, width))
     return out
 
 
