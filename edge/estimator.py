@@ -73,7 +73,7 @@ class EstimatorConfig:
     icp: bool = False
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
-    min_confidence: float = 0.3
+    min_confidence: float = 0.5  # wrong poses of the untrained demo net: <= 0.35; right ones: ~1
     inlier_distance: float = 0.01  # metres, for the confidence
     voxel_size: float = 0.005
     icp_points: int = 800
