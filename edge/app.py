@@ -18,7 +18,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -208,16 +207,16 @@ class SerialOut:
 
 
 def load_extrinsic(path: str | None) -> np.ndarray | None:
-    """camera-to-base 4x4 from a JSON file ({"camera_to_base": [[...]x4]} or a bare 4x4 list), metres."""
+    """camera-to-base 4x4 (metres) from .json ({"camera_to_base": 4x4} or a bare 4x4) or .npy.
+
+    Checked as the serial link checks it (firmware_bridge.transform.CameraToBase:
+    finite, rigid, orthonormal, det +1), so a bad file is refused before start.
+    """
     if not path:
         return None
-    data = json.loads(Path(path).read_text())
-    T = np.asarray(data.get("camera_to_base", data) if isinstance(data, dict) else data, np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], (0, 0, 0, 1)):
-        raise ValueError(f"{path}: camera_to_base must be a finite 4x4 rigid transform")
-    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
-        raise ValueError(f"{path}: camera_to_base rotation is not orthonormal")
-    return T
+    from firmware_bridge.transform import CameraToBase
+
+    return CameraToBase.load(path).matrix()
 
 
 def load_startup(prog: str, bundle_dirs: list[str], extrinsic: str | None

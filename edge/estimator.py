@@ -118,12 +118,6 @@ class ObjectModel:
         self.surface = icp.model_surface(bundle.model_points)
 
 
-def _subsample(n: int, limit: int) -> np.ndarray | slice:
-    if n <= limit:
-        return slice(None)
-    return np.linspace(0, n - 1, limit).astype(np.int64)
-
-
 class Estimator:
     """Poses of every bundle's object in a frame."""
 
@@ -204,7 +198,7 @@ class Estimator:
                     res.status, res.reason = NOT_FOUND, f"{len(points)} segmented pixels with depth (< {cfg.min_points})"
                     return res
                 radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
-                sel = _subsample(len(points), cfg.max_points)
+                sel = voting.subsample(len(points), cfg.max_points)
                 kp, sc = voting.vote_keypoints(points[sel], np.ascontiguousarray(radii[sel]), voxel_size=cfg.voxel_size)
                 scene_kps[list(o.keypoints)] = kp
                 scores[list(o.keypoints)] = sc
@@ -260,7 +254,7 @@ class Estimator:
         zc = float((R @ b.model_points.mean(0) + t)[2])
         roi = seg & (depth_m > zc - b.diameter) & (depth_m < zc + b.diameter)
         pts, _ = geometry.backproject(depth_m, K, roi)
-        return pts[_subsample(len(pts), self.config.icp_points)]
+        return pts[voting.subsample(len(pts), self.config.icp_points)]
 
 
 def fit_residual(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,

@@ -34,6 +34,20 @@ def check_intrinsics(K: np.ndarray) -> np.ndarray:
     return K
 
 
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K of an image resized by (sx, sy) with pixel centres kept: u' = (u + 0.5) sx - 0.5.
+
+        fx' = fx sx, skew' = skew sx, cx' = (cx + 0.5) sx - 0.5   (y likewise)
+    """
+    Ks = np.array(K, dtype=np.float64, copy=True)
+    Ks[0, 0] *= sx
+    Ks[0, 1] *= sx
+    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    Ks[1, 1] *= sy
+    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return Ks
+
+
 def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels with valid depth -> camera-frame points.
@@ -62,6 +76,17 @@ def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = No
     points = np.stack([x, y, z], axis=1).astype(np.float32)
     pixels = np.stack([u, v], axis=1).astype(np.int32)
     return points, pixels
+
+
+def backproject_image(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Every pixel's 3D point, (H,W) depth in metres -> (H,W,3) float64: X = d K^-1 [u, v, 1]^T.
+
+    Unlike backproject() nothing is dropped: pixels without depth give (0, 0, 0).
+    """
+    h, w = depth_m.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.asarray(depth_m, np.float64)
+    return np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], -1)
 
 
 def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:

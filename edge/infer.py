@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from edge import geometry
 from edge.bundle import Bundle, InputSpec, NetworkSpec
 
 
@@ -135,16 +136,8 @@ def scale_intrinsics(K: np.ndarray, shape_out: tuple[int, int], shape_frame: tup
 
         fx' = fx * w/W,  cx' = (cx + 0.5) * w/W - 0.5   (same for y)
     """
-    h, w = shape_out
-    H, W = shape_frame
-    sx, sy = w / W, h / H
-    Ks = np.array(K, dtype=np.float64, copy=True)
-    Ks[0, 0] *= sx
-    Ks[0, 1] *= sx
-    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    Ks[1, 1] *= sy
-    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return Ks
+    (h, w), (H, W) = shape_out, shape_frame
+    return geometry.scale_intrinsics(K, w / W, h / H)
 
 
 def timed(fn, *args):

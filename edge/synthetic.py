@@ -199,7 +199,7 @@ def bake_bundle_from_frame(out: Path, frame, gt_index: int, model_points: np.nda
     the recorded-data conventions (K, depth scale, GT units and frames) end
     to end; the estimate is only as good as the GT and the depth it reads.
     """
-    from edge.geometry import select_keypoints
+    from edge.geometry import backproject_image, select_keypoints
     from edge.infer import output_to_frame_pixels, scale_intrinsics
 
     out = Path(out)
@@ -213,8 +213,7 @@ def bake_bundle_from_frame(out: Path, frame, gt_index: int, model_points: np.nda
     depth = frame.depth_m()[rows][:, cols]
     seg = mask[rows][:, cols].astype(np.float32)
     Ks = scale_intrinsics(frame.K, (h, w), mask.shape)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    pts = np.stack([(u - Ks[0, 2]) / Ks[0, 0] * depth, (v - Ks[1, 2]) / Ks[1, 1] * depth, depth], -1)
+    pts = backproject_image(depth, Ks)
     kps = select_keypoints(model_points)
     kp_cam = kps @ np.asarray(g.R).T + np.asarray(g.t)
     radius = np.stack([np.linalg.norm(pts - k, axis=-1) for k in kp_cam]) / 0.1

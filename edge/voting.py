@@ -32,6 +32,7 @@ processes load the cache (~0.1 s). `warm_up()` triggers it explicitly.
 """
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 
@@ -278,25 +279,32 @@ def _peaks(acc: np.ndarray, n: int, separation: int, min_ratio: float) -> list[t
     return out
 
 
-def _subsample(n: int, cap: int) -> np.ndarray | slice:
+def subsample(n: int, cap: int) -> np.ndarray | slice:
+    """Indices of at most cap of n items, evenly spread and deterministic (all of them when cap <= 0 or n <= cap)."""
     if cap <= 0 or n <= cap:
         return slice(None)
-    return np.linspace(0, n - 1, cap).round().astype(np.int64)  # deterministic, spread over the mask
+    return np.linspace(0, n - 1, cap).round().astype(np.int64)
 
 
-def _validate(points: np.ndarray, radii: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+def _validate_points(points: np.ndarray, voxel_size: float) -> np.ndarray:
     p = np.ascontiguousarray(points, dtype=np.float64)
-    r = np.ascontiguousarray(radii, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise VotingError(f"points must be (N,3), got {p.shape}")
-    if r.ndim != 1 or len(r) != len(p):
-        raise VotingError(f"radii must be (N,) matching points, got {r.shape} for {len(p)} points")
     if len(p) < 3:
         raise VotingError(f"need at least 3 points to vote, got {len(p)}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
+    if not np.all(np.isfinite(p)):
         raise VotingError("points or radii contain NaN or inf")
     if not (np.isfinite(voxel_size) and voxel_size > 0):
         raise VotingError(f"voxel_size must be > 0, got {voxel_size}")
+    return p
+
+
+def _validate_radii(p: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r = np.ascontiguousarray(radii, dtype=np.float64)
+    if r.ndim != 1 or len(r) != len(p):
+        raise VotingError(f"radii must be (N,) matching points, got {r.shape} for {len(p)} points")
+    if not np.all(np.isfinite(r)):
+        raise VotingError("points or radii contain NaN or inf")
     keep = r > 0  # a non-positive radius is no vote
     if np.count_nonzero(keep) < 3:
         raise VotingError("fewer than 3 points with a positive radius")
@@ -326,7 +334,17 @@ def vote_keypoint_detailed(points: np.ndarray, radii: np.ndarray, voxel_size: fl
         window: half-size of the fine window, in coarse voxels.
         max_bytes: accumulator memory cap; larger grids raise VotingError.
     """
-    p, r = _validate(points, radii, voxel_size)
+    return _vote_checked(_validate_points(points, voxel_size), radii, voxel_size, method=method,
+                         coarse_factor=coarse_factor, coarse_points=coarse_points, fine_points=fine_points,
+                         candidates=candidates, window=window, max_bytes=max_bytes, refine=refine,
+                         refine_iters=refine_iters)
+
+
+def _vote_checked(p: np.ndarray, radii: np.ndarray, voxel_size: float, *, method: str, coarse_factor: int,
+                  coarse_points: int, fine_points: int, candidates: int, window: float, max_bytes: int,
+                  refine: bool, refine_iters: int) -> VoteResult:
+    """vote_keypoint_detailed on points already checked by _validate_points."""
+    p, r = _validate_radii(p, radii)
     v = float(voxel_size)
     if method == "full":
         origin, shape = _grid(p, float(r.max()), v, max_bytes)
@@ -336,9 +354,9 @@ def vote_keypoint_detailed(points: np.ndarray, radii: np.ndarray, voxel_size: fl
     elif method == "coarse_to_fine":
         vc = v * coarse_factor
         origin, shape = _grid(p, float(r.max()), vc, max_bytes)
-        sc = _subsample(len(p), coarse_points)
+        sc = subsample(len(p), coarse_points)
         acc_c = _vote(np.ascontiguousarray(p[sc]), np.ascontiguousarray(r[sc]), origin, vc, shape)
-        sf = _subsample(len(p), fine_points)
+        sf = subsample(len(p), fine_points)
         pf, rf = np.ascontiguousarray(p[sf]), np.ascontiguousarray(r[sf])
         w = int(math.ceil(window * coarse_factor))
         # the strongest coarse peak is not always the keypoint (mirror image of
@@ -369,6 +387,11 @@ def vote_keypoint_detailed(points: np.ndarray, radii: np.ndarray, voxel_size: fl
     return VoteResult(np.asarray(k), inl / len(p), peak, float(c), grid_shape, len(p))
 
 
+# the batched form calls _vote_checked directly: its options default as the public signature says
+_DEFAULTS = {k: v.default for k, v in inspect.signature(vote_keypoint_detailed).parameters.items()
+             if v.kind is v.KEYWORD_ONLY}
+
+
 def vote_keypoint(points: np.ndarray, radii: np.ndarray, voxel_size: float = DEFAULT_VOXEL, **options
                   ) -> tuple[np.ndarray, float]:
     """Keypoint (3,) metres and score (inlier fraction, 0..1) voted by N points (N,3) with radii (N,).
@@ -385,10 +408,13 @@ def vote_keypoints(points: np.ndarray, radii: np.ndarray, voxel_size: float = DE
     r = np.asarray(radii)
     if r.ndim != 2 or r.shape[0] != len(points):
         raise VotingError(f"radii must be (N,K) for {len(points)} points, got {r.shape}")
+    p = _validate_points(points, voxel_size)  # once for all K columns
+    opts = {**_DEFAULTS, **options}
     kps = np.empty((r.shape[1], 3))
     scores = np.empty(r.shape[1])
     for j in range(r.shape[1]):
-        kps[j], scores[j] = vote_keypoint(points, r[:, j], voxel_size, **options)
+        res = _vote_checked(p, r[:, j], voxel_size, **opts)
+        kps[j], scores[j] = res.keypoint, res.score
     return kps, scores
 
 

@@ -13,20 +13,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from edge import geometry
+from edge.geometry import scale_intrinsics, transform  # noqa: F401 - scale_intrinsics is part of this module's API
+
 
 def keypoints_in_camera(keypoints: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Model-frame keypoints (k,3) -> camera frame, x_cam = R x + t. (k,3) float64."""
-    return np.asarray(keypoints, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
+    return transform(np.asarray(keypoints, np.float64).reshape(-1, 3), R, np.asarray(t, np.float64).reshape(3))
 
 
 def backproject_image(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Depth (H,W) metres -> 3D point per pixel (H,W,3) float32, X = d K^-1 [u v 1]."""
-    h, w = depth_m.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    d = depth_m.astype(np.float64)
-    x = (u - K[0, 2]) / K[0, 0] * d
-    y = (v - K[1, 2]) / K[1, 1] * d
-    return np.stack([x, y, d], -1).astype(np.float32)
+    return geometry.backproject_image(depth_m, K).astype(np.float32)
 
 
 def radius_targets(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -45,14 +43,7 @@ def radius_targets(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray, R: np.n
     return np.where(valid[None], r, 0).astype(np.float32), valid
 
 
-def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """K for an image resized by (sx, sy) with pixel centres kept: u' = (u + 0.5) s - 0.5."""
-    K2 = np.array(K, np.float64, copy=True)
-    K2[0, 0] *= sx
-    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    K2[1, 1] *= sy
-    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return K2
+
 
 
 def resize_sample(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray,
