@@ -211,8 +211,6 @@ def load_mesh_object(path: str | os.PathLike, scale: float = 1.0, name: str | No
     OBJ's map_Kd texture or a PLY "TextureFile" comment, vertex colours (baked
     into a per-face texture), else the flat `rgba` (grey by default).
     """
-    import trimesh
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"mesh file not found: {path}")
