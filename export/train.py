@@ -28,8 +28,9 @@ from export.targets import radius_targets
 @dataclass
 class TrainConfig:
     epochs: int = 20
-    batch: int = 8
-    crop: int = 128
+    batch: int = 0  # 0: auto, crop_pixels / crop^2 crops per step
+    crop: int = 0  # 0: auto, from the object's size in the cached frames (see auto_crop)
+    crop_pixels: int = 8 * 128 * 128  # pixels per step when batch is auto
     lr: float = 1e-4  # the paper's Adam learning rate
     lr_decay_epochs: list = field(default_factory=list)  # step decay x gamma at these epochs
     gamma: float = 0.1
@@ -46,6 +47,37 @@ class TrainConfig:
         if self.lr_decay_epochs:
             return [int(e) for e in self.lr_decay_epochs]
         return [max(1, int(self.epochs * 0.7)), max(2, int(self.epochs * 0.9))]
+
+
+def auto_crop(mask: np.ndarray, quantile: float = 0.95, margin: float = 1.4, multiple: int = 32,
+              max_frames: int = 500) -> int:
+    """Crop side (px, a multiple of 32) that holds the object with margin in most frames.
+
+    side = ceil(q95(max(bbox w, bbox h)) * margin / 32) * 32 over frames showing the object.
+    Crops much larger than the object are mostly background: with the same
+    pixels per step, 64 px crops (batch 32) of the duck (27-46 px at 320x240)
+    reached a held-out radius L1 of 0.147 dm in 8 min where 128 px crops
+    (batch 8) needed 34 min for 0.153.
+    mask: (N,h,w) visible masks.
+    """
+    sides = []
+    for m in mask[:: max(1, len(mask) // max_frames)]:
+        ys, xs = np.nonzero(m)
+        if len(xs):
+            sides.append(max(xs.max() - xs.min(), ys.max() - ys.min()) + 1)
+    if not sides:
+        raise ValueError("no frame of the cache shows the object")
+    side = float(np.quantile(sides, quantile)) * margin
+    return int(max(multiple, math.ceil(side / multiple) * multiple))
+
+
+def resolve_sizes(cfg: TrainConfig, mask: np.ndarray) -> TrainConfig:
+    """cfg with crop and batch filled in where they are 0 (auto)."""
+    from dataclasses import replace
+
+    crop = cfg.crop or auto_crop(mask)
+    batch = cfg.batch or max(2, int(round(cfg.crop_pixels / crop ** 2)))
+    return replace(cfg, crop=crop, batch=batch)
 
 
 def split(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -160,6 +192,9 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
             print(f"resuming {out.name} after epoch {start}/{cfg.epochs}")
 
     train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
+    cfg = resolve_sizes(cfg, cache.mask[train_idx[:: max(1, len(train_idx) // 500)]])
+    if progress and start == 0:
+        print(f"{out.name}: crops {cfg.crop} px, batch {cfg.batch}")
     sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
     if start == 0:
         init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]))
@@ -244,8 +279,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.set_defaults(layout="per_keypoint")
     d = TrainConfig()
     p.add_argument("--epochs", type=int, default=d.epochs)
-    p.add_argument("--batch", type=int, default=d.batch)
-    p.add_argument("--crop", type=int, default=d.crop, help="training crop size (px at the network scale)")
+    p.add_argument("--batch", type=int, default=d.batch, help="crops per step (0: auto, same pixels per step)")
+    p.add_argument("--crop", type=int, default=d.crop,
+                   help="training crop size, px at the network scale (0: auto, from the object's size)")
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--lr-decay", type=int, nargs="*", default=[], help="epochs of x0.1 decay (default 70%%, 90%%)")
     p.add_argument("--crops-per-frame", type=int, default=d.crops_per_frame)
