@@ -28,7 +28,7 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
     b = load_bundle(bundle_dir)
     est = Estimator([b], EstimatorConfig(icp=icp, threads=threads))
     est.warm_up()
-    errors, kp_err, statuses, times = [], [], {}, []
+    errors, kp_err, statuses, times, conf = [], [], {}, [], []
     for n, fr in enumerate(read_scene(scene_dir)):
         if limit and n >= limit:
             break
@@ -46,17 +46,27 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
         if res.has_pose:
             f = metrics.adi if b.symmetric else metrics.add
             errors.append(f(res.R, res.t, g.R, g.t, b.model_points))
+            conf.append(res.confidence)
         else:
+            conf.append(np.nan)
             errors.append(np.inf)
         if res.keypoints is not None:
             kp_err.append(float(np.mean(metrics.keypoint_error(res.keypoints, transform(b.keypoints, g.R, g.t)))))
-    e = np.asarray(errors, np.float64)
+    e, c = np.asarray(errors, np.float64), np.asarray(conf, np.float64)
+    right = e < 0.1 * b.diameter
     return {"scene": str(scene_dir), "frames": int(len(e)),
             "add_accuracy": float(np.mean(e < 0.1 * b.diameter)) if len(e) else 0.0,
             "add_median_mm": float(np.median(e) * 1000) if len(e) else None,
             "keypoint_error_mean_mm": float(np.mean(kp_err) * 1000) if kp_err else None,
+            "confidence_right": _spread(c[right]), "confidence_wrong": _spread(c[~right & np.isfinite(c)]),
             "statuses": statuses, "ms_per_frame": float(np.mean(times) * 1000) if times else None,
             "precision": sorted({n.precision for n in b.networks}), "icp": icp}
+
+
+def _spread(x: np.ndarray) -> dict | None:
+    """min / median / max of a sample (what a threshold is chosen from), None when empty."""
+    return {"n": int(len(x)), "min": float(x.min()), "median": float(np.median(x)), "max": float(x.max())} \
+        if len(x) else None
 
 
 def oracle_radius(bundle_dir: str | Path, scene_dir: str | Path, max_points: int = 2000, limit: int = 0) -> dict:
@@ -74,7 +84,7 @@ def oracle_radius(bundle_dir: str | Path, scene_dir: str | Path, max_points: int
     b = load_bundle(bundle_dir)
     nets = BundleNetworks(b, threads=2)
     hw = (b.input.resize_height, b.input.resize_width)
-    ious, ok = [], {"predicted_mask": 0, "gt_mask": 0}
+    ious, ok, rad_err = [], {"predicted_mask": 0, "gt_mask": 0}, []
     n = 0
     for k, fr in enumerate(read_scene(scene_dir)):
         if limit and k >= limit:
@@ -85,24 +95,32 @@ def oracle_radius(bundle_dir: str | Path, scene_dir: str | Path, max_points: int
         g, d = fr.gt[gi], fr.depth_m()
         rows, cols = output_to_frame_pixels(hw, d.shape)
         ds, Ks = d[rows][:, cols], scale_intrinsics(fr.K, hw, d.shape)
-        seg = nets.run(preprocess(fr.rgb, b.input))[0].seg
+        outs = nets.run(preprocess(fr.rgb, b.input))
+        seg = outs[0].seg
         masks = {"predicted_mask": seg > b.seg_threshold, "gt_mask": fr.mask_visib(gi)[rows][:, cols]}
         m_p, m_g = masks["predicted_mask"], masks["gt_mask"]
         ious.append(float((m_p & m_g).sum() / max((m_p | m_g).sum(), 1)))
         n += 1
         kc = geometry.transform(b.keypoints, g.R, g.t)
         for name, mask in masks.items():
-            pts, _ = geometry.backproject(ds, Ks, mask)
+            pts, pix = geometry.backproject(ds, Ks, mask)
             if len(pts) < 30:
                 continue
-            pts = pts[:: max(1, len(pts) // max_points)]
             r = np.linalg.norm(pts[:, None] - kc[None], axis=2).astype(np.float32)
+            if name == "predicted_mask":  # the network's radius error against the exact radius, metres
+                pred = np.zeros_like(r)
+                for o in outs:
+                    pred[:, list(o.keypoints)] = o.radius[:, pix[:, 1], pix[:, 0]].T * b.radius_scale
+                rad_err.append(float(np.mean(np.abs(pred - r))))
+            step = max(1, len(pts) // max_points)
+            pts, r = pts[::step], r[::step]
             kp, _ = voting.vote_keypoints(pts, np.ascontiguousarray(r))
             R, t = horn.absolute_orientation(b.keypoints, kp)
             ok[name] += metrics.add(R, t, g.R, g.t, b.model_points) < 0.1 * b.diameter
     return {"scene": str(scene_dir), "frames": n, "mask_iou": float(np.mean(ious)) if ious else 0.0,
             "add_accuracy_exact_radii_predicted_mask": ok["predicted_mask"] / max(n, 1),
-            "add_accuracy_exact_radii_gt_mask": ok["gt_mask"] / max(n, 1)}
+            "add_accuracy_exact_radii_gt_mask": ok["gt_mask"] / max(n, 1),
+            "radius_error_mm": float(np.mean(rad_err) * 1000) if rad_err else None}
 
 
 def main(argv: list[str]) -> int:
@@ -126,7 +144,8 @@ def main(argv: list[str]) -> int:
               f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{','.join(r['precision'])}]")
         if "oracle" in r:
             o = r["oracle"]
-            print(f"  mask IoU {o['mask_iou']:.3f}; with exact radii: ADD "
+            print(f"  mask IoU {o['mask_iou']:.3f}, network radius error {o['radius_error_mm']:.1f} mm; "
+                  f"with exact radii: ADD "
                   f"{100 * o['add_accuracy_exact_radii_predicted_mask']:.0f}% on the predicted mask, "
                   f"{100 * o['add_accuracy_exact_radii_gt_mask']:.0f}% on the ground-truth mask")
     if a.json:

@@ -33,6 +33,9 @@ def main(argv: list[str]) -> int:
                    help="training orientations: uniform, or resting on a table seen from above")
     p.add_argument("--keypoints", choices=("corners", "mirror-plane"), default="corners",
                    help="x2 bbox corners, or those corners moved onto the mesh's mirror plane if it has one")
+    p.add_argument("--keypoint-scale", type=float, default=2.0,
+                   help="box scale of the keypoint corners (2: outside the surface, the design default; "
+                        "smaller is more robust to radius errors, see export.workdir.define_object)")
     add_train_args(p)
     a = p.parse_args(argv)
     work = Path(a.work or Path("work_dirs") / a.name)
@@ -43,7 +46,7 @@ def main(argv: list[str]) -> int:
 
     print(f"[1/6] object {a.name!r} from {a.mesh} (scale {a.scale}) -> {work}")
     obj = define_object(work, load_mesh_object(a.mesh, scale=a.scale, name=a.name, obj_id=a.obj_id),
-                        keypoints=a.keypoints)
+                        keypoints=a.keypoints, keypoint_scale=a.keypoint_scale)
     print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
 
     from export.dataset import cache_info

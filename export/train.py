@@ -42,6 +42,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1  # 2 threads ran 4-5x slower than 1 on this shared 2-core host
     augment: bool = True
+    init_from: str = ""  # weights to start from (a last.pt or model.pt of the same architecture), not a resume
 
     def decay_epochs(self) -> list[int]:
         if self.lr_decay_epochs:
@@ -136,23 +137,34 @@ def torch_forward(net, device):
     return f
 
 
-def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Generator, crops: int = 64) -> None:
+def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Generator, crops: int = 64,
+              pretrained: bool = False) -> None:
     """Start the output layer at the data's prior: seg bias = logit(object fraction), radius bias = mean radius.
 
     Adam moves a bias by at most ~lr per step: starting the radius at 0 instead
     of ~1.3 dm costs the first ~1000 steps just to shift the output level.
+    pretrained: keep the seg bias and shift the radius biases by (mean target -
+    mean prediction), for weights trained on other keypoints.
     """
     import torch
 
-    _, mask, rad, valid = sampler.batch(rng.choice(indices, size=min(crops, len(indices))), rng)
+    img, mask, rad, valid = sampler.batch(rng.choice(indices, size=min(crops, len(indices))), rng)
     n = valid.sum()
     if n == 0:
         return
     frac = float(np.clip(mask.mean(), 1e-3, 0.5))
+    target = (rad * valid).sum(axis=(0, 2, 3)) / n
     with torch.no_grad():
         b = net.conv8.bias
-        b[0] = float(np.log(frac / (1 - frac)))
-        b[1:] = torch.from_numpy((rad * valid).sum(axis=(0, 2, 3)) / n).to(b)
+        if pretrained:
+            was = net.training
+            net.eval()
+            _, pred = net.forward_logits(torch.from_numpy(img).to(b.device))
+            net.train(was)
+            b[1:] += torch.from_numpy(target - (pred.cpu().numpy() * valid).sum(axis=(0, 2, 3)) / n).to(b)
+        else:
+            b[0] = float(np.log(frac / (1 - frac)))
+            b[1:] = torch.from_numpy(target).to(b)
 
 
 def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], net_config, cfg: TrainConfig,
@@ -187,17 +199,23 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         from collections import Counter
 
         sched.milestones = Counter(cfg.decay_epochs())
+        if "keypoints" in state and not np.allclose(np.asarray(state["keypoints"]), kps):
+            raise ValueError(f"{ck} was trained for other keypoints; remove it or use another work dir")
         start, history = int(state["epoch"]), json.loads(state["history"])
         if progress:
             print(f"resuming {out.name} after epoch {start}/{cfg.epochs}")
 
+    elif cfg.init_from:
+        load_weights(net, cfg.init_from, net_config, device)
+        if progress:
+            print(f"{out.name}: starting from the weights of {cfg.init_from}")
     train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
     cfg = resolve_sizes(cfg, cache.mask[train_idx[:: max(1, len(train_idx) // 500)]])
     if progress and start == 0:
         print(f"{out.name}: crops {cfg.crop} px, batch {cfg.batch}")
     sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
     if start == 0:
-        init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]))
+        init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]), pretrained=bool(cfg.init_from))
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
     for epoch in range(start, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])
@@ -233,7 +251,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
             print(json.dumps(rec), flush=True)
         torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
                     "epoch": epoch + 1, "history": json.dumps(history), "net_config": net_config.to_dict(),
-                    "keypoint_ids": list(keypoint_ids)}, out / "last.pt.tmp")
+                    "keypoint_ids": list(keypoint_ids), "keypoints": kps.tolist()}, out / "last.pt.tmp")
         (out / "last.pt.tmp").replace(ck)  # atomic: an interruption never leaves a torn checkpoint
 
     torch.save(net.state_dict(), out / "model.pt")
@@ -246,6 +264,23 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
                                                    "val_mask_iou")}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def load_weights(net, path: str | Path, net_config, device) -> None:
+    """Start net from the weights of a checkpoint (last.pt) or state_dict (model.pt) of the same architecture.
+
+    Only the weights: optimiser, schedule and epoch start afresh, and the
+    output biases are re-initialised to this run's targets (init_head), so a
+    network trained for other keypoints (or another object) is a starting point.
+    """
+    import torch
+
+    state = torch.load(path, map_location=device, weights_only=True)
+    if "model" in state:
+        if state.get("net_config") not in (None, net_config.to_dict()):
+            raise ValueError(f"{path} is a {state['net_config']} network, not {net_config.to_dict()}")
+        state = state["model"]
+    net.load_state_dict(state)
 
 
 def load_network(net_dir: str | Path):
@@ -286,15 +321,19 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr-decay", type=int, nargs="*", default=[], help="epochs of x0.1 decay (default 70%%, 90%%)")
     p.add_argument("--crops-per-frame", type=int, default=d.crops_per_frame)
     p.add_argument("--seg-loss", choices=("l1", "bce"), default=d.seg_loss)
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="frames held out for validation")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--init-from", default="", help="start from these weights (last.pt / model.pt of the same "
+                   "architecture; fresh optimiser and schedule)")
     p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
     p.add_argument("--width", type=float, default=0.5, help="channel multiplier (1.0 = the paper)")
 
 
 def config_from_args(a) -> tuple[TrainConfig, dict]:
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, crop=a.crop, lr=a.lr, lr_decay_epochs=list(a.lr_decay),
-                      crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads, seg_loss=a.seg_loss)
+                      crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads, seg_loss=a.seg_loss,
+                      init_from=a.init_from, val_fraction=a.val_fraction)
     return cfg, {"depth": a.depth, "width": a.width}
 
 

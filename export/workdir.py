@@ -67,7 +67,7 @@ def diameter(points: np.ndarray) -> float:
 
 
 def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 2000,
-                  keypoints: str = "corners") -> dict:
+                  keypoints: str = "corners", keypoint_scale: float = 2.0) -> dict:
     """Write WORK/object.json and WORK/model_points.npy for a mesh object; returns the object dict.
 
     obj: an export.sim.objects.MeshObject (name, obj_id, vertices in metres in
@@ -75,6 +75,11 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
     edge.geometry.select_keypoints of the vertices (the documented 3 corners
     of the x2 bounding box); keypoints="mirror-plane" moves them onto a mirror
     plane of the mesh when it has one (see mirror_plane_keypoints).
+    keypoint_scale: the box scale of those corners (2 = the design's default,
+    outside the surface). Voting amplifies radius errors by about the keypoint's
+    distance over the visible extent: with the same simulated radius errors
+    (~6 mm) on sim_inputs/duck/000001, ADD<10%d was 38% with x2 corners, 67%
+    with x1 and 96% with x0.5 corners.
     """
     from edge.geometry import select_keypoints
 
@@ -85,13 +90,15 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
     scale_m = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}[radius_unit]
     sym_d = [list(map(float, np.asarray(x).ravel())) for x in getattr(obj, "symmetries_discrete", [])]
     sym_c = list(getattr(obj, "symmetries_continuous", []))
-    kps = select_keypoints(verts)
-    choice = "x2 bounding-box corners (edge.geometry.select_keypoints)"
+    if not 0 < keypoint_scale <= 4:
+        raise ValueError(f"keypoint_scale must be in (0, 4], got {keypoint_scale}")
+    kps = select_keypoints(verts, keypoint_scale)
+    choice = f"x{keypoint_scale:g} bounding-box corners (edge.geometry.select_keypoints)"
     if keypoints == "mirror-plane":
         planes = mirror_planes(verts)
         if planes:
             kps = mirror_plane_keypoints(verts, kps, planes[0])
-            choice = f"x2 bounding-box corners moved onto the mirror plane {'xyz'[planes[0]]} = bbox centre"
+            choice = f"x{keypoint_scale:g} bounding-box corners moved onto the mirror plane {'xyz'[planes[0]]} = bbox centre"
     elif keypoints != "corners":
         raise ValueError(f"keypoints must be corners or mirror-plane, got {keypoints!r}")
     out = {"name": obj.name, "obj_id": int(obj.obj_id), "mesh": str(getattr(obj, "source", "")),

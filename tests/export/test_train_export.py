@@ -78,3 +78,35 @@ def test_export_parity(trained_work, tmp_path):
     assert parity(other, tmp_path / "n.onnx", x[:1]) > 1e-3
     with pytest.raises(ParityError):
         export_checked(net, tmp_path / "m.onnx", x[:1], tolerance=-1.0)
+
+
+def test_resume_refuses_a_checkpoint_of_other_keypoints(work):
+    cache = load_cache(work / "cache")
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, lr=1e-3, val_fraction=0.125)
+    nc = NetworkConfig(18, 0.125, 1)
+    train_network(cache, np.array([[0.06, 0.0, 0.0]]), [0], nc, cfg, work / "nets" / "k", progress=False)
+    with pytest.raises(ValueError, match="other keypoints"):
+        train_network(cache, np.array([[0.03, 0.0, 0.0]]), [0], nc, TrainConfig(epochs=2, batch=4, crop=32),
+                      work / "nets" / "k", progress=False)
+
+
+def test_init_from_starts_new_keypoints_from_trained_weights(work):
+    import torch
+
+    cache = load_cache(work / "cache")
+    nc = NetworkConfig(18, 0.125, 1)
+    cfg = TrainConfig(epochs=2, batch=4, crop=32, lr=3e-3, val_fraction=0.125)
+    train_network(cache, np.array([[0.06, 0.0, 0.0]]), [0], nc, cfg, work / "nets" / "old", progress=False)
+    old = torch.load(work / "nets" / "old" / "last.pt", weights_only=True)["model"]
+    new_kp = np.array([[0.02, 0.01, 0.0]])
+    cfg0 = TrainConfig(epochs=0, batch=4, crop=32, val_fraction=0.125, init_from=str(work / "nets" / "old" / "last.pt"))
+    s = train_network(cache, new_kp, [0], nc, cfg0, work / "nets" / "new", progress=False)
+    assert s["epochs"] == 0
+    new = torch.load(work / "nets" / "new" / "model.pt", weights_only=True)
+    # the backbone is the trained one; only the radius bias moved to the new targets' level
+    assert all(torch.equal(old[k], new[k]) for k in old if k != "conv8.bias")
+    assert torch.equal(old["conv8.bias"][0], new["conv8.bias"][0])
+    assert not torch.equal(old["conv8.bias"][1], new["conv8.bias"][1])
+    with pytest.raises(ValueError, match="network"):
+        bad = TrainConfig(epochs=0, batch=4, crop=32, init_from=str(work / "nets" / "old" / "last.pt"))
+        train_network(cache, new_kp, [0], NetworkConfig(18, 0.25, 1), bad, work / "nets" / "bad", progress=False)
