@@ -1,4 +1,4 @@
-"""Frame -> poses: networks -> mask -> back-project -> vote -> Horn -> (ICP).
+"""Frame -> poses: networks -> mask -> back-project -> vote -> Horn -> radial fit -> (ICP).
 
 One Estimator holds one or more bundles (one object each) and their
 onnxruntime sessions. estimate() never raises for a bad frame or a failed
@@ -20,12 +20,12 @@ import cv2
 import numba
 import numpy as np
 
-from edge import geometry, horn, icp, voting
+from edge import geometry, horn, icp, radial_fit, voting
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
 
 # "vote" includes masking and back-projection (a few % of it)
-STAGES = ("preprocess", "infer", "vote", "horn", "icp")
+STAGES = ("preprocess", "infer", "vote", "horn", "fit", "icp")
 OK, NOT_FOUND, LOW_CONFIDENCE, ERROR = "ok", "not_found", "low_confidence", "error"
 
 
@@ -71,6 +71,10 @@ class EstimatorConfig:
     vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
     icp: bool = False
+    # the rigid model fitted to every vote sphere after Horn (edge.radial_fit): measured on the
+    # demo scenes it doubled ADD accuracy over Horn on the voted keypoints alone
+    radial_fit: bool = True
+    fit_iterations: int = 15
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
     min_confidence: float = 0.5  # wrong poses of the untrained demo net: <= 0.35; right ones: ~1
@@ -188,6 +192,7 @@ class Estimator:
         scores = np.zeros(3)
         all_points = []
         masks = []
+        votes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # points, radii, keypoint index
         try:
             for o in outputs:
                 mask = o.seg > b.seg_threshold
@@ -203,6 +208,9 @@ class Estimator:
                 scene_kps[list(o.keypoints)] = kp
                 scores[list(o.keypoints)] = sc
                 all_points.append(points)
+                pv = points[sel]
+                for c, k in enumerate(o.keypoints):
+                    votes.append((pv, radii[sel, c], np.full(len(pv), k)))
         finally:
             tm["vote"] = time.perf_counter() - t2
         t3 = time.perf_counter()
@@ -211,6 +219,13 @@ class Estimator:
         R, t = horn.absolute_orientation(b.keypoints, scene_kps)
         t4 = time.perf_counter()
         tm["horn"] = t4 - t3
+        if cfg.radial_fit:
+            f = radial_fit.refine_pose(R, t, b.keypoints, *(np.concatenate(v) for v in zip(*votes)),
+                                       iterations=cfg.fit_iterations)
+            R, t = f.R, f.t
+            t4b = time.perf_counter()
+            tm["fit"] = t4b - t4
+            t4 = t4b
 
         tm["icp"] = 0.0
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)

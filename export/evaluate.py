@@ -1,7 +1,7 @@
 """ADD(-S) accuracy of a bundle on recorded BOP scenes (what an export is judged by).
 
 For each frame: edge.estimator (networks -> mask -> back-project -> vote ->
-Horn, ICP off unless asked) and, against the ground truth of the bundle's
+Horn -> radial fit unless --no-radial-fit, ICP off unless asked) and, against the ground truth of the bundle's
 object, ADD (ADI for symmetric objects; BOP toolkit definitions) with the
 pose correct when the error < 10% of the diameter. A missing pose counts as
 wrong. Also the mean keypoint error (voted vs ground-truth keypoints).
@@ -17,7 +17,7 @@ import numpy as np
 
 
 def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = False, threads: int = 2,
-                   limit: int = 0) -> dict:
+                   limit: int = 0, radial_fit: bool = True) -> dict:
     """Figures of one bundle on one scene folder."""
     from edge import metrics
     from edge.bundle import load_bundle
@@ -26,7 +26,7 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
     from edge.sources.bop_scene import FrameError, read_scene
 
     b = load_bundle(bundle_dir)
-    est = Estimator([b], EstimatorConfig(icp=icp, threads=threads))
+    est = Estimator([b], EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit))
     est.warm_up()
     errors, kp_err, statuses, times, conf = [], [], {}, [], []
     for n, fr in enumerate(read_scene(scene_dir)):
@@ -60,7 +60,8 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
             "keypoint_error_mean_mm": float(np.mean(kp_err) * 1000) if kp_err else None,
             "confidence_right": _spread(c[right]), "confidence_wrong": _spread(c[~right & np.isfinite(c)]),
             "statuses": statuses, "ms_per_frame": float(np.mean(times) * 1000) if times else None,
-            "precision": sorted({n.precision for n in b.networks}), "icp": icp}
+            "precision": sorted({n.precision for n in b.networks}), "icp": icp,
+            "radial_fit": radial_fit}
 
 
 def _spread(x: np.ndarray) -> dict | None:
@@ -128,20 +129,22 @@ def main(argv: list[str]) -> int:
     p.add_argument("--bundle", required=True)
     p.add_argument("scenes", nargs="+", help="BOP scene folders")
     p.add_argument("--icp", action="store_true")
+    p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false",
+                   help="Horn on the voted keypoints only (no edge.radial_fit)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
-    out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit) for s in a.scenes]
+    out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit) for s in a.scenes]
     if a.oracle_radius:
         for r, s in zip(out, a.scenes):
             r["oracle"] = oracle_radius(a.bundle, s, limit=a.limit)
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "
-              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{','.join(r['precision'])}]")
+              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{",".join(r["precision"])}{", no radial fit" if not r["radial_fit"] else ""}]")
         if "oracle" in r:
             o = r["oracle"]
             print(f"  mask IoU {o['mask_iou']:.3f}, network radius error {o['radius_error_mm']:.1f} mm; "

@@ -43,11 +43,20 @@ def test_recovers_the_known_pose(estimator, shared, scene):
 
 def test_per_keypoint_networks_and_icp(tmp_path, scene):
     b = load_bundle(synth.make_bundle(tmp_path / "pk", shared=False))
-    est = Estimator([b], EstimatorConfig(threads=1, icp=True))
+    # without the radial fit, so that ICP has something left to improve on these exact maps
+    est = Estimator([b], EstimatorConfig(threads=1, icp=True, radial_fit=False))
     (r,) = est.estimate(*scene, synth.K_DEFAULT)
     assert r.status == OK and r.icp_applied
     assert _add(r, b) < 0.01 * b.diameter
-    assert r.timings["icp"] > 0
+    assert r.timings["icp"] > 0 and r.timings["fit"] == 0.0
+
+
+def test_radial_fit_tightens_the_pose_of_per_keypoint_networks(tmp_path, scene):
+    b = load_bundle(synth.make_bundle(tmp_path / "pk", shared=False))
+    horn_only, fitted = (Estimator([b], EstimatorConfig(threads=1, radial_fit=f)).estimate(*scene, synth.K_DEFAULT)[0]
+                         for f in (False, True))
+    assert horn_only.status == fitted.status == OK
+    assert _add(fitted, b) <= _add(horn_only, b) and fitted.timings["fit"] > 0
 
 
 def test_two_objects_in_one_frame(tmp_path):
