@@ -144,7 +144,7 @@ def main(argv: list[str]) -> int:
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "
-              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{",".join(r["precision"])}{", no radial fit" if not r["radial_fit"] else ""}]")
+              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{','.join(r['precision'])}{'' if r['radial_fit'] else ', no radial fit'}]")
         if "oracle" in r:
             o = r["oracle"]
             print(f"  mask IoU {o['mask_iou']:.3f}, network radius error {o['radius_error_mm']:.1f} mm; "
