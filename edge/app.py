@@ -276,6 +276,8 @@ def run_main(argv: list[str]) -> int:
     p.add_argument("--fps", type=float, default=30.0, help="camera frame rate (newest frame wins)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--icp", action="store_true")
+    p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false",
+                   help="Horn on the voted keypoints only (skip edge.radial_fit)")
     p.add_argument("--frames", type=int, default=0, help="stop after this many frames (0 = until Ctrl-C)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
@@ -286,7 +288,7 @@ def run_main(argv: list[str]) -> int:
     from edge.estimator import Estimator
     from edge.sources import oak
 
-    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
+    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit))
     stop = StopFlag().install()
     source = open_oak("rcvpose-edge run", a.width, a.height, a.fps)
     if source is None:

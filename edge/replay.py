@@ -211,6 +211,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--baudrate", type=int, default=115200)
     p.add_argument("--extrinsic", help="JSON camera_to_base 4x4 for the poses sent over serial")
     p.add_argument("--icp", action="store_true", help="refine each pose by point-to-plane ICP")
+    p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false",
+                   help="Horn on the voted keypoints only (skip edge.radial_fit)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads per session")
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points, help="voters per keypoint")
     p.add_argument("--limit", type=int, default=0, help="stop after this many frames")
@@ -238,7 +240,8 @@ def main(argv: list[str]) -> int:
     bundles, extrinsic = loaded
     for b in bundles:
         print(b.summary(), file=sys.stderr)
-    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points))
+    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
+                                                   radial_fit=a.radial_fit))
     serial = SerialOut(a.serial, a.baudrate, extrinsic) if a.serial else None
     on_frame = None
     if a.per_frame:
@@ -273,6 +276,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("scene", nargs="?", default=str(DEMO_SCENES / "000001"))
     p.add_argument("--bundle", action="append", default=None)
     p.add_argument("--icp", action="store_true")
+    p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points)
     p.add_argument("--vote-threads", type=int, default=EstimatorConfig.vote_threads)
@@ -308,7 +312,7 @@ def _bench(a) -> int:
     for b in bundles:
         print(b.summary())
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
-                                                   vote_threads=a.vote_threads,
+                                                   vote_threads=a.vote_threads, radial_fit=a.radial_fit,
                                                    spinning=a.spin))
     scenes = scene_dirs(a.scene)
     replay(scenes, estimator, progress=False, limit=a.warmup)

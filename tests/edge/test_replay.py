@@ -98,6 +98,14 @@ def test_cli_replay_last_line_is_json(scene, bundle_dir, tmp_path):
         assert k in d
     assert d["frames"] == 4 and d["add_accuracy"] == 1.0 and d["fps"] > 0
     assert (tmp_path / "out.csv").is_file()
+    assert d["ms"]["fit"] > 0
+
+
+def test_cli_replay_without_the_radial_fit(scene, bundle_dir):
+    p = _cli("replay", scene, "--bundle", bundle_dir, "--threads", "1", "--no-progress", "--no-radial-fit")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout.strip().splitlines()[-1])
+    assert d["frames"] == 4 and d["add_accuracy"] == 1.0 and d["ms"]["fit"] == 0
 
 
 def test_cli_refuses_a_bad_bundle_before_start(scene, bundle_dir, tmp_path):
