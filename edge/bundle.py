@@ -62,6 +62,14 @@ class InputSpec:
     std: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class ZoomSpec:
+    """Second, magnified pass (edge.zoom): objects smaller than object_px (longest side, on the
+    resize grid) are looked at again magnified by min(object_px / side, max_zoom)."""
+    object_px: float
+    max_zoom: float
+
+
 @dataclass
 class Bundle:
     root: Path
@@ -76,6 +84,7 @@ class Bundle:
     input: InputSpec
     networks: list[NetworkSpec]
     model_points: np.ndarray = field(repr=False)  # (M,3) float32, metres
+    zoom: ZoomSpec | None = None
 
     def summary(self) -> str:
         nets = ", ".join(f"{n.file.name}[{n.precision}] kp{list(n.keypoints)}" for n in self.networks)
@@ -140,6 +149,16 @@ def _parse_input(d: dict) -> InputSpec:
     if any(s <= 0 for s in std):
         raise BundleError("manifest: input.std must be > 0")
     return InputSpec(w, h, rw, rh, order, tuple(map(float, mean)), tuple(map(float, std)))
+
+
+def _parse_zoom(d) -> ZoomSpec:
+    if not isinstance(d, dict):
+        raise BundleError("manifest: zoom must be an object {object_px, max_zoom}")
+    px = _finite_positive(_get(d, "object_px", float, "zoom."), "zoom.object_px")
+    mz = _get(d, "max_zoom", float, "zoom.")
+    if not (math.isfinite(mz) and 1.0 <= mz <= 8.0):
+        raise BundleError(f"manifest: zoom.max_zoom must be in [1, 8], got {mz}")
+    return ZoomSpec(float(px), float(mz))
 
 
 def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
@@ -232,7 +251,8 @@ def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
         raise BundleError(f"model points span {extent * 1000:.1f} mm, inconsistent with diameter "
                           f"{diameter * 1000:.1f} mm (units?)")
 
-    b = Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts)
+    zoom = _parse_zoom(m["zoom"]) if m.get("zoom") is not None else None
+    b = Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts, zoom)
     if check_onnx:
         for net in networks:
             _check_network_io(net, inp)

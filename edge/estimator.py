@@ -20,7 +20,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import geometry, horn, icp, radial_fit, voting
+from edge import geometry, horn, icp, radial_fit, voting, zoom
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
 
@@ -50,6 +50,7 @@ class PoseResult:
     vote_scores: np.ndarray | None = None
     keypoints: np.ndarray | None = None
     n_points: int = 0
+    zoom: float = 1.0  # magnification of the pass the pose comes from (1: the whole-frame pass)
     icp_applied: bool = False
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -75,6 +76,7 @@ class EstimatorConfig:
     # demo scenes it doubled ADD accuracy over Horn on the voted keypoints alone
     radial_fit: bool = True
     fit_iterations: int = 15
+    zoom: bool = True  # the bundle's magnified second pass for small objects (edge.zoom), when it has one
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
     min_confidence: float = 0.5  # wrong poses of the untrained demo net: <= 0.35; right ones: ~1
@@ -184,9 +186,22 @@ class Estimator:
 
         # output grid: nearest depth sample per output pixel and K of that grid
         hw = (b.input.resize_height, b.input.resize_width)
-        rows, cols = output_to_frame_pixels(hw, depth_m.shape)
-        depth_small = depth_m[rows][:, cols]
-        Ks = scale_intrinsics(K, hw, depth_m.shape)
+        window = None
+        if cfg.zoom and b.zoom is not None:
+            window = zoom.zoom_window(outputs[0].seg > b.seg_threshold, depth_m.shape, b.input, b.zoom)
+        if window is not None:
+            outputs = obj.networks.run(zoom.preprocess_window(rgb, b.input, window))
+            rows, cols, inside = window.frame_pixels(depth_m.shape)
+            depth_small = np.where(inside, depth_m[rows][:, cols], np.float32(0))
+            Ks = window.intrinsics(K)
+            res.zoom = window.zoom
+            t2b = time.perf_counter()
+            tm["infer"] += t2b - t2
+            t2 = t2b
+        else:
+            rows, cols = output_to_frame_pixels(hw, depth_m.shape)
+            depth_small = depth_m[rows][:, cols]
+            Ks = scale_intrinsics(K, hw, depth_m.shape)
 
         scene_kps = np.zeros((3, 3))
         scores = np.zeros(3)
@@ -230,7 +245,7 @@ class Estimator:
         tm["icp"] = 0.0
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         if cfg.icp:
-            R, t, res.icp_applied = self._refine(obj, depth_m, K, masks, hw, pts, R, t)
+            R, t, res.icp_applied = self._refine(obj, depth_m, K, masks, window, pts, R, t)
             tm["icp"] = time.perf_counter() - t4
 
         res.R, res.t = R, t
@@ -242,11 +257,11 @@ class Estimator:
             res.status = OK
         return res
 
-    def _refine(self, obj: ObjectModel, depth_m, K, masks, hw, seg_points, R, t):
+    def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the
         segmented points fit the model better afterwards (no ground truth)."""
         cfg, b = self.config, obj.bundle
-        scene = self._icp_scene(depth_m, K, masks, hw, R, t, b)
+        scene = self._icp_scene(depth_m, K, masks, window, R, t, b)
         if len(scene) < cfg.min_points:
             return R, t, False
         r = icp.refine(scene, obj.surface, R, t, max_distance=cfg.icp_max_distance * b.diameter,
@@ -257,13 +272,16 @@ class Estimator:
         after = fit_residual(seg_points, obj.surface, r.R, r.t)
         return (r.R, r.t, True) if after <= before else (R, t, False)
 
-    def _icp_scene(self, depth_m, K, masks, hw, R, t, b: Bundle) -> np.ndarray:
+    def _icp_scene(self, depth_m, K, masks, window, R, t, b: Bundle) -> np.ndarray:
         """Full-resolution depth points in the dilated segmentation, near the posed model's depth."""
         H, W = depth_m.shape
-        seg = np.zeros(hw, np.uint8)
+        seg = np.zeros(masks[0].shape, np.uint8)
         for m in masks:
             seg |= m.astype(np.uint8)
-        seg = cv2.resize(seg, (W, H), interpolation=cv2.INTER_NEAREST)
+        if window is None:
+            seg = cv2.resize(seg, (W, H), interpolation=cv2.INTER_NEAREST)
+        else:  # the zoomed grid back onto the frame
+            seg = cv2.warpAffine(seg, window.affine, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
         r = max(1, int(round(self.config.icp_dilate_px * W / 640)))
         seg = cv2.dilate(seg, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
         zc = float((R @ b.model_points.mean(0) + t)[2])

@@ -237,3 +237,91 @@ def bake_bundle_from_frame(out: Path, frame, gt_index: int, model_points: np.nda
     }
     write_manifest(out, manifest)
     return out
+
+
+# Radius-coded frames: the colour of each object pixel *is* its answer, and a tiny ONNX
+# graph decodes it per pixel. Unlike the baked maps, this "network" follows the image, so it
+# checks what moves the image on the grid (the zoom pass) with real onnxruntime runs.
+RADIUS_CODE_MAX = 0.25  # metres coded by the colour value 255
+RADIUS_CODE_MIN = 16  # colour value of radius 0; 0 is background
+
+
+def radius_coded_frame(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarray,
+                       size=(FRAME_W, FRAME_H)) -> tuple[np.ndarray, np.ndarray]:
+    """RGB (H,W,3) uint8 and depth uint16 mm of boxes; on boxes[which] channel k codes the distance
+    r_k to keypoint k: c_k = 16 + 239 r_k / RADIUS_CODE_MAX; every other pixel is black."""
+    W, H = size
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    z, hit, pts = raycast(boxes, K, u, v)
+    bx = boxes[which]
+    kp_cam = keypoints @ bx.R.T + bx.t
+    r = np.stack([np.linalg.norm(pts - k, axis=-1) for k in kp_cam], -1)
+    code = RADIUS_CODE_MIN + (255 - RADIUS_CODE_MIN) * np.clip(r / RADIUS_CODE_MAX, 0, 1)
+    rgb = np.zeros((H, W, 3), np.uint8)
+    on = hit == which
+    rgb[on] = np.round(code[on]).astype(np.uint8)
+    return rgb, np.round(z * 1000).astype(np.uint16)
+
+
+def onnx_radius_decoder_net(path: Path, mean, std, in_hw=(256, 320), radius_scale: float = 0.1) -> Path:
+    """ONNX image -> (seg, radius) reading radius-coded frames back, pixel by pixel.
+
+    c = image * std + mean (the colour in 0..1); seg = sigmoid(400 (c_0 - 8/255));
+    radius_k = (255 c_k - 16) / 239 * RADIUS_CODE_MAX / radius_scale.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    H, W = in_hw
+    gain = 255.0 / (255 - RADIUS_CODE_MIN) * RADIUS_CODE_MAX / radius_scale
+    inits = [numpy_helper.from_array(np.asarray(std, np.float32).reshape(1, 3, 1, 1), "std"),
+             numpy_helper.from_array(np.asarray(mean, np.float32).reshape(1, 3, 1, 1), "mean"),
+             numpy_helper.from_array(np.array([400.0, 0, 0], np.float32).reshape(1, 3, 1, 1), "w_seg"),
+             numpy_helper.from_array(np.array([-400.0 * 8 / 255], np.float32), "b_seg"),
+             numpy_helper.from_array((np.eye(3) * gain).astype(np.float32).reshape(3, 3, 1, 1), "w_rad"),
+             numpy_helper.from_array(np.full(3, -RADIUS_CODE_MIN / 255.0 * gain, np.float32), "b_rad")]
+    nodes = [helper.make_node("Mul", ["image", "std"], ["x1"]),
+             helper.make_node("Add", ["x1", "mean"], ["c"]),
+             helper.make_node("Conv", ["c", "w_seg", "b_seg"], ["logit"]),
+             helper.make_node("Sigmoid", ["logit"], ["seg"]),
+             helper.make_node("Conv", ["c", "w_rad", "b_rad"], ["radius"])]
+    graph = helper.make_graph(
+        nodes, "radius_decoder", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, H, W])],
+        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
+         helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, 3, H, W])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def make_decoder_bundle(out: Path, box: Box, zoom: dict | None = None, resize=(320, 240)) -> Path:
+    """A verified bundle for box whose network decodes radius-coded frames (see radius_coded_frame)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = resize
+    H, W = -(-h // 32) * 32, -(-w // 32) * 32
+    mean, std = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
+    f = onnx_radius_decoder_net(out / "decoder.onnx", mean, std, (H, W))
+    pts = box_points(box.extent)
+    np.save(out / "model_points.npy", pts)
+    manifest = {
+        "schema_version": 1,
+        "object": {"name": "box", "obj_id": box.obj_id, "diameter": float(np.linalg.norm(box.extent)),
+                   "symmetric": False, "symmetries_discrete": [], "symmetries_continuous": []},
+        "units": {"length": "m", "radius": "dm"}, "radius_scale": 0.1,
+        "keypoints": keypoints_of(box.extent).tolist(),
+        "input": {"width": W, "height": H, "resize": {"width": w, "height": h}, "pad": "bottom_right",
+                  "channel_order": "RGB", "mean": mean, "std": std},
+        "seg_threshold": 0.5,
+        "networks": [{"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": [0, 1, 2],
+                      "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}}],
+        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
+                         "count": len(pts)},
+        "training": {"note": "test bundle: decodes radius-coded frames"}, "quantization": {},
+    }
+    if zoom is not None:
+        manifest["zoom"] = zoom
+    write_manifest(out, manifest)
+    return out

@@ -1,0 +1,115 @@
+"""The magnified second pass: a far object is looked at again, larger.
+
+The network resolves an object only as well as its pixels allow: at 320x240
+the demo duck spans 25-50 px, and the radius error of far frames (~25 px)
+was 2-3x that of near ones. When the first pass finds the object smaller than
+the bundle's ``zoom.object_px`` (longest side of its mask on the resize grid),
+the frame region around it is resampled onto the same network grid magnified
+by z = min(object_px / side, max_zoom), and the network runs again there.
+Radii are distances in the model, so they do not change with the zoom; only
+the grid's pixels, depth samples and intrinsics do.
+
+A window maps frame pixel centres (u, v) to grid pixel centres
+
+    u' = sx u + bx,   v' = sy v + by
+
+(the first pass is the window sx = w/W, bx = sx/2 - 1/2). Measured on
+sim_inputs/duck with a partly trained demo network: ADD < 10% of the diameter
+58% -> 92% (unoccluded) and 29% -> 46% (occluded) with object_px 52.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from edge.bundle import InputSpec, ZoomSpec
+
+
+@dataclass(frozen=True)
+class Window:
+    """Axis-aligned frame -> grid map (see the module docstring); grid (h, w), zoom z over the first pass."""
+    sx: float
+    sy: float
+    bx: float
+    by: float
+    h: int
+    w: int
+    zoom: float = 1.0
+
+    @property
+    def affine(self) -> np.ndarray:
+        """(2,3) float64: grid = A @ [u, v, 1] (cv2.warpAffine's forward matrix)."""
+        return np.array([[self.sx, 0.0, self.bx], [0.0, self.sy, self.by]])
+
+    def frame_pixels(self, frame_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest frame pixel of every grid row and column, and which grid pixels fall inside the frame.
+
+        Returns rows (h,) and cols (w,) int64 (clipped into the frame) and inside (h,w) bool.
+        """
+        H, W = frame_shape
+        u = np.floor((np.arange(self.w) - self.bx) / self.sx + 0.5).astype(np.int64)
+        v = np.floor((np.arange(self.h) - self.by) / self.sy + 0.5).astype(np.int64)
+        inside = ((v >= 0) & (v < H))[:, None] & ((u >= 0) & (u < W))[None, :]
+        return np.clip(v, 0, H - 1), np.clip(u, 0, W - 1), inside
+
+    def intrinsics(self, K: np.ndarray) -> np.ndarray:
+        """K of the grid: fx' = sx fx, cx' = sx cx + bx (same for y)."""
+        K = np.asarray(K, np.float64)
+        out = K.copy()
+        out[0, 0], out[0, 1], out[0, 2] = self.sx * K[0, 0], self.sx * K[0, 1], self.sx * K[0, 2] + self.bx
+        out[1, 1], out[1, 2] = self.sy * K[1, 1], self.sy * K[1, 2] + self.by
+        return out
+
+
+def object_side(mask: np.ndarray) -> int:
+    """Longest side (px) of the bounding box of a boolean mask (0 when empty)."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return 0
+    return int(max(xs.max() - xs.min(), ys.max() - ys.min()) + 1)
+
+
+def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec, zoom: ZoomSpec,
+                min_zoom: float = 1.1) -> Window | None:
+    """The magnified window around the object of a first-pass mask, or None when no zoom is worth it.
+
+    mask: (resize_height, resize_width) bool, the first pass's segmentation.
+    z = min(zoom.object_px / side, zoom.max_zoom); None when z < min_zoom or the mask is empty.
+    The window is centred on the mask's bounding box and covers the same grid.
+    """
+    side = object_side(mask)
+    if side == 0:
+        return None
+    z = min(zoom.object_px / side, zoom.max_zoom)
+    if z < min_zoom:
+        return None
+    H, W = frame_shape
+    h, w = spec.resize_height, spec.resize_width
+    s0x, s0y = w / W, h / H
+    ys, xs = np.nonzero(mask)
+    # box centre on the first grid -> frame coordinates (pixel centres at integers)
+    gx, gy = (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0
+    cx, cy = (gx + 0.5) / s0x - 0.5, (gy + 0.5) / s0y - 0.5
+    sx, sy = z * s0x, z * s0y
+    return Window(sx, sy, (w - 1) / 2.0 - sx * cx, (h - 1) / 2.0 - sy * cy, h, w, float(z))
+
+
+def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order: str = "RGB") -> np.ndarray:
+    """Frame -> network input tensor of the window (1,3,spec.height,spec.width) float32.
+
+    Bilinear resampling of the frame onto the window's grid; grid pixels outside
+    the frame get the mean colour, i.e. 0 after normalisation, like the padding.
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"colour image must be (H,W,3) uint8, got {image.shape} {image.dtype}")
+    if order != spec.channel_order:
+        image = image[:, :, ::-1]
+    mean = np.asarray(spec.mean, np.float32)
+    std = np.asarray(spec.std, np.float32)
+    img = cv2.warpAffine(image.astype(np.float32), window.affine, (window.w, window.h), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(x) for x in mean * 255.0))
+    out = np.zeros((1, 3, spec.height, spec.width), np.float32)
+    out[0, :, :window.h, :window.w] = ((img / 255.0 - mean) / std).transpose(2, 0, 1)
+    return out

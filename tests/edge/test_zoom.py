@@ -1,0 +1,137 @@
+import json
+
+import numpy as np
+import pytest
+
+from edge import metrics, synthetic as synth
+from edge.bundle import BundleError, InputSpec, ZoomSpec, load_bundle
+from edge.estimator import OK, Estimator, EstimatorConfig
+from edge.geometry import backproject
+from edge.infer import output_to_frame_pixels, scale_intrinsics
+from edge.zoom import Window, object_side, preprocess_window, zoom_window
+
+SPEC = InputSpec(320, 256, 320, 240, "RGB", (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
+ZOOM = ZoomSpec(52.0, 2.0)
+K = synth.K_DEFAULT
+
+
+def _mask(x0, y0, side):
+    m = np.zeros((240, 320), bool)
+    m[y0:y0 + side, x0:x0 + side // 2] = True
+    return m
+
+
+def test_object_side():
+    assert object_side(np.zeros((4, 4), bool)) == 0
+    assert object_side(_mask(10, 20, 30)) == 30
+
+
+def test_zoom_factor_and_when_there_is_none():
+    w = zoom_window(_mask(100, 100, 26), (480, 640), SPEC, ZOOM)
+    assert w.zoom == pytest.approx(2.0) and w.sx == pytest.approx(1.0)
+    assert zoom_window(_mask(100, 100, 13), (480, 640), SPEC, ZOOM).zoom == 2.0  # clamped to max_zoom
+    assert zoom_window(_mask(100, 100, 40), (480, 640), SPEC, ZOOM).zoom == pytest.approx(1.3)
+    assert zoom_window(_mask(100, 100, 50), (480, 640), SPEC, ZOOM) is None  # 1.04 < 1.1: not worth a pass
+    assert zoom_window(np.zeros((240, 320), bool), (480, 640), SPEC, ZOOM) is None
+
+
+def test_window_is_centred_on_the_object():
+    m = _mask(40, 60, 20)
+    w = zoom_window(m, (480, 640), SPEC, ZOOM)
+    ys, xs = np.nonzero(m)
+    # the box centre, in frame pixels, lands on the grid centre
+    cx = ((xs.min() + xs.max()) / 2 + 0.5) * 2 - 0.5
+    cy = ((ys.min() + ys.max()) / 2 + 0.5) * 2 - 0.5
+    u, v = w.affine @ np.array([cx, cy, 1.0])
+    assert u == pytest.approx((320 - 1) / 2) and v == pytest.approx((240 - 1) / 2)
+
+
+def test_whole_frame_window_matches_the_first_pass_grid():
+    sx = 320 / 640
+    w = Window(sx, sx, sx / 2 - 0.5, sx / 2 - 0.5, 240, 320)
+    rows, cols, inside = w.frame_pixels((480, 640))
+    r0, c0 = output_to_frame_pixels((240, 320), (480, 640))
+    assert np.array_equal(rows, r0) and np.array_equal(cols, c0) and inside.all()
+    assert np.allclose(w.intrinsics(K), scale_intrinsics(K, (240, 320), (480, 640)))
+
+
+def test_grid_pixels_back_project_like_their_frame_pixels():
+    w = zoom_window(_mask(30, 40, 18), (480, 640), SPEC, ZOOM)
+    rows, cols, inside = w.frame_pixels((480, 640))
+    depth = np.full((480, 640), 0.7, np.float32)
+    Kw = w.intrinsics(K)
+    m = np.zeros((240, 320), bool)
+    m[::37, ::41] = True
+    m &= inside
+    pts_grid, pix = backproject(np.where(inside, depth[rows][:, cols], 0), Kw, m)
+    # the same rays from the frame pixels' exact (fractional) positions
+    u = (pix[:, 0] - w.bx) / w.sx
+    v = (pix[:, 1] - w.by) / w.sy
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1) * 0.7
+    assert np.abs(pts_grid - ray).max() < 1e-6
+
+
+def test_preprocess_window_magnifies_and_pads_with_zero():
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[200:220, 300:310] = 255  # a 10x20 px white patch
+    m = np.zeros((240, 320), bool)
+    m[100:110, 150:155] = True  # where the first pass saw it
+    w = zoom_window(m, (480, 640), SPEC, ZoomSpec(20.0, 2.0))
+    x = preprocess_window(img, SPEC, w)
+    assert x.shape == (1, 3, 256, 320) and np.all(x[:, :, 240:] == 0)
+    white = x[0, 0] > 1.0
+    ys, xs = np.nonzero(white)
+    assert 19 <= ys.max() - ys.min() + 1 <= 21 and 9 <= xs.max() - xs.min() + 1 <= 11  # 2x the 1st grid
+    # grid pixels beyond the frame are the mean colour, 0 after normalisation
+    corner = zoom_window(_mask(0, 0, 10), (480, 640), SPEC, ZOOM)
+    xc = preprocess_window(img, SPEC, corner)
+    assert np.abs(xc[0, :, 0, 0]).max() < 1e-6
+
+
+def _far_box():
+    return synth.Box(synth.EXTENT * 0.6, synth.R_DEFAULT, np.array([0.03, -0.02, 0.85]))  # ~20 px at 320x240
+
+
+@pytest.fixture(scope="module")
+def coded(tmp_path_factory):
+    box = _far_box()
+    rgb, depth = synth.radius_coded_frame([box], 0, K, synth.keypoints_of(box.extent))
+    return box, rgb, depth.astype(np.float32) / 1000
+
+
+def test_decoder_bundle_recovers_the_pose_with_and_without_zoom(tmp_path, coded):
+    box, rgb, depth = coded
+    zoomed = load_bundle(synth.make_decoder_bundle(tmp_path / "z", box, zoom={"object_px": 52, "max_zoom": 2.0}))
+    plain = load_bundle(synth.make_decoder_bundle(tmp_path / "p", box))
+    rz = Estimator([zoomed], EstimatorConfig(threads=1)).estimate(rgb, depth, K)[0]
+    rp = Estimator([plain], EstimatorConfig(threads=1)).estimate(rgb, depth, K)[0]
+    assert rz.status == OK and rp.status == OK
+    assert rz.zoom > 1.5 and rp.zoom == 1.0
+    assert rz.n_points > 3 * rp.n_points  # the magnified grid sees the far box with ~z^2 the pixels
+    add_z = metrics.add(rz.R, rz.t, box.R, box.t, zoomed.model_points)
+    add_p = metrics.add(rp.R, rp.t, box.R, box.t, plain.model_points)
+    # measured: 0.03 mm zoomed, 1.1 mm on the 20 px first-pass view
+    assert add_z < 0.005 * zoomed.diameter and add_z < add_p
+    # and the config can switch it off
+    off = Estimator([zoomed], EstimatorConfig(threads=1, zoom=False)).estimate(rgb, depth, K)[0]
+    assert off.zoom == 1.0 and off.n_points == rp.n_points
+
+
+def test_zoomed_pose_goes_through_icp(tmp_path, coded):
+    box, rgb, depth = coded
+    b = load_bundle(synth.make_decoder_bundle(tmp_path / "z", box, zoom={"object_px": 52, "max_zoom": 2.0}))
+    r = Estimator([b], EstimatorConfig(threads=1, icp=True)).estimate(rgb, depth, K)[0]
+    assert r.status == OK and r.zoom > 1.5
+    assert metrics.add(r.R, r.t, box.R, box.t, b.model_points) < 0.02 * b.diameter
+
+
+@pytest.mark.parametrize("zoom, why", [({"object_px": -1, "max_zoom": 2}, "object_px"),
+                                       ({"object_px": 50, "max_zoom": 0.5}, "max_zoom"),
+                                       ({"object_px": 50}, "max_zoom"), ([50, 2], "zoom must be")])
+def test_bad_zoom_section_is_refused(tmp_path, zoom, why):
+    d = synth.make_decoder_bundle(tmp_path / "b", _far_box())
+    m = json.loads((d / "manifest.json").read_text())
+    m["zoom"] = zoom
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=why):
+        load_bundle(d)
