@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_bundle, write_manifest
-from export.dataset import MEAN, STD, cache_info
+from export.dataset import MEAN, STD, cache_info, cached_object_sides
+
+ZOOM_MARGIN = 1.0  # zoom target: the q95 training object size x this (the network knows that size)
 
 
 def _choice(work: Path, name: str, prefer: str) -> tuple[Path, str, dict]:
@@ -57,9 +59,23 @@ def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, res
             "pad": "bottom_right", "channel_order": "RGB", "mean": list(MEAN), "std": list(STD)}
 
 
+def auto_zoom_px(work: str | Path) -> float:
+    """The zoom target of a work folder: q95 of the object's size in the training frames x ZOOM_MARGIN (0: none).
+
+    The network learned objects up to about that size; smaller ones are
+    magnified to it (edge.zoom). The duck: q95 51 px on the 320x240 grid.
+    """
+    sides = cached_object_sides(Path(work) / "cache")
+    return round(float(np.quantile(sides, 0.95)) * ZOOM_MARGIN, 1) if len(sides) else 0.0
+
+
 def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width: int = 320, height: int = 256,
-                 resize_width: int = 320, resize_height: int = 240, extra: dict | None = None) -> dict:
-    """WORK -> bundle folder OUT (replaced files only; other files left alone). Returns the manifest."""
+                 resize_width: int = 320, resize_height: int = 240, extra: dict | None = None,
+                 zoom_px: float | None = None, max_zoom: float = 2.0) -> dict:
+    """WORK -> bundle folder OUT (replaced files only; other files left alone). Returns the manifest.
+
+    zoom_px: the manifest's zoom.object_px (None: auto_zoom_px from the training frames; 0: no zoom pass).
+    """
     from export.workdir import MODEL_POINTS, read_object
 
     work, out = Path(work), Path(out)
@@ -100,6 +116,9 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     training["layout"] = "shared" if len(networks) == 1 else "per_keypoint"
     training.update(extra or {})
     m = build_manifest(obj, networks, mp, input_spec(width, height, resize_width, resize_height), training, quant)
+    zoom_px = auto_zoom_px(work) if zoom_px is None else float(zoom_px)
+    if zoom_px > 0:
+        m["zoom"] = {"object_px": zoom_px, "max_zoom": float(max_zoom)}
     write_manifest(out, m)
     load_bundle(out)  # refuse to report success on a bundle the edge would refuse
     return m
@@ -110,13 +129,20 @@ def main(argv: list[str]) -> int:
     p.add_argument("--work", required=True)
     p.add_argument("--out", required=True, help="bundle folder to write")
     p.add_argument("--fp32", action="store_true", help="ship fp32 networks even where int8 passed the gate")
+    p.add_argument("--zoom-px", type=float, default=None,
+                   help="zoom pass target object size, px on the resize grid (default: from the training "
+                        "frames; 0: no zoom pass)")
+    p.add_argument("--max-zoom", type=float, default=2.0)
     a = p.parse_args(argv)
     try:
-        m = write_bundle(a.work, a.out, prefer="fp32" if a.fp32 else "int8")
+        m = write_bundle(a.work, a.out, prefer="fp32" if a.fp32 else "int8", zoom_px=a.zoom_px,
+                         max_zoom=a.max_zoom)
     except (BundleError, FileNotFoundError) as e:
         print(f"rcvpose-export bundle: {e}")
         return 1
     print(load_bundle(a.out).summary())
+    if "zoom" in m:
+        print(f"  zoom pass: objects under {m['zoom']['object_px']} px magnified up to x{m['zoom']['max_zoom']}")
     for name, q in m["quantization"]["networks"].items():
         print(f"  {name}: {q['shipped']} ({q['reason']})")
     return 0

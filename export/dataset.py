@@ -112,6 +112,24 @@ def load_cache(cache_dir: str | Path) -> Cache:
     return Cache(*(np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth", "mask", "R", "t", "K")))
 
 
+def object_sides(mask: np.ndarray, max_frames: int = 500) -> np.ndarray:
+    """Longest bounding-box side (px) of the object in (up to max_frames evenly spread of) (N,h,w) masks,
+    over the frames that show it."""
+    from edge.zoom import object_side
+
+    sides = [object_side(m) for m in mask[:: max(1, len(mask) // max_frames)]]
+    return np.asarray([s for s in sides if s > 0], np.float64)
+
+
+def cached_object_sides(cache_dir: str | Path, max_frames: int = 500) -> np.ndarray:
+    """object_sides of a cache's masks, reading only the masks of the shards."""
+    files = sorted(Path(cache_dir).glob("shard_*.npz"))
+    if not files:
+        return np.zeros(0)
+    masks = [np.load(f, allow_pickle=False)["mask"] for f in files[:: max(1, len(files) // 4)]]
+    return object_sides(np.concatenate(masks), max_frames)
+
+
 def normalize(rgb: np.ndarray) -> np.ndarray:
     """(h,w,3) uint8 or float [0,255] -> (3,h,w) float32, (x/255 - mean)/std."""
     x = rgb.astype(np.float32) / 255.0

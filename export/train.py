@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.dataset import Cache, CropSampler, load_cache, normalize
+from export.dataset import Cache, CropSampler, load_cache, normalize, object_sides
 from export.targets import radius_targets
 
 
@@ -61,12 +61,8 @@ def auto_crop(mask: np.ndarray, quantile: float = 0.95, margin: float = 1.4, mul
     (batch 8) needed 34 min for 0.153.
     mask: (N,h,w) visible masks.
     """
-    sides = []
-    for m in mask[:: max(1, len(mask) // max_frames)]:
-        ys, xs = np.nonzero(m)
-        if len(xs):
-            sides.append(max(xs.max() - xs.min(), ys.max() - ys.min()) + 1)
-    if not sides:
+    sides = object_sides(mask, max_frames)
+    if not len(sides):
         raise ValueError("no frame of the cache shows the object")
     side = float(np.quantile(sides, quantile)) * margin
     return int(max(multiple, math.ceil(side / multiple) * multiple))

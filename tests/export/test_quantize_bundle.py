@@ -79,6 +79,20 @@ def test_written_bundle_loads_and_verifies(bundle_dir, capsys):
     assert capsys.readouterr().out.startswith("OK")
 
 
+def test_bundle_zoom_target_comes_from_the_training_frames(quantized, bundle_dir, tmp_path):
+    from export.bundle_writer import auto_zoom_px
+    from export.dataset import load_cache, object_sides
+
+    work, _ = quantized
+    b = load_bundle(bundle_dir)
+    sides = object_sides(load_cache(work / "cache").mask)
+    assert b.zoom is not None and b.zoom.object_px == auto_zoom_px(work) > 0
+    assert sides.min() <= b.zoom.object_px <= sides.max() and b.zoom.max_zoom == 2.0
+    out = tmp_path / "nozoom"
+    write_bundle(work, out, width=64, height=64, resize_width=64, resize_height=48, zoom_px=0)
+    assert load_bundle(out).zoom is None
+
+
 def _copy(src, tmp_path):
     dst = tmp_path / "b"
     shutil.copytree(src, dst)
