@@ -79,7 +79,9 @@ class EstimatorConfig:
     zoom: bool = True  # the bundle's magnified second pass for small objects (edge.zoom), when it has one
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
-    min_confidence: float = 0.5  # wrong poses of the untrained demo net: <= 0.35; right ones: ~1
+    # demo bundle on sim_inputs/duck: right poses (ADD < 10% d) scored 0.992-1.0, wrong ones
+    # 0.40-0.999 (8 of the 11 below 0.98; the other 3 off by 10-12 mm)
+    min_confidence: float = 0.98
     inlier_distance: float = 0.01  # metres, for the confidence
     voxel_size: float = 0.005
     icp_points: int = 800

@@ -12,15 +12,13 @@ from edge.replay import DEMO_BUNDLE, DEMO_SCENES
 
 ROOT = Path(__file__).resolve().parents[2]
 DECODER = ROOT / "firmware_bridge" / "c" / "pose_decoder"
-# fraction of sim_inputs/duck/000001 frames correct under ADD at 10% of the diameter:
-# issue 6's target for the unoccluded scene
+# fraction of frames correct under ADD at 10% of the diameter: issue 6's target for the
+# unoccluded scene (000001). The shipped INT8 bundle measures 95.8% there (23 of 24 frames).
 ACCURACY_FLOOR = 0.9
-# The shipped bundle's radius head is not trained yet (CPU-only sessions so far:
-# 20 epochs, radius L1 0.152 dm, about a constant's 0.167): it measures ADD 0%
-# (sim_inputs/duck/bundle/README.md). strict: once a retrained bundle reaches the
-# floor this xfail turns into a failure, so the marker gets removed.
-BUNDLE_NOT_TRAINED = pytest.mark.xfail(strict=True, reason="shipped bundle's radius head not trained yet "
-                                       "(ADD 0% measured; issue 6)")
+# The occluded scene (000002): the target is 60%; the INT8 bundle measures 58.3% (14 of 24;
+# fp32 62.5%, the one frame apart sits at 10.0 vs 9.6 mm against a 9.65 mm threshold). This
+# floor guards against regressions, it is not the target.
+OCCLUDED_FLOOR = 0.5
 
 
 def _run(args, timeout=300):
@@ -69,9 +67,15 @@ def test_shipped_bundle_finds_the_duck():
         assert d["statuses"]["not_found"] == 0 and d["statuses"]["error"] == 0
 
 
-@BUNDLE_NOT_TRAINED
 def test_shipped_bundle_accuracy_floor():
-    d = _replay_shipped(0, 20)
-    assert d["errors"] == 0 and d["targets"] > 0
+    d = _replay_shipped(0, 24)
+    assert d["errors"] == 0 and d["targets"] == 24
     assert d["add_accuracy"] >= ACCURACY_FLOOR, d
 
+
+def test_shipped_bundle_occluded_floor():
+    d = _replay_shipped(1, 24)
+    assert d["errors"] == 0 and d["targets"] == 24
+    assert d["add_accuracy"] >= OCCLUDED_FLOOR, d
+    # confident poses are the right ones: ok means a pose the controller may act on
+    assert d["statuses"]["ok"] >= 12  # measured 16 ok, 8 low_confidence
