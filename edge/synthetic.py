@@ -151,6 +151,33 @@ def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(12
     return path
 
 
+def tiny_manifest(name: str, obj_id: int, diameter: float, keypoints: np.ndarray, networks: list[dict],
+                  out: Path, n_points: int, resize=(160, 120), note: str = "") -> dict:
+    """The manifest of a test bundle in out (model_points.npy already there): dm radii, ImageNet
+    normalisation, input = resize padded to multiples of 32."""
+    w, h = resize
+    return {
+        "schema_version": 1,
+        "object": {"name": name, "obj_id": int(obj_id), "diameter": float(diameter), "symmetric": False,
+                   "symmetries_discrete": [], "symmetries_continuous": []},
+        "units": {"length": "m", "radius": "dm"}, "radius_scale": 0.1,
+        "keypoints": np.asarray(keypoints, np.float64).tolist(),
+        "input": {"width": -(-w // 32) * 32, "height": -(-h // 32) * 32, "resize": {"width": w, "height": h},
+                  "pad": "bottom_right", "channel_order": "RGB",
+                  "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
+        "seg_threshold": 0.5,
+        "networks": networks,
+        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
+                         "count": int(n_points)},
+        "training": {"note": note}, "quantization": {},
+    }
+
+
+def _net_entry(f: Path, keypoints: list[int]) -> dict:
+    return {"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": keypoints,
+            "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}}
+
+
 def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
                 shared: bool = True, obj_id: int | None = None, name: str = "box", kp_pose=None) -> Path:
     """Write a verified tiny bundle for boxes[which] into out; returns out."""
@@ -164,27 +191,10 @@ def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np
     nets = []
     groups = [[0, 1, 2]] if shared else [[0], [1], [2]]
     for i, g in enumerate(groups):
-        f = onnx_constant_net(out / f"kp{i}.onnx", seg, radius[g])
-        nets.append({"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": g,
-                     "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}})
+        nets.append(_net_entry(onnx_constant_net(out / f"kp{i}.onnx", seg, radius[g]), g))
     np.save(out / "model_points.npy", pts)
-    diameter = float(np.linalg.norm(bx.extent))
-    manifest = {
-        "schema_version": 1,
-        "object": {"name": name, "obj_id": bx.obj_id if obj_id is None else obj_id, "diameter": diameter,
-                   "symmetric": False, "symmetries_discrete": [], "symmetries_continuous": []},
-        "units": {"length": "m", "radius": "dm"},
-        "radius_scale": 0.1,
-        "keypoints": kps.tolist(),
-        "input": {"width": 160, "height": 128, "resize": {"width": 160, "height": 120}, "pad": "bottom_right",
-                  "channel_order": "RGB", "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
-        "seg_threshold": 0.5,
-        "networks": nets,
-        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
-                         "count": len(pts)},
-        "training": {"note": "test bundle: constant maps baked from a ray-cast"},
-        "quantization": {},
-    }
+    manifest = tiny_manifest(name, bx.obj_id if obj_id is None else obj_id, float(np.linalg.norm(bx.extent)), kps,
+                             nets, out, len(pts), note="test bundle: constant maps baked from a ray-cast")
     write_manifest(out, manifest)
     return out
 
@@ -219,22 +229,8 @@ def bake_bundle_from_frame(out: Path, frame, gt_index: int, model_points: np.nda
     radius = np.stack([np.linalg.norm(pts - k, axis=-1) for k in kp_cam]) / 0.1
     f = onnx_constant_net(out / "kp0.onnx", seg, radius.astype(np.float32), in_hw=(-(-h // 32) * 32, -(-w // 32) * 32))
     np.save(out / "model_points.npy", np.asarray(model_points, np.float32))
-    manifest = {
-        "schema_version": 1,
-        "object": {"name": name, "obj_id": int(obj_id), "diameter": float(diameter), "symmetric": False,
-                   "symmetries_discrete": [], "symmetries_continuous": []},
-        "units": {"length": "m", "radius": "dm"}, "radius_scale": 0.1, "keypoints": kps.tolist(),
-        "input": {"width": -(-w // 32) * 32, "height": -(-h // 32) * 32, "resize": {"width": w, "height": h},
-                  "pad": "bottom_right", "channel_order": "RGB",
-                  "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
-        "seg_threshold": 0.5,
-        "networks": [{"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": [0, 1, 2],
-                      "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}}],
-        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
-                         "count": int(len(model_points))},
-        "training": {"note": f"test bundle baked from scene {frame.scene_id} image {frame.im_id} GT"},
-        "quantization": {},
-    }
+    manifest = tiny_manifest(name, obj_id, diameter, kps, [_net_entry(f, [0, 1, 2])], out, len(model_points),
+                             resize=(w, h), note=f"test bundle baked from scene {frame.scene_id} image {frame.im_id} GT")
     write_manifest(out, manifest)
     return out
 
@@ -301,26 +297,13 @@ def make_decoder_bundle(out: Path, box: Box, zoom: dict | None = None, resize=(3
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     w, h = resize
-    H, W = -(-h // 32) * 32, -(-w // 32) * 32
-    mean, std = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
-    f = onnx_radius_decoder_net(out / "decoder.onnx", mean, std, (H, W))
+    f = onnx_radius_decoder_net(out / "decoder.onnx", [0.485, 0.456, 0.406], [0.229, 0.224, 0.225],
+                                (-(-h // 32) * 32, -(-w // 32) * 32))
     pts = box_points(box.extent)
     np.save(out / "model_points.npy", pts)
-    manifest = {
-        "schema_version": 1,
-        "object": {"name": "box", "obj_id": box.obj_id, "diameter": float(np.linalg.norm(box.extent)),
-                   "symmetric": False, "symmetries_discrete": [], "symmetries_continuous": []},
-        "units": {"length": "m", "radius": "dm"}, "radius_scale": 0.1,
-        "keypoints": keypoints_of(box.extent).tolist(),
-        "input": {"width": W, "height": H, "resize": {"width": w, "height": h}, "pad": "bottom_right",
-                  "channel_order": "RGB", "mean": mean, "std": std},
-        "seg_threshold": 0.5,
-        "networks": [{"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "keypoints": [0, 1, 2],
-                      "input_name": "image", "outputs": {"seg": "seg", "radius": "radius"}}],
-        "model_points": {"file": "model_points.npy", "sha256": file_sha256(out / "model_points.npy"),
-                         "count": len(pts)},
-        "training": {"note": "test bundle: decodes radius-coded frames"}, "quantization": {},
-    }
+    manifest = tiny_manifest("box", box.obj_id, float(np.linalg.norm(box.extent)), keypoints_of(box.extent),
+                             [_net_entry(f, [0, 1, 2])], out, len(pts), resize=resize,
+                             note="test bundle: decodes radius-coded frames")
     if zoom is not None:
         manifest["zoom"] = zoom
     write_manifest(out, manifest)
