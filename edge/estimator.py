@@ -77,10 +77,13 @@ class EstimatorConfig:
     radial_fit: bool = True
     fit_iterations: int = 15
     zoom: bool = True  # the bundle's magnified second pass for small objects (edge.zoom), when it has one
+    # with a zoom pass, also pose the first pass and keep the pose the scene agrees with more
+    # (demo bundle, occluded scene: 14 -> 15 of 24 frames right; unoccluded: 23 either way)
+    zoom_keep_best: bool = True
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
-    # demo bundle on sim_inputs/duck: right poses (ADD < 10% d) scored 0.992-1.0, wrong ones
-    # 0.40-0.999 (8 of the 11 below 0.98; the other 3 off by 10-12 mm)
+    # demo bundle on sim_inputs/duck: right poses (ADD < 10% d) scored 0.969-1.0 (1 of 38 below
+    # 0.98), wrong ones 0.67-0.999 (8 of 10 below 0.98)
     min_confidence: float = 0.98
     inlier_distance: float = 0.01  # metres, for the confidence
     voxel_size: float = 0.005
@@ -89,6 +92,21 @@ class EstimatorConfig:
     icp_max_distance: float = 0.1  # first pair threshold, fraction of the diameter
     icp_dilate_px: int = 8  # segmentation dilation at 640 px width
     providers: list[str] | None = None
+
+
+@dataclass
+class _Hypothesis:
+    """A pose from one pass (first or zoomed) with what ICP and the result need."""
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    keypoints: np.ndarray | None = None
+    scores: np.ndarray | None = None
+    points: np.ndarray | None = None
+    masks: list = field(default_factory=list)
+    n_points: int = 0
+    window: zoom.Window | None = None
+    confidence: float = 0.0
+    reason: str = ""  # set when the pass found too few points (no pose)
 
 
 class FrameInputError(ValueError):
@@ -188,37 +206,67 @@ class Estimator:
 
         # output grid: nearest depth sample per output pixel and K of that grid
         hw = (b.input.resize_height, b.input.resize_width)
+        rows, cols = output_to_frame_pixels(hw, depth_m.shape)
+        first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None)
+        passes = [first]
         window = None
         if cfg.zoom and b.zoom is not None:
             window = zoom.zoom_window(outputs[0].seg > b.seg_threshold, depth_m.shape, b.input, b.zoom)
         if window is not None:
-            outputs = obj.networks.run(zoom.preprocess_window(rgb, b.input, window))
+            zoomed = obj.networks.run(zoom.preprocess_window(rgb, b.input, window))
             rows, cols, inside = window.frame_pixels(depth_m.shape)
-            depth_small = np.where(inside, depth_m[rows][:, cols], np.float32(0))
-            Ks = window.intrinsics(K)
-            res.zoom = window.zoom
-            t2b = time.perf_counter()
-            tm["infer"] += t2b - t2
-            t2 = t2b
-        else:
-            rows, cols = output_to_frame_pixels(hw, depth_m.shape)
-            depth_small = depth_m[rows][:, cols]
-            Ks = scale_intrinsics(K, hw, depth_m.shape)
+            second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)
+            # both passes give a pose; the scene decides (zoom wins ties)
+            passes = [second, first] if cfg.zoom_keep_best else [second]
+            tm["infer"] += time.perf_counter() - t2
 
+        hyps = [self._hypothesis(obj, *p, tm) for p in passes]
+        found = [h for h in hyps if h.reason == ""]
+        if not found:
+            res.n_points = max(h.n_points for h in hyps)
+            res.status, res.reason = NOT_FOUND, hyps[0].reason
+            return res
+        h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
+        res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
+        res.zoom = h.window.zoom if h.window is not None else 1.0
+        R, t, res.confidence = h.R, h.t, h.confidence
+
+        tm["icp"] = 0.0
+        if cfg.icp:
+            t4 = time.perf_counter()
+            R, t, res.icp_applied = self._refine(obj, depth_m, K, h.masks, h.window, h.points, R, t)
+            if res.icp_applied:
+                res.confidence = surface_agreement(h.points, obj.surface, R, t, cfg.inlier_distance)
+            tm["icp"] = time.perf_counter() - t4
+
+        res.R, res.t = R, t
+        if res.confidence < cfg.min_confidence:
+            res.status = LOW_CONFIDENCE
+            res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {cfg.min_confidence:.0%})"
+        else:
+            res.status = OK
+        return res
+
+    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict) -> "_Hypothesis":
+        """One pass's pose: mask -> back-project -> vote -> Horn -> radial fit, and its confidence.
+
+        Adds its time to tm's vote, horn and fit; reason is set (and no pose) when too few points.
+        """
+        b, cfg = obj.bundle, self.config
+        t2 = time.perf_counter()
         scene_kps = np.zeros((3, 3))
         scores = np.zeros(3)
-        all_points = []
-        masks = []
+        all_points, masks, n_points = [], [], 0
         votes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # points, radii, keypoint index
         try:
             for o in outputs:
                 mask = o.seg > b.seg_threshold
                 masks.append(mask)
                 points, pixels = geometry.backproject(depth_small, Ks, mask)
-                res.n_points = max(res.n_points, len(points))
+                n_points = max(n_points, len(points))
                 if len(points) < cfg.min_points:
-                    res.status, res.reason = NOT_FOUND, f"{len(points)} segmented pixels with depth (< {cfg.min_points})"
-                    return res
+                    return _Hypothesis(n_points=n_points, window=window,
+                                       reason=f"{len(points)} segmented pixels with depth (< {cfg.min_points})")
                 radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
                 sel = voting.subsample(len(points), cfg.max_points)
                 kp, sc = voting.vote_keypoints(points[sel], np.ascontiguousarray(radii[sel]), voxel_size=cfg.voxel_size)
@@ -229,35 +277,19 @@ class Estimator:
                 for c, k in enumerate(o.keypoints):
                     votes.append((pv, radii[sel, c], np.full(len(pv), k)))
         finally:
-            tm["vote"] = time.perf_counter() - t2
+            tm["vote"] += time.perf_counter() - t2
         t3 = time.perf_counter()
-        res.keypoints, res.vote_scores = scene_kps, scores
-
         R, t = horn.absolute_orientation(b.keypoints, scene_kps)
         t4 = time.perf_counter()
-        tm["horn"] = t4 - t3
+        tm["horn"] += t4 - t3
         if cfg.radial_fit:
             f = radial_fit.refine_pose(R, t, b.keypoints, *(np.concatenate(v) for v in zip(*votes)),
                                        iterations=cfg.fit_iterations)
             R, t = f.R, f.t
-            t4b = time.perf_counter()
-            tm["fit"] = t4b - t4
-            t4 = t4b
-
-        tm["icp"] = 0.0
+            tm["fit"] += time.perf_counter() - t4
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
-        if cfg.icp:
-            R, t, res.icp_applied = self._refine(obj, depth_m, K, masks, window, pts, R, t)
-            tm["icp"] = time.perf_counter() - t4
-
-        res.R, res.t = R, t
-        res.confidence = surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance)
-        if res.confidence < cfg.min_confidence:
-            res.status = LOW_CONFIDENCE
-            res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {cfg.min_confidence:.0%})"
-        else:
-            res.status = OK
-        return res
+        return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, window,
+                           surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance))
 
     def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the

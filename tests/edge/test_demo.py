@@ -15,10 +15,10 @@ DECODER = ROOT / "firmware_bridge" / "c" / "pose_decoder"
 # fraction of frames correct under ADD at 10% of the diameter: issue 6's target for the
 # unoccluded scene (000001). The shipped INT8 bundle measures 95.8% there (23 of 24 frames).
 ACCURACY_FLOOR = 0.9
-# The occluded scene (000002): the target is 60%; the INT8 bundle measures 58.3% (14 of 24;
-# fp32 62.5%, the one frame apart sits at 10.0 vs 9.6 mm against a 9.65 mm threshold). This
-# floor guards against regressions, it is not the target.
-OCCLUDED_FLOOR = 0.5
+# The occluded scene (000002): the target is 60%; the INT8 bundle measures 62.5% (15 of 24,
+# fp32 66.7%). INT8 kernels differ between CPUs and single frames sit near the 9.65 mm
+# threshold, so the guard is one frame below the target.
+OCCLUDED_FLOOR = 0.55
 
 
 def _run(args, timeout=300):

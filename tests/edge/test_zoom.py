@@ -113,6 +113,9 @@ def test_decoder_bundle_recovers_the_pose_with_and_without_zoom(tmp_path, coded)
     add_p = metrics.add(rp.R, rp.t, box.R, box.t, plain.model_points)
     # measured: 0.03 mm zoomed, 1.1 mm on the 20 px first-pass view
     assert add_z < 0.005 * zoomed.diameter and add_z < add_p
+    # without the first-pass pose to compare with, the zoomed one is taken as it is
+    only = Estimator([zoomed], EstimatorConfig(threads=1, zoom_keep_best=False)).estimate(rgb, depth, K)[0]
+    assert only.zoom == rz.zoom and np.allclose(only.t, rz.t)
     # and the config can switch it off
     off = Estimator([zoomed], EstimatorConfig(threads=1, zoom=False)).estimate(rgb, depth, K)[0]
     assert off.zoom == 1.0 and off.n_points == rp.n_points
