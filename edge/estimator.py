@@ -213,12 +213,15 @@ class Estimator:
         if cfg.zoom and b.zoom is not None:
             window = zoom.zoom_window(outputs[0].seg > b.seg_threshold, depth_m.shape, b.input, b.zoom)
         if window is not None:
-            zoomed = obj.networks.run(zoom.preprocess_window(rgb, b.input, window))
+            zoomed_input = zoom.preprocess_window(rgb, b.input, window)
+            t2b = time.perf_counter()
+            tm["preprocess"] += t2b - t2
+            zoomed = obj.networks.run(zoomed_input)
+            tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)
             # both passes give a pose; the scene decides (zoom wins ties)
             passes = [second, first] if cfg.zoom_keep_best else [second]
-            tm["infer"] += time.perf_counter() - t2
 
         hyps = [self._hypothesis(obj, *p, tm) for p in passes]
         found = [h for h in hyps if h.reason == ""]

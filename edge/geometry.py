@@ -34,18 +34,26 @@ def check_intrinsics(K: np.ndarray) -> np.ndarray:
     return K
 
 
+def affine_intrinsics(K: np.ndarray, sx: float, sy: float, bx: float, by: float) -> np.ndarray:
+    """K of an image whose pixel centres map by u' = sx u + bx, v' = sy v + by.
+
+        fx' = fx sx, skew' = skew sx, cx' = sx cx + bx   (y likewise)
+    """
+    Ks = np.array(K, dtype=np.float64, copy=True)
+    Ks[0, 0] *= sx
+    Ks[0, 1] *= sx
+    Ks[0, 2] = K[0, 2] * sx + bx
+    Ks[1, 1] *= sy
+    Ks[1, 2] = K[1, 2] * sy + by
+    return Ks
+
+
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """K of an image resized by (sx, sy) with pixel centres kept: u' = (u + 0.5) sx - 0.5.
 
         fx' = fx sx, skew' = skew sx, cx' = (cx + 0.5) sx - 0.5   (y likewise)
     """
-    Ks = np.array(K, dtype=np.float64, copy=True)
-    Ks[0, 0] *= sx
-    Ks[0, 1] *= sx
-    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    Ks[1, 1] *= sy
-    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return Ks
+    return affine_intrinsics(K, sx, sy, 0.5 * sx - 0.5, 0.5 * sy - 0.5)
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None

@@ -23,6 +23,26 @@ class InferenceError(RuntimeError):
     """A network run that failed or returned outputs of the wrong shape."""
 
 
+def in_spec_order(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.ndarray:
+    """Check a (H,W,3) uint8 colour frame and return it in the bundle's channel order."""
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"colour image must be (H,W,3) uint8, got {image.shape} {image.dtype}")
+    return image if order == spec.channel_order else image[:, :, ::-1]
+
+
+def to_tensor(image: np.ndarray, spec: InputSpec) -> np.ndarray:
+    """(h,w,3) colour in [0,255] on the resize grid -> (1,3,spec.height,spec.width) float32,
+    (x/255 - mean)/std, zero-padded bottom/right."""
+    # (x/255 - mean)/std == x*a + b, one fused pass
+    a = (1.0 / (255.0 * np.asarray(spec.std, np.float32))).astype(np.float32)
+    b = (-np.asarray(spec.mean, np.float32) / np.asarray(spec.std, np.float32)).astype(np.float32)
+    h, w = image.shape[:2]
+    out = np.zeros((1, 3, spec.height, spec.width), np.float32)
+    chw = np.ascontiguousarray(image.transpose(2, 0, 1))
+    out[0, :, :h, :w] = chw * a[:, None, None] + b[:, None, None]
+    return out
+
+
 def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.ndarray:
     """Frame -> network input tensor.
 
@@ -30,20 +50,11 @@ def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.nda
     Returns (1,3,spec.height,spec.width) float32:
         x = (resize(image)/255 - mean) / std, zero-padded bottom/right.
     """
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"colour image must be (H,W,3) uint8, got {image.shape} {image.dtype}")
-    if order != spec.channel_order:
-        image = image[:, :, ::-1]
+    image = in_spec_order(image, spec, order)
     h, w = image.shape[:2]
     if (w, h) != (spec.resize_width, spec.resize_height):
         image = cv2.resize(image, (spec.resize_width, spec.resize_height), interpolation=cv2.INTER_LINEAR)
-    # (x/255 - mean)/std == x*a + b, one fused pass
-    a = (1.0 / (255.0 * np.asarray(spec.std, np.float32))).astype(np.float32)
-    b = (-np.asarray(spec.mean, np.float32) / np.asarray(spec.std, np.float32)).astype(np.float32)
-    out = np.zeros((1, 3, spec.height, spec.width), np.float32)
-    chw = np.ascontiguousarray(image.transpose(2, 0, 1))
-    out[0, :, :spec.resize_height, :spec.resize_width] = chw * a[:, None, None] + b[:, None, None]
-    return out
+    return to_tensor(image, spec)
 
 
 def session_options(threads: int = 2, several: bool = False):

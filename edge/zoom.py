@@ -24,7 +24,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from edge import geometry
 from edge.bundle import InputSpec, ZoomSpec
+from edge.infer import in_spec_order, to_tensor
 
 
 @dataclass(frozen=True)
@@ -56,11 +58,7 @@ class Window:
 
     def intrinsics(self, K: np.ndarray) -> np.ndarray:
         """K of the grid: fx' = sx fx, cx' = sx cx + bx (same for y)."""
-        K = np.asarray(K, np.float64)
-        out = K.copy()
-        out[0, 0], out[0, 1], out[0, 2] = self.sx * K[0, 0], self.sx * K[0, 1], self.sx * K[0, 2] + self.bx
-        out[1, 1], out[1, 2] = self.sy * K[1, 1], self.sy * K[1, 2] + self.by
-        return out
+        return geometry.affine_intrinsics(K, self.sx, self.sy, self.bx, self.by)
 
 
 def object_side(mask: np.ndarray) -> int:
@@ -102,14 +100,8 @@ def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order:
     Bilinear resampling of the frame onto the window's grid; grid pixels outside
     the frame get the mean colour, i.e. 0 after normalisation, like the padding.
     """
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"colour image must be (H,W,3) uint8, got {image.shape} {image.dtype}")
-    if order != spec.channel_order:
-        image = image[:, :, ::-1]
-    mean = np.asarray(spec.mean, np.float32)
-    std = np.asarray(spec.std, np.float32)
+    image = in_spec_order(image, spec, order)
+    mean = tuple(float(m) * 255.0 for m in spec.mean)
     img = cv2.warpAffine(image.astype(np.float32), window.affine, (window.w, window.h), flags=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(x) for x in mean * 255.0))
-    out = np.zeros((1, 3, spec.height, spec.width), np.float32)
-    out[0, :, :window.h, :window.w] = ((img / 255.0 - mean) / std).transpose(2, 0, 1)
-    return out
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=mean)
+    return to_tensor(img, spec)
