@@ -23,6 +23,7 @@ import numpy as np
 
 from edge import metrics
 from edge.bundle import Bundle, BundleError, load_bundle
+from edge.stop import StopFlag, stopped  # noqa: F401 - re-exported for callers
 from edge.estimator import ERROR, LOW_CONFIDENCE, NOT_FOUND, OK, STAGES, EstimatorConfig, PoseResult
 
 STATUSES = (OK, NOT_FOUND, LOW_CONFIDENCE, ERROR)
@@ -238,30 +239,6 @@ def open_oak(prog: str, width: int, height: int, fps: float):
     except oak.OakError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
-
-
-def stopped(stop) -> bool:
-    """stop: None, a threading.Event, or anything with a truth value (edge.app.StopFlag)."""
-    if stop is None:
-        return False
-    is_set = getattr(stop, "is_set", None)
-    return bool(is_set()) if callable(is_set) else bool(stop)
-
-
-class StopFlag:
-    """Set by Ctrl-C or SIGTERM; the loops poll it and stop cleanly."""
-
-    def __init__(self):
-        self.event = threading.Event()
-
-    def install(self) -> "StopFlag":
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self.event.set())
-        return self
-
-    def __bool__(self) -> bool:
-        return self.event.is_set()
 
 
 def run_main(argv: list[str]) -> int:

@@ -3,8 +3,7 @@ poses through a pty pair into the controller-side C decoder, print what the
 controller received, then the replay summary (its last line is JSON).
 
 When the shipped bundle (sim_inputs/duck/bundle) or the recorded scenes are
-absent, the demo says so and falls back to a ray-cast box scene with a
-bundle baked from it (it shows the pipeline, not a trained network).
+absent or refused, the demo says why and exits with status 2.
 
     python -m edge.demo [--icp] [--limit N] [--show N]
 """
@@ -13,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from collections import Counter
 from pathlib import Path
 
@@ -23,38 +21,19 @@ from edge.estimator import Estimator, EstimatorConfig
 from edge.replay import DEMO_BUNDLE, DEMO_SCENES, replay, scene_dirs
 
 
-def fallback_inputs(root: Path, frames: int = 4) -> tuple[list[Path], Path]:
-    """A ray-cast box scene (BOP layout, with GT) and a tiny bundle baked from it."""
-    from edge import synthetic as synth
-    from edge.sources.bop_scene import GroundTruth, SceneWriter
-
-    box = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
-    rgb, depth, _ = synth.render([box])
-    w = SceneWriter(root / "000001", 1)
-    for i in range(frames):
-        w.add(i, rgb, depth, synth.K_DEFAULT, 1.0, gt=[GroundTruth(1, box.R, box.t)])
-    w.close()
-    return [root / "000001"], synth.make_bundle(root / "bundle")
-
-
-def _inputs(tmp: Path) -> tuple[list[Path], Path]:
+def _inputs() -> tuple[list[Path], Path] | str:
+    """The recorded scenes and the shipped bundle, or why they cannot be used."""
     scenes = scene_dirs(DEMO_SCENES) if DEMO_SCENES.is_dir() else []
     scenes = [s for s in scenes if (s / "scene_camera.json").is_file()]
-    problem = None
     if not scenes:
-        problem = f"no recorded scenes under {DEMO_SCENES}"
-    elif not (DEMO_BUNDLE / "manifest.json").is_file():
-        problem = f"the shipped bundle {DEMO_BUNDLE} is absent (rcvpose-export builds it)"
-    else:
-        try:
-            load_bundles([str(DEMO_BUNDLE)])
-        except BundleError as e:
-            problem = str(e)
-    if problem is None:
-        return scenes, DEMO_BUNDLE
-    print(f"demo: {problem};\n      falling back to a ray-cast box scene and a bundle baked from it "
-          f"(shows the pipeline, not a trained network)", flush=True)
-    return fallback_inputs(tmp)
+        return f"no recorded scenes under {DEMO_SCENES}"
+    if not (DEMO_BUNDLE / "manifest.json").is_file():
+        return f"the shipped bundle {DEMO_BUNDLE} is absent (rcvpose-export builds it)"
+    try:
+        load_bundles([str(DEMO_BUNDLE)])
+    except BundleError as e:
+        return str(e)
+    return scenes, DEMO_BUNDLE
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,34 +46,37 @@ def main(argv: list[str] | None = None) -> int:
 
     from firmware_bridge.pty_link import PtyLink
 
-    with tempfile.TemporaryDirectory(prefix="rcvpose-demo-") as tmp:
-        scenes, bundle_dir = _inputs(Path(tmp))
-        bundles = load_bundles([str(bundle_dir)])
-        print(bundles[0].summary(), flush=True)
-        print(f"replaying {', '.join(str(s) for s in scenes)}", flush=True)
-        estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
-        with PtyLink() as link:
-            serial = SerialOut(link.port)
-            try:
-                summary = replay(scenes, estimator, serial=serial, limit=a.limit)
-            finally:
-                serial.close()
-            sent = serial.sent
-            stats = serial.stats()
-            link.wait_for(lambda m: m.get("type") in ("POSE", "STATUS"), sent, timeout=5.0)
-            counters = link.close()
-        got = link.messages
-        kinds = Counter(m.get("type") for m in got)
-        brief = {k: stats.get(k) for k in ("submitted", "sent", "dropped", "heartbeats", "bytes_written")}
-        print(f"\ncontroller (C pose_decoder on a pty) received {dict(kinds)}; "
-              f"host submitted {sent} pose/status messages; streamer {brief}")
-        for m in [m for m in got if m.get("type") == "POSE"][:a.show]:
-            t = [round(x * 1000, 1) for x in m["t"]]
-            print(f"  POSE obj {m['obj_id']} frame {m['frame_seq']} status {m['status']} "
-                  f"conf {m['confidence']:.2f} t {t} mm q {[round(x, 4) for x in m['q']]}")
-        if counters:
-            print(f"  decoder counters: {json.dumps(counters)}")
-        print()
+    found = _inputs()
+    if isinstance(found, str):
+        print(f"demo: {found}", file=sys.stderr)
+        return 2
+    scenes, bundle_dir = found
+    bundles = load_bundles([str(bundle_dir)])
+    print(bundles[0].summary(), flush=True)
+    print(f"replaying {', '.join(str(s) for s in scenes)}", flush=True)
+    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
+    with PtyLink() as link:
+        serial = SerialOut(link.port)
+        try:
+            summary = replay(scenes, estimator, serial=serial, limit=a.limit)
+        finally:
+            serial.close()
+        sent = serial.sent
+        stats = serial.stats()
+        link.wait_for(lambda m: m.get("type") in ("POSE", "STATUS"), sent, timeout=5.0)
+        counters = link.close()
+    got = link.messages
+    kinds = Counter(m.get("type") for m in got)
+    brief = {k: stats.get(k) for k in ("submitted", "sent", "dropped", "heartbeats", "bytes_written")}
+    print(f"\ncontroller (C pose_decoder on a pty) received {dict(kinds)}; "
+          f"host submitted {sent} pose/status messages; streamer {brief}")
+    for m in [m for m in got if m.get("type") == "POSE"][:a.show]:
+        t = [round(x * 1000, 1) for x in m["t"]]
+        print(f"  POSE obj {m['obj_id']} frame {m['frame_seq']} status {m['status']} "
+              f"conf {m['confidence']:.2f} t {t} mm q {[round(x, 4) for x in m['q']]}")
+    if counters:
+        print(f"  decoder counters: {json.dumps(counters)}")
+    print()
     summary.print()
     return 0
 

@@ -286,17 +286,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
     a = p.parse_args(argv)
-    import tempfile
-
-    with tempfile.TemporaryDirectory(prefix="rcvpose-bench-") as tmp:
-        if a.bundle is None and not (DEMO_BUNDLE / "manifest.json").is_file():
-            from edge.demo import fallback_inputs
-
-            print(f"bench replay: shipped bundle {DEMO_BUNDLE} absent; timing a ray-cast box scene with a "
-                  f"baked-map bundle instead (network cost not representative)")
-            scenes, bdir = fallback_inputs(Path(tmp), frames=10)
-            a.scene, a.bundle = str(scenes[0]), [str(bdir)]
-        return _bench(a)
+    return _bench(a)
 
 
 def _bench(a) -> int:

@@ -25,7 +25,7 @@ from dataclasses import dataclass  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from edge.app import stopped  # noqa: E402
+from edge.stop import stopped  # noqa: E402
 
 RGB_STREAM, DEPTH_STREAM = "rgb", "depth"
 STEREO_SIZE = (640, 400)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge import metrics
 from edge.bundle import load_bundle
 from edge.estimator import ERROR, LOW_CONFIDENCE, NOT_FOUND, OK, STAGES, Estimator, EstimatorConfig

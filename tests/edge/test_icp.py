@@ -1,6 +1,6 @@
 import numpy as np
 
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge import geometry
 from edge.icp import estimate_normals, model_surface, refine
 

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge.bundle import BundleError, load_bundle
 from edge.infer import (BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics,
                         session_options)

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge import metrics
 from edge.app import format_results
 from edge.bundle import load_bundle

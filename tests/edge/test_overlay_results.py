@@ -1,7 +1,7 @@
 import numpy as np
 
 from edge import geometry, overlay
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge.results import HEADER, ResultsWriter, format_row, read_results
 
 BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)

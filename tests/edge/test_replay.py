@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge.bundle import load_bundle
 from edge.estimator import Estimator, EstimatorConfig
 from edge.replay import replay

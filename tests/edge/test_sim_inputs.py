@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from edge import metrics
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge.bundle import load_bundle
 from edge.estimator import OK, Estimator, EstimatorConfig
 from edge.replay import DEMO_SCENES, replay

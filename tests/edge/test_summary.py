@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from edge import synthetic as synth
+from tests.support import synthetic as synth
 from edge.app import Summary, load_extrinsic
 from edge.bundle import load_bundle
 from edge.estimator import ERROR, NOT_FOUND, OK, PoseResult

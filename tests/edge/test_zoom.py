@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from edge import metrics, synthetic as synth
+from edge import metrics
+from tests.support import synthetic as synth
 from edge.bundle import BundleError, InputSpec, ZoomSpec, load_bundle
 from edge.estimator import OK, Estimator, EstimatorConfig
 from edge.geometry import backproject
