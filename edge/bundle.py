@@ -2,16 +2,25 @@
 
 The format is described in docs/interfaces.md (schema_version 1). A bundle is
 refused before anything runs when a file is missing, a hash is wrong, or the
-manifest contradicts itself; the reason is in the BundleError message.
+manifest contradicts itself; the reason is in the BundleError message, one
+line naming the bundle, the file and the field.
+
+Each file is read once: its sha256 is checked on the bytes read, and those
+same bytes are what the networks run (NetworkSpec.model) and what the model
+points are parsed from, so what runs is exactly what was hashed.
 """
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
+import os
+import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -19,6 +28,21 @@ SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 PRECISIONS = ("fp32", "fp16", "int8")
 NUM_KEYPOINTS = 3
+
+MAX_MANIFEST_BYTES = 1 << 20
+MAX_JSON_DEPTH = 32  # the demo manifest nests 6 deep
+OBJ_ID_RANGE = (1, 65535)  # the serial link's obj_id is a u16 (firmware_bridge/PROTOCOL.md)
+SEG_THRESHOLD_RANGE = (0.01, 0.99)
+MAX_INPUT_SIDE = 4096
+# keypoint triangle area / diameter^2: the demo duck 0.12, the x2 test boxes 1.1
+MIN_KEYPOINT_AREA = 1e-3
+# keypoints from the model's box centre, in diameters: x2 box corners reach at most sqrt(3) = 1.73
+MAX_KEYPOINT_REACH = 3.0
+SEG_RANGE_TOLERANCE = 0.01  # an int8 sigmoid dequantizes a little past [0, 1]
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)  # a FIFO swapped in after the stat must not block the open
+_O_BINARY = getattr(os, "O_BINARY", 0)
 
 
 class BundleError(ValueError):
@@ -49,6 +73,7 @@ class NetworkSpec:
     input_name: str
     seg_output: str
     radius_output: str
+    model: bytes = field(repr=False, compare=False)  # the verified ONNX bytes; sessions load these
 
 
 @dataclass(frozen=True)
@@ -96,33 +121,267 @@ class Bundle:
                 f"{len(self.model_points)} model points, networks: {nets}")
 
 
-def _get(d: dict, key: str, kind: type | tuple, where: str):
-    if not isinstance(d, dict) or key not in d:
-        raise BundleError(f"manifest: missing '{where}{key}'")
-    v = d[key]
-    if kind is float and isinstance(v, int) and not isinstance(v, bool):
-        v = float(v)
-    if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
-        raise BundleError(f"manifest: '{where}{key}' must be {getattr(kind, '__name__', kind)}, got {v!r}")
-    return v
+# --- messages and typed manifest fields -------------------------------------------------------
+
+_KIND_NAMES = {int: "an integer", float: "a number", str: "a string", dict: "an object", list: "a list",
+               bool: "a JSON boolean (true/false)"}
+
+
+def _show(v: Any, limit: int = 60) -> str:
+    """repr of a manifest value, cut short: a message stays one readable line."""
+    r = repr(v)
+    return r if len(r) <= limit else r[:limit] + "..."
+
+
+def _one_line(e: BaseException, limit: int = 600) -> str:
+    s = " ".join(str(e).split())
+    return s if len(s) <= limit else s[:limit] + "..."
+
+
+def _bad(name: str, what: str) -> BundleError:
+    return BundleError(f"{MANIFEST} {name} {what}")
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _typed(v: Any, kind: type, name: str):
+    """v as kind (an int is a number; a bool is neither), or BundleError naming the field."""
+    if kind is float and _is_number(v):
+        return float(v)
+    if isinstance(v, kind) and not (kind is int and isinstance(v, bool)):
+        return v
+    raise _bad(name, f"must be {_KIND_NAMES[kind]}, got {_show(v)}")
+
+
+def _get(d: dict, key: str, kind: type, where: str):
+    """Required field where+key of type kind."""
+    if key not in d:
+        raise _bad(where + key, "is missing")
+    return _typed(d[key], kind, where + key)
+
+
+def _opt(d: dict, key: str, kind: type, where: str, default):
+    """Optional field where+key: default when absent; the right type when present."""
+    return default if key not in d else _typed(d[key], kind, where + key)
 
 
 def _finite_positive(v: float, name: str) -> float:
     if not math.isfinite(v) or v <= 0:
-        raise BundleError(f"manifest: '{name}' must be finite and > 0, got {v}")
+        raise _bad(name, f"must be finite and > 0, got {v}")
     return v
 
 
-def _check_file(root: Path, rel: str, sha: str, what: str) -> Path:
-    p = (root / rel)
-    if Path(rel).is_absolute() or ".." in Path(rel).parts:
-        raise BundleError(f"{what}: file name {rel!r} must be relative, inside the bundle")
-    if not p.is_file():
-        raise BundleError(f"{what}: missing file {p}")
-    actual = file_sha256(p)
+def _numbers(v: Any, n: int, name: str) -> list[float]:
+    """A list of n finite numbers."""
+    if not isinstance(v, list) or len(v) != n or not all(_is_number(x) for x in v):
+        raise _bad(name, f"must be a list of {n} numbers, got {_show(v)}")
+    out = [float(x) for x in v]
+    if not all(math.isfinite(x) for x in out):
+        raise _bad(name, f"must be finite, got {_show(v)}")
+    return out
+
+
+# --- files ------------------------------------------------------------------------------------
+
+def _read_regular(path: Path, field_name: str | None = None, limit: int | None = None) -> bytes:
+    """All bytes of a regular file; a FIFO, device or folder is refused before it is opened.
+
+    field_name: the manifest field that names the file, for the messages.
+    """
+    what = path.name if field_name is None else f"{path.name} ({MANIFEST} {field_name})"
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise BundleError(f"missing file {what}") from None
+    except (OSError, ValueError) as e:
+        raise BundleError(f"cannot stat {what} ({_one_line(e)})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise BundleError(f"{what} is not a regular file")
+    if limit is not None and st.st_size > limit:
+        raise BundleError(f"{what} is {st.st_size} bytes, over the {limit} byte limit")
+    try:
+        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | _O_BINARY)
+    except OSError as e:
+        raise BundleError(f"cannot open {what} ({_one_line(e)})") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):  # swapped since the stat
+            raise BundleError(f"{what} is not a regular file")
+        data = f.read() if limit is None else f.read(limit + 1)
+    if limit is not None and len(data) > limit:
+        raise BundleError(f"{what} grew over the {limit} byte limit while read")
+    return data
+
+
+def _inside(real_root: Path, rel: str, name: str) -> Path:
+    """The real path of bundle file rel (manifest field name): a relative name that resolves,
+    symlinks followed, inside the bundle folder. Symlinks within the bundle are allowed."""
+    p = Path(rel)
+    if not rel or p.is_absolute() or ".." in p.parts:
+        raise _bad(name, f"{rel!r} must be a relative name inside the bundle (no '..', not absolute)")
+    try:
+        real = (real_root / p).resolve()
+    except (OSError, RuntimeError, ValueError) as e:  # symlink loop, NUL byte
+        raise _bad(name, f"{rel!r} cannot be resolved ({_one_line(e)})") from None
+    if not real.is_relative_to(real_root):
+        raise _bad(name, f"{rel!r} resolves outside the bundle folder (to {real})")
+    return real
+
+
+def _read_verified(real_root: Path, rel: str, sha: str, where: str) -> bytes:
+    """The bytes of bundle file rel whose sha256 the manifest gives as where+'sha256'."""
+    real = _inside(real_root, rel, where + "file")
+    data = _read_regular(real, where + "file")
+    actual = hashlib.sha256(data).hexdigest()
     if actual != sha:
-        raise BundleError(f"{what}: sha256 mismatch for {p.name} (manifest {sha[:12]}..., file {actual[:12]}...)")
-    return p
+        raise BundleError(f"{rel}: sha256 mismatch with {MANIFEST} {where}sha256 "
+                          f"(manifest {sha[:12]}..., file {actual[:12]}...)")
+    return data
+
+
+def _sha_field(d: dict, where: str) -> str:
+    sha = _get(d, "sha256", str, where).lower()
+    if not _SHA256.fullmatch(sha):
+        raise _bad(where + "sha256", f"must be 64 hex digits, got {_show(sha)}")
+    return sha
+
+
+def _json_depth(v: Any) -> int:
+    """Nesting depth of a parsed JSON value (iterative; stops counting past MAX_JSON_DEPTH)."""
+    deepest, stack = 0, [(v, 1)]
+    while stack:
+        x, d = stack.pop()
+        if isinstance(x, (dict, list)):
+            deepest = max(deepest, d)
+            if d > MAX_JSON_DEPTH:
+                break
+            stack.extend((c, d + 1) for c in (x.values() if isinstance(x, dict) else x))
+    return deepest
+
+
+def _read_manifest(real_root: Path) -> dict:
+    try:
+        real = (real_root / MANIFEST).resolve()
+    except (OSError, RuntimeError) as e:  # symlink loop
+        raise BundleError(f"{MANIFEST} cannot be resolved ({_one_line(e)})") from None
+    if not real.is_relative_to(real_root):
+        raise BundleError(f"{MANIFEST} resolves outside the bundle folder (to {real})")
+    data = _read_regular(real, limit=MAX_MANIFEST_BYTES)
+    try:
+        m = json.loads(data.decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BundleError(f"{MANIFEST} is not valid JSON: {_one_line(e)}") from None
+    except RecursionError:
+        raise BundleError(f"{MANIFEST} is nested too deeply to parse") from None
+    if _json_depth(m) > MAX_JSON_DEPTH:
+        raise BundleError(f"{MANIFEST} nests deeper than {MAX_JSON_DEPTH} levels")
+    if not isinstance(m, dict):
+        raise BundleError(f"{MANIFEST} must be a JSON object, got {type(m).__name__}")
+    return m
+
+
+# --- ONNX external data -----------------------------------------------------------------------
+
+# Fields of onnx/onnx.proto that lead from a ModelProto down to every TensorProto.
+_ONNX_SUBMESSAGES = {
+    "model": {7: "graph", 25: "function"},
+    "graph": {1: "node", 5: "tensor", 15: "sparse"},
+    "function": {7: "node"},
+    "node": {5: "attribute"},
+    "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
+    "sparse": {1: "tensor", 2: "tensor"},
+    "tensor": {},
+}
+_TENSOR_EXTERNAL_DATA, _TENSOR_DATA_LOCATION, _EXTERNAL = 13, 14, 1
+
+
+def _varint(buf: memoryview, i: int, end: int) -> tuple[int, int]:
+    value, shift = 0, 0
+    while True:
+        if i >= end or shift > 63:
+            raise ValueError("truncated varint")
+        b = buf[i]
+        value |= (b & 0x7F) << shift
+        i, shift = i + 1, shift + 7
+        if b < 0x80:
+            return value, i
+
+
+def _protobuf_fields(buf: memoryview, i: int, end: int) -> Iterator[tuple[int, int, Any]]:
+    """(field number, wire type, varint value or (start, end) span) of one protobuf message."""
+    while i < end:
+        key, i = _varint(buf, i, end)
+        num, wire = key >> 3, key & 7
+        if wire == 0:
+            value, i = _varint(buf, i, end)
+        elif wire == 2:
+            n, i = _varint(buf, i, end)
+            value, i = (i, i + n), i + n
+        elif wire in (1, 5):
+            value, i = None, i + (8 if wire == 1 else 4)
+        else:
+            raise ValueError(f"wire type {wire} at byte {i}")
+        if i > end:
+            raise ValueError("truncated field")
+        yield num, wire, value
+
+
+def uses_external_data(model: bytes) -> bool:
+    """Whether any tensor of a serialized ONNX model keeps its data outside these bytes.
+
+    Such weights are not covered by the file's sha256, and onnxruntime would read
+    them relative to the working directory. ValueError: not a protobuf message.
+    """
+    buf = memoryview(model)
+    stack = [("model", 0, len(buf))]
+    while stack:
+        kind, start, end = stack.pop()
+        for num, wire, value in _protobuf_fields(buf, start, end):
+            if kind == "tensor" and (num == _TENSOR_EXTERNAL_DATA or
+                                     (num == _TENSOR_DATA_LOCATION and wire == 0 and value == _EXTERNAL)):
+                return True
+            sub = _ONNX_SUBMESSAGES[kind].get(num)
+            if sub and wire == 2:
+                stack.append((sub, *value))
+    return False
+
+
+def forbid_external_data(so) -> None:
+    """Point onnxruntime's external-data folder of a model loaded from bytes where no file can be
+    (a path under os.devnull): a second guard behind load_bundle's uses_external_data check."""
+    so.add_session_config_entry("session.model_external_initializers_file_folder_path", os.devnull)
+
+
+# --- sections of the manifest -----------------------------------------------------------------
+
+def _parse_object(obj: dict) -> tuple[str, int, float, bool]:
+    name = _get(obj, "name", str, "object.")
+    obj_id = _get(obj, "obj_id", int, "object.")
+    lo, hi = OBJ_ID_RANGE
+    if not lo <= obj_id <= hi:
+        raise _bad("object.obj_id", f"must be an integer in {lo}..{hi}, got {obj_id}")
+    diameter = _finite_positive(_get(obj, "diameter", float, "object."), "object.diameter")
+    if diameter > 5.0:
+        raise _bad("object.diameter", f"{diameter} m is implausible (metres expected)")
+    symmetric = _opt(obj, "symmetric", bool, "object.", False)
+    return name, obj_id, diameter, symmetric
+
+
+def _parse_units(m: dict) -> float:
+    """radius_scale, checked against units."""
+    units = _get(m, "units", dict, "")
+    length = _get(units, "length", str, "units.")
+    if length != "m":
+        raise _bad("units.length", f"must be 'm', got {_show(length)}")
+    radius_scale = _finite_positive(_get(m, "radius_scale", float, ""), "radius_scale")
+    radius = _get(units, "radius", str, "units.")
+    expected = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}.get(radius)
+    if expected is None:
+        raise _bad("units.radius", f"must be m/dm/cm/mm, got {_show(radius)}")
+    if not math.isclose(expected, radius_scale, rel_tol=1e-9):
+        raise _bad("radius_scale", f"{radius_scale} contradicts units.radius {radius!r}")
+    return radius_scale
 
 
 def _parse_input(d: dict) -> InputSpec:
@@ -131,155 +390,226 @@ def _parse_input(d: dict) -> InputSpec:
     rs = _get(d, "resize", dict, "input.")
     rw = _get(rs, "width", int, "input.resize.")
     rh = _get(rs, "height", int, "input.resize.")
-    if min(w, h, rw, rh) <= 0:
-        raise BundleError("manifest: input sizes must be positive")
+    if not all(0 < s <= MAX_INPUT_SIDE for s in (w, h, rw, rh)):
+        raise _bad("input", f"sizes must be in 1..{MAX_INPUT_SIDE}, got {w}x{h} (resize {rw}x{rh})")
     if rw > w or rh > h:
-        raise BundleError(f"manifest: input.resize {rw}x{rh} larger than input {w}x{h}")
+        raise _bad("input.resize", f"{rw}x{rh} larger than input {w}x{h}")
     if w % 32 or h % 32:
-        raise BundleError(f"manifest: input {w}x{h} must be a multiple of 32")
-    if d.get("pad", "bottom_right") != "bottom_right":
-        raise BundleError(f"manifest: input.pad {d.get('pad')!r} not supported (bottom_right)")
+        raise _bad("input", f"{w}x{h} must be a multiple of 32")
+    pad = _opt(d, "pad", str, "input.", "bottom_right")
+    if pad != "bottom_right":
+        raise _bad("input.pad", f"{_show(pad)} not supported (bottom_right)")
     order = _get(d, "channel_order", str, "input.")
     if order not in ("RGB", "BGR"):
-        raise BundleError(f"manifest: input.channel_order must be RGB or BGR, got {order!r}")
-    mean = _get(d, "mean", list, "input.")
-    std = _get(d, "std", list, "input.")
-    if len(mean) != 3 or len(std) != 3 or not all(isinstance(x, (int, float)) for x in mean + std):
-        raise BundleError("manifest: input.mean and input.std must be 3 numbers each")
+        raise _bad("input.channel_order", f"must be RGB or BGR, got {_show(order)}")
+    mean = _numbers(_get(d, "mean", list, "input."), 3, "input.mean")
+    std = _numbers(_get(d, "std", list, "input."), 3, "input.std")
     if any(s <= 0 for s in std):
-        raise BundleError("manifest: input.std must be > 0")
-    return InputSpec(w, h, rw, rh, order, tuple(map(float, mean)), tuple(map(float, std)))
+        raise _bad("input.std", f"must be > 0, got {std}")
+    return InputSpec(w, h, rw, rh, order, tuple(mean), tuple(std))
 
 
 def _parse_zoom(d) -> ZoomSpec:
     if not isinstance(d, dict):
-        raise BundleError("manifest: zoom must be an object {object_px, max_zoom}")
+        raise _bad("zoom", f"must be an object {{object_px, max_zoom}}, got {_show(d)}")
     px = _finite_positive(_get(d, "object_px", float, "zoom."), "zoom.object_px")
     mz = _get(d, "max_zoom", float, "zoom.")
     if not (math.isfinite(mz) and 1.0 <= mz <= 8.0):
-        raise BundleError(f"manifest: zoom.max_zoom must be in [1, 8], got {mz}")
+        raise _bad("zoom.max_zoom", f"must be in [1, 8], got {mz}")
     return ZoomSpec(float(px), float(mz))
 
 
-def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
-    """Load and verify a bundle folder; raises BundleError with the reason.
+def _parse_keypoints(v: Any) -> np.ndarray:
+    if not isinstance(v, list) or len(v) != NUM_KEYPOINTS:
+        raise _bad("keypoints", f"must be {NUM_KEYPOINTS} points [x, y, z], got {_show(v)}")
+    return np.array([_numbers(p, 3, f"keypoints[{i}]") for i, p in enumerate(v)], np.float64)
 
-    check_onnx: also open each network with onnx (if installed) or
-    onnxruntime and check its input and output names and shapes.
-    """
-    root = Path(bundle_dir)
-    mpath = root / MANIFEST
-    if not root.is_dir():
-        raise BundleError(f"bundle folder {root} does not exist")
-    if not mpath.is_file():
-        raise BundleError(f"bundle {root}: missing {MANIFEST}")
+
+def _check_keypoints(kps: np.ndarray, points: np.ndarray, diameter: float) -> None:
+    """The keypoints span a triangle (Horn needs 3 non-collinear points) near the model."""
+    area = 0.5 * float(np.linalg.norm(np.cross(kps[1] - kps[0], kps[2] - kps[0])))
+    if area < MIN_KEYPOINT_AREA * diameter ** 2:
+        raise _bad("keypoints", f"are collinear or coincident: triangle area {area / diameter ** 2:.2e} "
+                                f"diameter^2, need >= {MIN_KEYPOINT_AREA:g}")
+    centre = 0.5 * (points.max(0) + points.min(0)).astype(np.float64)
+    reach = np.linalg.norm(kps - centre, axis=1) / diameter
+    far = int(np.argmax(reach))
+    if reach[far] > MAX_KEYPOINT_REACH:
+        raise _bad(f"keypoints[{far}]", f"is {reach[far]:.1f} diameters from the model points' centre "
+                                        f"(at most {MAX_KEYPOINT_REACH:g})")
+
+
+def _parse_seg_threshold(m: dict) -> float:
+    thr = _get(m, "seg_threshold", float, "")
+    lo, hi = SEG_THRESHOLD_RANGE
+    if not lo <= thr <= hi:
+        raise _bad("seg_threshold", f"must be in [{lo}, {hi}], got {thr}")
+    return thr
+
+
+def _parse_network(n: Any, i: int, root: Path, real_root: Path) -> NetworkSpec:
+    where = f"networks[{i}]."
+    if not isinstance(n, dict):
+        raise _bad(f"networks[{i}]", f"must be an object, got {_show(n)}")
+    rel = _get(n, "file", str, where)
+    sha = _sha_field(n, where)
+    prec = _get(n, "precision", str, where)
+    if prec not in PRECISIONS:
+        raise _bad(where + "precision", f"must be one of {PRECISIONS}, got {_show(prec)}")
+    kp = _get(n, "keypoints", list, where)
+    if not kp or not all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k < NUM_KEYPOINTS for k in kp):
+        raise _bad(where + "keypoints", f"must be indices in 0..{NUM_KEYPOINTS - 1}, got {_show(kp)}")
+    outs = _get(n, "outputs", dict, where)
+    seg = _get(outs, "seg", str, where + "outputs.")
+    radius = _get(outs, "radius", str, where + "outputs.")
+    input_name = _opt(n, "input_name", str, where, "image")
+    model = _read_verified(real_root, rel, sha, where)
     try:
-        m = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"bundle {root}: {MANIFEST} is not valid JSON: {e}") from None
-    if not isinstance(m, dict):
-        raise BundleError(f"bundle {root}: {MANIFEST} must be a JSON object")
-    ver = _get(m, "schema_version", int, "")
-    if ver != SCHEMA_VERSION:
-        raise BundleError(f"manifest: schema_version {ver} not supported (this runtime reads {SCHEMA_VERSION})")
+        external = uses_external_data(model)
+    except ValueError as e:
+        raise BundleError(f"{rel}: not an ONNX model ({e})") from None
+    if external:
+        raise BundleError(f"{rel}: uses ONNX external data, which {MANIFEST} {where}sha256 does not cover; "
+                          f"re-export with external_data=False")
+    return NetworkSpec(root / rel, sha, prec, tuple(kp), input_name, seg, radius, model)
 
-    obj = _get(m, "object", dict, "")
-    name = _get(obj, "name", str, "object.")
-    obj_id = _get(obj, "obj_id", int, "object.")
-    diameter = _finite_positive(_get(obj, "diameter", float, "object."), "object.diameter")
-    if diameter > 5.0:
-        raise BundleError(f"manifest: object.diameter {diameter} m is implausible (metres expected)")
-    symmetric = bool(obj.get("symmetric", False))
 
-    units = _get(m, "units", dict, "")
-    if units.get("length") != "m":
-        raise BundleError(f"manifest: units.length must be 'm', got {units.get('length')!r}")
-    radius_scale = _finite_positive(_get(m, "radius_scale", float, ""), "radius_scale")
-    expected_scale = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}.get(units.get("radius"))
-    if expected_scale is None:
-        raise BundleError(f"manifest: units.radius must be m/dm/cm/mm, got {units.get('radius')!r}")
-    if not math.isclose(expected_scale, radius_scale, rel_tol=1e-9):
-        raise BundleError(f"manifest: radius_scale {radius_scale} contradicts units.radius {units['radius']!r}")
-
-    kps = np.asarray(_get(m, "keypoints", list, ""), dtype=np.float64)
-    if kps.shape != (NUM_KEYPOINTS, 3) or not np.all(np.isfinite(kps)):
-        raise BundleError(f"manifest: keypoints must be {NUM_KEYPOINTS}x3 finite numbers, got shape {kps.shape}")
-    seg_thr = _get(m, "seg_threshold", float, "")
-    if not 0.0 < seg_thr < 1.0:
-        raise BundleError(f"manifest: seg_threshold must be in (0, 1), got {seg_thr}")
-    inp = _parse_input(_get(m, "input", dict, ""))
-
-    nets_raw = _get(m, "networks", list, "")
-    if not nets_raw:
-        raise BundleError("manifest: no networks")
-    networks: list[NetworkSpec] = []
-    covered: list[int] = []
-    for i, n in enumerate(nets_raw):
-        where = f"networks[{i}]."
-        f = _get(n, "file", str, where)
-        sha = _get(n, "sha256", str, where)
-        prec = _get(n, "precision", str, where)
-        if prec not in PRECISIONS:
-            raise BundleError(f"manifest: {where}precision must be one of {PRECISIONS}, got {prec!r}")
-        kp = _get(n, "keypoints", list, where)
-        if not kp or not all(isinstance(k, int) and 0 <= k < NUM_KEYPOINTS for k in kp):
-            raise BundleError(f"manifest: {where}keypoints must be indices in 0..{NUM_KEYPOINTS - 1}, got {kp}")
-        outs = _get(n, "outputs", dict, where)
-        path = _check_file(root, f, sha, f"network {f}")
-        networks.append(NetworkSpec(path, sha, prec, tuple(kp), n.get("input_name", "image"),
-                                    _get(outs, "seg", str, where + "outputs."),
-                                    _get(outs, "radius", str, where + "outputs.")))
-        covered += kp
-    if sorted(covered) != list(range(NUM_KEYPOINTS)):
-        raise BundleError(f"manifest: networks must predict each keypoint exactly once, got {sorted(covered)}")
-
-    mp = _get(m, "model_points", dict, "")
-    mp_path = _check_file(root, _get(mp, "file", str, "model_points."), _get(mp, "sha256", str, "model_points."),
-                          "model points")
+def _parse_model_points(mp: dict, diameter: float, real_root: Path) -> np.ndarray:
+    rel = _get(mp, "file", str, "model_points.")
+    data = _read_verified(real_root, rel, _sha_field(mp, "model_points."), "model_points.")
     try:
-        pts = np.load(mp_path, allow_pickle=False)
+        pts = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - any parse failure is a bad bundle
-        raise BundleError(f"model points {mp_path.name}: cannot read ({e})") from None
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 3 or not np.all(np.isfinite(pts)):
-        raise BundleError(f"model points: need finite (M,3) with M >= 3, got {pts.shape}")
-    if "count" in mp and mp["count"] != len(pts):
-        raise BundleError(f"model points: manifest says {mp['count']} points, file has {len(pts)}")
+        raise BundleError(f"{rel}: cannot read model points ({_one_line(e)})") from None
+    if (not isinstance(pts, np.ndarray) or pts.dtype.kind not in "fiu" or pts.ndim != 2
+            or pts.shape[1] != 3 or len(pts) < 3 or not np.all(np.isfinite(pts))):
+        raise BundleError(f"{rel}: model points must be finite numbers (M,3) with M >= 3, "
+                          f"got {getattr(pts, 'shape', '?')} {getattr(pts, 'dtype', type(pts).__name__)}")
+    count = _opt(mp, "count", int, "model_points.", len(pts))
+    if count != len(pts):
+        raise _bad("model_points.count", f"says {count} points, {rel} has {len(pts)}")
     pts = pts.astype(np.float32)
     # bounding-box diagonal: diameter <= diagonal <= sqrt(3) * diameter for any point set
     extent = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     if not (0.3 * diameter <= extent <= 1.75 * diameter + 1e-6):
-        raise BundleError(f"model points span {extent * 1000:.1f} mm, inconsistent with diameter "
-                          f"{diameter * 1000:.1f} mm (units?)")
+        raise BundleError(f"{rel}: model points span {extent * 1000:.1f} mm, inconsistent with {MANIFEST} "
+                          f"object.diameter {diameter * 1000:.1f} mm (units?)")
+    return pts
 
+
+def _parse_networks(m: dict, root: Path, real_root: Path) -> list[NetworkSpec]:
+    nets_raw = _get(m, "networks", list, "")
+    if not nets_raw:
+        raise _bad("networks", "is empty")
+    networks = [_parse_network(n, i, root, real_root) for i, n in enumerate(nets_raw)]
+    covered = sorted(k for n in networks for k in n.keypoints)
+    if covered != list(range(NUM_KEYPOINTS)):
+        raise _bad("networks", f"must predict each keypoint exactly once, got {covered}")
+    return networks
+
+
+# --- loading ----------------------------------------------------------------------------------
+
+def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
+    """Load and verify a bundle folder; raises BundleError with the reason.
+
+    check_onnx: also open each network with onnxruntime, check its input and
+    output names and shapes, and run it once on a blank input.
+    """
+    root = Path(bundle_dir)
+    try:
+        return _load(root, check_onnx)
+    except BundleError as e:
+        raise BundleError(f"bundle {root}: {e}") from None
+
+
+def _load(root: Path, check_onnx: bool) -> Bundle:
+    if not root.is_dir():
+        raise BundleError("folder does not exist")
+    real_root = root.resolve()
+    m = _read_manifest(real_root)
+    ver = _get(m, "schema_version", int, "")
+    if ver != SCHEMA_VERSION:
+        raise _bad("schema_version", f"{ver} not supported (this runtime reads {SCHEMA_VERSION})")
+    name, obj_id, diameter, symmetric = _parse_object(_get(m, "object", dict, ""))
+    radius_scale = _parse_units(m)
+    kps = _parse_keypoints(_get(m, "keypoints", list, ""))
+    seg_thr = _parse_seg_threshold(m)
+    inp = _parse_input(_get(m, "input", dict, ""))
     zoom = _parse_zoom(m["zoom"]) if m.get("zoom") is not None else None
+    networks = _parse_networks(m, root, real_root)
+    pts = _parse_model_points(_get(m, "model_points", dict, ""), diameter, real_root)
+    _check_keypoints(kps, pts, diameter)
     b = Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts, zoom)
     if check_onnx:
-        for net in networks:
-            _check_network_io(net, inp)
+        for i, net in enumerate(networks):
+            _check_network(net, i, inp)
     return b
 
 
-def _check_network_io(net: NetworkSpec, inp: InputSpec) -> None:
-    """Open the ONNX file with onnxruntime and check names and static shapes."""
-    import onnxruntime as ort
+# --- networks ---------------------------------------------------------------------------------
 
-    try:
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        sess = ort.InferenceSession(str(net.file), so, providers=["CPUExecutionProvider"])
-    except Exception as e:  # noqa: BLE001
-        raise BundleError(f"network {net.file.name}: onnxruntime cannot load it ({e})") from None
+def output_shape_error(seg: np.ndarray, radius: np.ndarray, k: int, h: int, w: int) -> str | None:
+    """Why a network's (seg, radius) outputs cannot be cropped to the (h, w) resize area, or None.
+
+    seg must be float32 (1,1,>=h,>=w), radius float32 (1,k,>=h,>=w) (docs/interfaces.md).
+    """
+    for role, a, ch in (("seg", seg, 1), ("radius", radius, k)):
+        if a.ndim != 4 or a.shape[:2] != (1, ch) or a.shape[2] < h or a.shape[3] < w:
+            return f"{role} output shape {a.shape}, expected (1,{ch},>={h},>={w})"
+        if a.dtype != np.float32:
+            return f"{role} output is {a.dtype}, expected float32"
+    return None
+
+
+def _check_session_io(sess, net: NetworkSpec, where: str, inp: InputSpec) -> None:
+    """Names and static shapes of the network's input and outputs against the manifest."""
     ins = {i.name: i for i in sess.get_inputs()}
     outs = {o.name: o for o in sess.get_outputs()}
     if net.input_name not in ins:
-        raise BundleError(f"network {net.file.name}: no input {net.input_name!r} (has {list(ins)})")
+        raise BundleError(f"{net.file.name}: no input {net.input_name!r} ({MANIFEST} {where}input_name; "
+                          f"has {list(ins)})")
     shape = ins[net.input_name].shape
     want = [1, 3, inp.height, inp.width]
     if len(shape) != 4 or any(isinstance(s, int) and s != w for s, w in zip(shape, want)):
-        raise BundleError(f"network {net.file.name}: input shape {shape} != {want}")
+        raise BundleError(f"{net.file.name}: input shape {shape} != {want} ({MANIFEST} input.width/height)")
     for role, name, ch in (("seg", net.seg_output, 1), ("radius", net.radius_output, len(net.keypoints))):
         if name not in outs:
-            raise BundleError(f"network {net.file.name}: no {role} output {name!r} (has {list(outs)})")
+            raise BundleError(f"{net.file.name}: no {role} output {name!r} ({MANIFEST} {where}outputs.{role}; "
+                              f"has {list(outs)})")
         s = outs[name].shape
         if len(s) != 4 or (isinstance(s[1], int) and s[1] != ch):
-            raise BundleError(f"network {net.file.name}: {role} output shape {s}, expected (1,{ch},H,W)")
+            raise BundleError(f"{net.file.name}: {role} output shape {s}, expected (1,{ch},H,W) "
+                              f"({MANIFEST} {where}keypoints)")
+
+
+def _check_network(net: NetworkSpec, i: int, inp: InputSpec) -> None:
+    """Load the verified bytes with onnxruntime, check names and shapes, and run a blank input:
+    a graph that loads but fails at run time is refused here, not after the first frame."""
+    import onnxruntime as ort
+
+    where = f"networks[{i}]."
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.intra_op_num_threads = 1
+    forbid_external_data(so)
+    try:
+        sess = ort.InferenceSession(net.model, so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types
+        raise BundleError(f"{net.file.name}: onnxruntime cannot load it ({_one_line(e)})") from None
+    _check_session_io(sess, net, where, inp)
+    blank = np.zeros((1, 3, inp.height, inp.width), np.float32)
+    try:
+        seg, radius = sess.run([net.seg_output, net.radius_output], {net.input_name: blank})
+    except Exception as e:  # noqa: BLE001
+        raise BundleError(f"{net.file.name}: fails on a blank {inp.width}x{inp.height} input "
+                          f"({_one_line(e)})") from None
+    why = output_shape_error(seg, radius, len(net.keypoints), inp.resize_height, inp.resize_width)
+    if why:
+        raise BundleError(f"{net.file.name}: on a blank input, {why} ({MANIFEST} {where}keypoints, input.resize)")
+    if not (np.all(np.isfinite(seg)) and np.all(np.isfinite(radius))):
+        raise BundleError(f"{net.file.name}: non-finite outputs on a blank input")
+    lo, hi = float(seg.min()), float(seg.max())
+    if lo < -SEG_RANGE_TOLERANCE or hi > 1 + SEG_RANGE_TOLERANCE:
+        raise BundleError(f"{net.file.name}: seg output {lo:.3g}..{hi:.3g} on a blank input is not a "
+                          f"probability in [0, 1] ({MANIFEST} {where}outputs.seg; sigmoid missing?)")

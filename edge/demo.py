@@ -15,9 +15,11 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from edge.app import SerialOut, load_bundles
+from edge.app import load_bundles
 from edge.bundle import BundleError
 from edge.estimator import Estimator, EstimatorConfig
+from edge.sinks import SerialSink
+from edge.stop import StopFlag
 from edge.replay import DEMO_BUNDLE, DEMO_SCENES, replay, scene_dirs
 
 
@@ -56,9 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"replaying {', '.join(str(s) for s in scenes)}", flush=True)
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp))
     with PtyLink() as link:
-        serial = SerialOut(link.port)
+        serial = SerialSink(link.port)
         try:
-            summary = replay(scenes, estimator, serial=serial, limit=a.limit)
+            summary = replay(scenes, estimator, [serial], progress=True, limit=a.limit, stop=StopFlag().install())
         finally:
             serial.close()
         sent = serial.sent

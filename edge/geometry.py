@@ -15,13 +15,28 @@ import numpy as np
 KEYPOINT_CORNERS = (0, 3, 5)
 
 
-def depth_to_metres(depth_raw: np.ndarray, depth_scale: float) -> np.ndarray:
-    """uint16 depth (H,W) times depth_scale (mm per unit) -> float32 metres (H,W); 0 stays 0."""
-    if depth_raw.ndim != 2:
-        raise ValueError(f"depth must be (H,W), got shape {depth_raw.shape}")
-    if not np.isfinite(depth_scale) or depth_scale <= 0:
-        raise ValueError(f"depth_scale must be > 0 (mm per unit), got {depth_scale}")
-    return depth_raw.astype(np.float32) * np.float32(depth_scale * 1e-3)
+def depth_to_metres(depth: np.ndarray, depth_scale: float | None) -> np.ndarray:
+    """Depth image (H,W) -> float32 metres (H,W); 0 stays 0 (no depth).
+
+    depth_scale > 0: depth is raw uint16 with raw * depth_scale = mm (BOP, DepthAI).
+    depth_scale None: the caller says depth is already float metres; it is returned as
+    float32. Anything else (uint8, int32, float with a scale) is refused: those are
+    the silent unit mistakes (an 8-bit visualisation read as millimetres).
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {depth.shape}")
+    if depth_scale is None:
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise ValueError(f"depth in metres (depth_scale=None) must be a float array, got {depth.dtype}")
+        return depth.astype(np.float32, copy=False)
+    if depth.dtype != np.uint16:
+        raise ValueError(f"raw depth must be uint16 (raw * depth_scale = mm), got {depth.dtype}; "
+                         "pass depth_scale=None for float metres")
+    if (isinstance(depth_scale, (bool, np.bool_)) or not isinstance(depth_scale, (int, float, np.integer, np.floating))
+            or not np.isfinite(depth_scale) or depth_scale <= 0):
+        raise ValueError(f"depth_scale must be a finite number > 0 (mm per unit), got {depth_scale!r}")
+    return depth.astype(np.float32) * np.float32(depth_scale * 1e-3)
 
 
 def check_intrinsics(K: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from edge import geometry
-from edge.bundle import Bundle, InputSpec, NetworkSpec
+from edge.bundle import Bundle, InputSpec, NetworkSpec, forbid_external_data, output_shape_error
 
 
 class InferenceError(RuntimeError):
@@ -72,6 +72,7 @@ def session_options(threads: int = 2, several: bool = False):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if several:
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    forbid_external_data(so)
     return so
 
 
@@ -88,7 +89,8 @@ class NetworkOutput:
 
 
 class NetworkSession:
-    """One onnxruntime session for one network of a bundle."""
+    """One onnxruntime session for one network of a bundle, made from the bytes load_bundle
+    hashed (net.model), not from the file, which may have changed since."""
 
     def __init__(self, net: NetworkSpec, spec: InputSpec, threads: int = 2, several: bool = False,
                  providers: list[str] | None = None):
@@ -96,7 +98,7 @@ class NetworkSession:
 
         self.net = net
         self.spec = spec
-        self.session = ort.InferenceSession(str(net.file), session_options(threads, several),
+        self.session = ort.InferenceSession(net.model, session_options(threads, several),
                                             providers=providers or ["CPUExecutionProvider"])
 
     def run(self, tensor: np.ndarray) -> NetworkOutput:
@@ -106,12 +108,10 @@ class NetworkSession:
                                            {self.net.input_name: tensor})
         except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types
             raise InferenceError(f"{self.net.file.name}: {e}") from None
-        k = len(self.net.keypoints)
         h, w = self.spec.resize_height, self.spec.resize_width
-        if seg.ndim != 4 or seg.shape[:2] != (1, 1) or seg.shape[2] < h or seg.shape[3] < w:
-            raise InferenceError(f"{self.net.file.name}: seg output shape {seg.shape}")
-        if radius.ndim != 4 or radius.shape[:2] != (1, k) or radius.shape[2] < h or radius.shape[3] < w:
-            raise InferenceError(f"{self.net.file.name}: radius output shape {radius.shape}")
+        why = output_shape_error(seg, radius, len(self.net.keypoints), h, w)
+        if why:
+            raise InferenceError(f"{self.net.file.name}: {why}")
         return NetworkOutput(seg[0, 0, :h, :w], radius[0, :, :h, :w], self.net.keypoints)
 
 

@@ -1,23 +1,30 @@
 """`rcvpose-edge replay`: recorded BOP frames -> estimator -> metrics, CSV, overlays, serial.
 
     rcvpose-edge replay SCENE_DIR --bundle DIR [--bundle DIR ...]
-        [--results out.csv] [--overlays DIR] [--serial PORT] [--icp]
+        [--results out.csv] [--overlays DIR] [--serial PORT] [--icp] [--overwrite] [--max-failed F]
 
 Reads any BOP scene folder (sim_inputs, LM / LM-O / YCB-V test scenes). Bad
-frames get an error status and the loop goes on; a bad bundle is refused
-before the first frame. The summary's last line is one JSON object.
+frames are reported one line each and the loop goes on; a bad bundle, output
+path or serial port is refused before the first frame. The summary's last
+line is one JSON object; the exit code says how the run went (README).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import queue
 import sys
-import time
+import threading
 from pathlib import Path
 
-from edge.app import SerialOut, StopFlag, Summary, load_bundles, load_startup, stopped
-from edge.bundle import Bundle, BundleError
-from edge.estimator import Estimator, EstimatorConfig, PoseResult
+from edge.app import (StartupError, add_estimator_options, add_output_options, build_outputs, estimator_config,
+                      finish, load_bundles, load_startup)
+from edge.bundle import BundleError
+from edge.estimator import Estimator, EstimatorConfig
+from edge.exitcodes import ExitCode
+from edge.loop import Sink, run_frames
+from edge.sinks import ProgressSink, Summary
+from edge.stop import StopFlag, stopped
 
 DEMO_SCENES = Path(__file__).resolve().parent.parent / "sim_inputs" / "duck"
 DEMO_BUNDLE = DEMO_SCENES / "bundle"
@@ -32,172 +39,105 @@ def scene_dirs(path: str | Path) -> list[Path]:
     return subs or [p]
 
 
-def _overlay_poses(results: list[PoseResult], gt: list, bundles: list[Bundle]) -> list[dict]:
-    by_id = {b.obj_id: b for b in bundles}
-    poses = []
-    for g in gt or []:
-        if g.obj_id in by_id:
-            poses.append({"R": g.R, "t": g.t, "model_points": by_id[g.obj_id].model_points,
-                          "kind": "gt", "label": f"GT obj {g.obj_id}"})
-    for r in results:
-        if r.has_pose:
-            poses.append({"R": r.R, "t": r.t, "model_points": by_id[r.obj_id].model_points, "kind": "est",
-                          "label": f"obj {r.obj_id} {r.status} conf {r.confidence:.2f}"})
-    return poses
-
-
 def _count_frames(scenes: list[Path]) -> int:
     n = 0
     for s in scenes:
         try:
             n += len(json.loads((Path(s) / "scene_camera.json").read_text()))
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             pass
     return n
 
 
-class _ReaderError:
-    def __init__(self, reason: str):
+class ReaderFailure:
+    """A scene the reader refused as a whole (one failure in the loop, then the next scene)."""
+
+    def __init__(self, scene: Path, reason: str):
+        self.scene_id = int(scene.name) if scene.name.isdigit() else 0
+        self.im_id = -1
         self.reason = reason
 
 
-def _items(scenes: list[Path], read_scene):
-    """Frames and FrameErrors of every scene; a scene the reader refuses becomes one _ReaderError."""
+def scene_items(scenes: list[Path], max_pixels: int | None = None):
+    """Frames and FrameErrors of every scene; a scene the reader refuses becomes one ReaderFailure."""
+    from edge.sources.bop_scene import read_scene
+
+    import inspect  # TEMP until bop_scene takes max_pixels
+
+    kw = {} if max_pixels is None or "max_pixels" not in inspect.signature(read_scene).parameters else {"max_pixels": max_pixels}
     for scene in scenes:
         try:
-            yield from read_scene(scene)
+            yield from read_scene(scene, **kw)
         except Exception as e:  # noqa: BLE001 - a reader bug must not lose the run
-            yield _ReaderError(f"{scene}: {type(e).__name__}: {e}")
+            yield ReaderFailure(Path(scene), f"{scene}: {type(e).__name__}: {e}")
 
 
 class Prefetch:
-    """Iterate `items` in a daemon thread, up to `depth` ahead; next() returns None at the end."""
+    """Iterate `items` in a daemon thread, up to `depth` ahead.
+
+    next() returns an item, or None every `poll_s` while the reader is busy
+    (so the loop can see its stop flag even if a read blocks), and stops at the end.
+    """
 
     _END = object()
 
-    def __init__(self, items, depth: int = 2):
-        import queue
-        import threading
-
+    def __init__(self, items, depth: int = 2, poll_s: float = 0.1):
         self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self._stop = threading.Event()
+        self._poll_s = poll_s
         self._thread = threading.Thread(target=self._run, args=(items,), name="replay-reader", daemon=True)
         self._thread.start()
 
-    def _run(self, items) -> None:
-        import queue
+    def _put(self, it) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._q.put(it, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
 
+    def _run(self, items) -> None:
         try:
             for it in items:
-                while not self._stop.is_set():
-                    try:
-                        self._q.put(it, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if self._stop.is_set():
+                if not self._put(it):
                     return
+        except Exception as e:  # noqa: BLE001 - the loop reports it as the source's error
+            self._put(e)
         finally:
-            while not self._stop.is_set():
-                try:
-                    self._q.put(self._END, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
+            self._put(self._END)
 
     def __iter__(self):
         return self
 
     def __next__(self):
-        it = self._q.get()
+        try:
+            it = self._q.get(timeout=self._poll_s)
+        except queue.Empty:
+            return None
         if it is self._END:
             raise StopIteration
+        if isinstance(it, Exception):
+            raise it
         return it
 
     def close(self) -> None:
+        """Stop the reader; a read that blocks (a FIFO, a hung mount) is abandoned, not waited for."""
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        self._thread.join(timeout=0.3)
 
 
-def replay(scenes: list[Path], estimator: Estimator, results_csv: str | None = None,
-           overlays: str | None = None, serial: SerialOut | None = None, progress: bool = True,
-           limit: int = 0, stop: StopFlag | None = None, on_frame=None, prefetch: int = 2) -> Summary:
-    """Run the estimator over every frame of the scenes; returns the Summary.
-
-    on_frame(frame, results, targets): optional callback per estimated frame.
-    prefetch: frames decoded ahead in a reader thread (0 = read inline); PNG
-    decoding releases the GIL, so it overlaps voting (one core).
-    """
-    from edge.sources.bop_scene import FrameError, read_scene
-    from edge import overlay
-    from edge.results import ResultsWriter
-
-    estimator.warm_up()
+def replay(scenes: list[Path], estimator: Estimator, sinks: list[Sink] = (), progress: bool = False,
+           limit: int = 0, stop=None, prefetch: int = 2, max_pixels: int | None = None) -> Summary:
+    """Run the estimator over every frame of the scenes through edge.loop; returns the Summary
+    (its ``outcome`` says how the loop ended). sinks: more outputs, after the summary."""
     summary = Summary(estimator.bundles)
-    writer = ResultsWriter(results_csv) if results_csv else None
-    bar = None
+    all_sinks: list[Sink] = [summary, *sinks]
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=_count_frames(scenes) or None, unit="frame", file=sys.stderr, dynamic_ncols=True,
-                   leave=False)
-    seq = 0
-    source = Prefetch(_items(scenes, read_scene), prefetch) if prefetch else _items(scenes, read_scene)
-    try:
-        while not stopped(stop):
-            t_read = time.perf_counter()
-            captured = time.monotonic()
-            item = next(source, None)
-            if item is None:
-                break
-            if isinstance(item, _ReaderError):
-                summary.frame_error(f"reader: {item.reason}")
-                if bar is not None:
-                    bar.update(1)
-                continue
-            if isinstance(item, FrameError):
-                summary.frame_error(f"{item.reason}")
-                if bar is not None:
-                    bar.update(1)
-                continue
-            frame = item
-            try:
-                depth_m = frame.depth_m()
-            except Exception as e:  # noqa: BLE001
-                summary.frame_error(f"depth: {e}")
-                if bar is not None:
-                    bar.update(1)
-                continue
-            t0 = time.perf_counter()
-            results = estimator.estimate(frame.rgb, depth_m, frame.K)
-            t1 = time.perf_counter()
-            targets = summary.add(results, t0 - t_read, t1 - t0, frame.gt if frame.gt else None)
-            seq += 1
-            if writer:
-                for r in results:
-                    if r.has_pose:
-                        writer.add(frame.scene_id, frame.im_id, r.obj_id, r.confidence, r.R, r.t, t1 - t0)
-            if overlays:
-                overlay.write(Path(overlays) / f"{frame.scene_id:06d}_{frame.im_id:06d}.png", frame.rgb,
-                              frame.K, _overlay_poses(results, frame.gt, estimator.bundles))
-            if serial:
-                serial.submit(results, seq, captured)
-            if on_frame:
-                on_frame(frame, results, targets)
-            if bar is not None:
-                bar.update(1)
-                d = summary.statuses
-                bar.set_postfix(ok=d["ok"], err=summary.frame_errors, refresh=False)
-            if limit and summary.frames >= limit:
-                break
-    finally:
-        if isinstance(source, Prefetch):
-            source.close()
-        summary.finish()
-        if bar is not None:
-            bar.close()
-        if writer:
-            writer.close()
+        all_sinks.append(ProgressSink(_count_frames(scenes)))
+    items = scene_items(scenes, max_pixels)
+    source = Prefetch(items, prefetch) if prefetch else items
+    run_frames(source, estimator, all_sinks, stop, limit=limit)
     return summary
 
 
@@ -205,65 +145,53 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("scene", nargs="?", default=None, help="BOP scene folder (or a folder of scenes)")
     p.add_argument("--bundle", action="append", default=None, help="object bundle folder (repeatable)")
-    p.add_argument("--results", help="write the BOP results CSV here")
-    p.add_argument("--overlays", help="write overlay PNGs into this folder")
-    p.add_argument("--serial", help="stream poses to this serial port")
-    p.add_argument("--baudrate", type=int, default=115200)
-    p.add_argument("--extrinsic", help="JSON camera_to_base 4x4 for the poses sent over serial")
-    p.add_argument("--icp", action="store_true", help="refine each pose by point-to-plane ICP")
-    p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false",
-                   help="Horn on the voted keypoints only (skip edge.radial_fit)")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads per session")
-    p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points, help="voters per keypoint")
+    add_estimator_options(p)
+    add_output_options(p)
     p.add_argument("--limit", type=int, default=0, help="stop after this many frames")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--per-frame", action="store_true", help="print one line per frame")
     return p
 
 
-def main(argv: list[str]) -> int:
-    a = _parser("rcvpose-edge replay").parse_args(argv)
-    if a.scene is None or not a.bundle:
-        print("rcvpose-edge replay: need SCENE_DIR and at least one --bundle DIR", file=sys.stderr)
-        return 2
-    if not Path(a.scene).is_dir():
-        print(f"rcvpose-edge replay: scene folder {a.scene} does not exist", file=sys.stderr)
-        return 2
-    scenes = scene_dirs(a.scene)
+def check_scene(prog: str, scene: str | None) -> list[Path] | None:
+    """The scene folders of SCENE_DIR, or None after printing why not."""
+    if scene is None:
+        print(f"{prog}: need SCENE_DIR and at least one --bundle DIR", file=sys.stderr)
+        return None
+    if not Path(scene).is_dir():
+        print(f"{prog}: scene folder {scene} does not exist", file=sys.stderr)
+        return None
+    scenes = scene_dirs(scene)
     if not any((s / "scene_camera.json").is_file() for s in scenes):
-        print(f"rcvpose-edge replay: {a.scene} is not a BOP scene (no scene_camera.json) nor a folder of scenes",
-              file=sys.stderr)
-        return 2
-    loaded = load_startup("rcvpose-edge replay", a.bundle, a.extrinsic)
+        print(f"{prog}: {scene} is not a BOP scene (no scene_camera.json) nor a folder of scenes", file=sys.stderr)
+        return None
+    return scenes
+
+
+def main(argv: list[str]) -> int:
+    prog = "rcvpose-edge replay"
+    a = _parser(prog).parse_args(argv)
+    scenes = check_scene(prog, a.scene)
+    if scenes is None or not a.bundle:
+        if scenes is not None:
+            print(f"{prog}: need at least one --bundle DIR", file=sys.stderr)
+        return int(ExitCode.REFUSED)
+    loaded = load_startup(prog, a.bundle, a.extrinsic)
     if loaded is None:
-        return 2
+        return int(ExitCode.REFUSED)
     bundles, extrinsic = loaded
+    try:
+        cfg = estimator_config(a)
+        progress = [] if a.no_progress else [ProgressSink(_count_frames(scenes))]
+        outputs = build_outputs(prog, a, bundles, extrinsic, [str(s) for s in scenes], progress)
+    except StartupError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return int(ExitCode.REFUSED)
     for b in bundles:
         print(b.summary(), file=sys.stderr)
-    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
-                                                   radial_fit=a.radial_fit))
-    serial = SerialOut(a.serial, a.baudrate, extrinsic) if a.serial else None
-    on_frame = None
-    if a.per_frame:
-        from edge.app import format_results
-
-        def on_frame(frame, results, targets):
-            line = format_results(frame.im_id, results)
-            if targets:
-                line += "  | ADD(-S) " + ", ".join(
-                    "miss" if t.error == float("inf") else f"{t.error * 1000:.1f} mm{' ok' if t.correct else ''}"
-                    for t in targets)
-            print(line, flush=True)
-    try:
-        summary = replay(scenes, estimator, a.results, a.overlays, serial,
-                         progress=not a.no_progress, limit=a.limit, stop=StopFlag().install(), on_frame=on_frame)
-    finally:
-        if serial:
-            serial.close()
-    if serial:
-        print(f"serial: {serial.sent} poses submitted, streamer {serial.stats()}")
-    summary.print()
-    return 0
+    stop = StopFlag().install()
+    estimator = Estimator(bundles, cfg)
+    outcome = run_frames(Prefetch(scene_items(scenes, a.max_pixels)), estimator, outputs.sinks, stop, limit=a.limit)
+    return finish(prog, outputs, outcome, a.max_failed)
 
 
 def bench(argv: list[str]) -> int:
@@ -286,39 +214,45 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
     a = p.parse_args(argv)
-    return _bench(a)
-
-
-def _bench(a) -> int:
+    prog = "rcvpose-edge bench replay"
     dirs = a.bundle or [str(DEMO_BUNDLE)]
     try:
         bundles = load_bundles(dirs)
     except BundleError as e:
-        print(f"rcvpose-edge bench replay: {e}", file=sys.stderr)
-        return 2
-    if not Path(a.scene).is_dir():
-        print(f"rcvpose-edge bench replay: scene folder {a.scene} does not exist", file=sys.stderr)
-        return 2
+        print(f"{prog}: {e}", file=sys.stderr)
+        return int(ExitCode.REFUSED)
+    scenes = check_scene(prog, a.scene)
+    if scenes is None:
+        return int(ExitCode.REFUSED)
     for b in bundles:
         print(b.summary())
     estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
                                                    vote_threads=a.vote_threads, radial_fit=a.radial_fit,
                                                    spinning=a.spin))
-    scenes = scene_dirs(a.scene)
-    replay(scenes, estimator, progress=False, limit=a.warmup)
-    shapes = set()
+    stop = StopFlag().install()
+    replay(scenes, estimator, limit=a.warmup, stop=stop)
+    shapes: set = set()
+
+    class Shapes(Sink):
+        def frame(self, rec):
+            shapes.add(rec.frame.rgb.shape[:2])
+
     sums = []
     for _ in range(a.repeat):
-        s = replay(scenes, estimator, progress=False, limit=a.limit, prefetch=a.prefetch,
-                   on_frame=lambda f, r, t: shapes.add(f.rgb.shape[:2]))
+        if stopped(stop):
+            break
+        s = replay(scenes, estimator, [Shapes()], limit=a.limit, prefetch=a.prefetch, stop=stop)
         sums.append(s.as_dict())
+    if not sums or not sums[0]["frames"]:
+        print(f"{prog}: no frames timed", file=sys.stderr)
+        return int(ExitCode.INTERRUPTED if stopped(stop) else ExitCode.NO_FRAMES)
     best = max(sums, key=lambda d: d["fps"] or 0)
     print(f"frames {best['frames']} at {sorted(shapes)} (HxW), icp={a.icp}, threads={a.threads}, "
           f"vote_threads={a.vote_threads}, prefetch={a.prefetch}, spin={a.spin}, "
-          f"max_points={a.max_points}, best of {a.repeat}")
+          f"max_points={a.max_points}, best of {len(sums)}")
     for k, v in best["ms"].items():
         print(f"  {k:<10} {v:8.2f} ms/frame")
     print(f"fps end to end {best['fps']} (estimator alone {best['estimator_fps']}), "
           f"add_accuracy {best['add_accuracy']}")
     print(json.dumps({"bench": "replay", **best}, sort_keys=True))
-    return 0
+    return int(ExitCode.OK)

@@ -27,12 +27,15 @@ def format_row(scene_id: int, im_id: int, obj_id: int, score: float, R: np.ndarr
 
 
 class ResultsWriter:
-    """Append estimates to a BOP results CSV; flushes every row, so a crash loses nothing."""
+    """Write estimates to a BOP results CSV; flushes every row, so a crash loses nothing.
 
-    def __init__(self, path: str | Path):
+    An existing file is refused (FileExistsError) unless overwrite.
+    """
+
+    def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: IO[str] = open(self.path, "w", newline="")
+        self._f: IO[str] = open(self.path, "w" if overwrite else "x", newline="")
         self._w = csv.writer(self._f, lineterminator="\n")
         self._w.writerow(HEADER)
         self.rows = 0

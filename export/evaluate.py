@@ -3,65 +3,55 @@
 For each frame: edge.estimator (networks -> mask -> back-project -> vote ->
 Horn -> radial fit unless --no-radial-fit, ICP off unless asked) and, against the ground truth of the bundle's
 object, ADD (ADI for symmetric objects; BOP toolkit definitions) with the
-pose correct when the error < 10% of the diameter. A missing pose counts as
-wrong. Also the mean keypoint error (voted vs ground-truth keypoints).
+pose correct when the error < 10% of the diameter: the frames go through
+edge.loop and are scored by edge.scoring, as `rcvpose-edge replay` does. A
+missing pose counts as wrong. Also the mean keypoint error (voted vs
+ground-truth keypoints) and the ok poses that are wrong.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
+from edge.loop import Sink
+
 
 def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = False, threads: int = 2,
-                   limit: int = 0, radial_fit: bool = True) -> dict:
-    """Figures of one bundle on one scene folder."""
-    from edge import metrics
+                   limit: int = 0, radial_fit: bool = True, oracle: bool = False, max_points: int = 2000) -> dict:
+    """Figures of one bundle on one scene folder, through edge.loop and edge.scoring (as replay
+    scores). oracle: also the exact-radius figures of OracleRadius (key "oracle")."""
     from edge.bundle import load_bundle
     from edge.estimator import Estimator, EstimatorConfig
-    from edge.geometry import transform
-    from edge.sources.bop_scene import FrameError, read_scene
+    from edge.replay import replay
 
     b = load_bundle(bundle_dir)
     est = Estimator([b], EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit))
-    est.warm_up()
-    errors, kp_err, statuses, times, conf = [], [], {}, [], []
-    for n, fr in enumerate(read_scene(scene_dir)):
-        if limit and n >= limit:
-            break
-        if isinstance(fr, FrameError):
-            statuses["unreadable"] = statuses.get("unreadable", 0) + 1
-            continue
-        gts = [g for g in fr.gt if g.obj_id == b.obj_id]
-        if not gts:
-            continue
-        g = gts[0]
-        t0 = time.perf_counter()
-        res = est.estimate(fr.rgb, fr.depth_m(), fr.K)[0]
-        times.append(time.perf_counter() - t0)
-        statuses[res.status] = statuses.get(res.status, 0) + 1
-        if res.has_pose:
-            f = metrics.adi if b.symmetric else metrics.add
-            errors.append(f(res.R, res.t, g.R, g.t, b.model_points))
-            conf.append(res.confidence)
-        else:
-            conf.append(np.nan)
-            errors.append(np.inf)
-        if res.keypoints is not None:
-            kp_err.append(float(np.mean(metrics.keypoint_error(res.keypoints, transform(b.keypoints, g.R, g.t)))))
-    e, c = np.asarray(errors, np.float64), np.asarray(conf, np.float64)
-    right = e < 0.1 * b.diameter
-    return {"scene": str(scene_dir), "frames": int(len(e)),
-            "add_accuracy": float(np.mean(e < 0.1 * b.diameter)) if len(e) else 0.0,
-            "add_median_mm": float(np.median(e) * 1000) if len(e) else None,
-            "keypoint_error_mean_mm": float(np.mean(kp_err) * 1000) if kp_err else None,
-            "confidence_right": _spread(c[right]), "confidence_wrong": _spread(c[~right & np.isfinite(c)]),
-            "statuses": statuses, "ms_per_frame": float(np.mean(times) * 1000) if times else None,
-            "precision": sorted({n.precision for n in b.networks}), "icp": icp,
-            "radial_fit": radial_fit}
+    sinks = [OracleRadius(b, est, max_points)] if oracle else []
+    summary = replay([Path(scene_dir)], est, sinks, limit=limit)
+    ts = summary.targets
+    e = np.array([t.error for t in ts], np.float64)
+    c = np.array([np.nan if t.confidence is None else t.confidence for t in ts], np.float64)
+    right = np.array([t.correct for t in ts], bool)
+    kp = [t.keypoint_error for t in ts if t.keypoint_error is not None]
+    statuses = {k: v for k, v in summary.statuses.items() if v}
+    if summary.frame_errors:
+        statuses["unreadable"] = summary.frame_errors
+    out = {"scene": str(scene_dir), "frames": int(len(e)),
+           "add_accuracy": float(np.mean(right)) if len(e) else 0.0,
+           "add_median_mm": float(np.median(e) * 1000) if len(e) else None,
+           "keypoint_error_mean_mm": float(np.mean(kp) * 1000) if kp else None,
+           "confidence_right": _spread(c[right]), "confidence_wrong": _spread(c[~right & np.isfinite(c)]),
+           "ok_wrong": sum(t.wrong_but_ok for t in ts),
+           "statuses": statuses,
+           "ms_per_frame": summary.frame_s / summary.estimated * 1000 if summary.estimated else None,
+           "precision": sorted({n.precision for n in b.networks}), "icp": icp,
+           "radial_fit": radial_fit}
+    if oracle:
+        out["oracle"] = sinks[0].figures(str(scene_dir))
+    return out
 
 
 def _spread(x: np.ndarray) -> dict | None:
@@ -70,38 +60,46 @@ def _spread(x: np.ndarray) -> dict | None:
         if len(x) else None
 
 
-def oracle_radius(bundle_dir: str | Path, scene_dir: str | Path, max_points: int = 2000, limit: int = 0) -> dict:
+class OracleRadius(Sink):
     """Which stage fails: the bundle's mask with exact radii, and the ground-truth mask with exact radii.
 
     Exact radius r = ||X - R k - t|| from the recorded (noisy) depth and the
     ground-truth pose; then voting + Horn as on the edge. Also the mean IoU of
-    the predicted mask against the visible ground-truth mask, on the network grid.
+    the predicted mask against the visible ground-truth mask, on the network grid,
+    and the network's mean radius error on the predicted mask.
     """
-    from edge import geometry, horn, metrics, voting
-    from edge.bundle import load_bundle
-    from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
-    from edge.sources.bop_scene import FrameError, read_scene
 
-    b = load_bundle(bundle_dir)
-    nets = BundleNetworks(b, threads=2)
-    hw = (b.input.resize_height, b.input.resize_width)
-    ious, ok, rad_err = [], {"predicted_mask": 0, "gt_mask": 0}, []
-    n = 0
-    for k, fr in enumerate(read_scene(scene_dir)):
-        if limit and k >= limit:
-            break
-        if isinstance(fr, FrameError) or not any(g.obj_id == b.obj_id for g in fr.gt):
-            continue
-        gi = [g.obj_id for g in fr.gt].index(b.obj_id)
+    name = "oracle"
+
+    def __init__(self, bundle, estimator, max_points: int = 2000):
+        self.b, self.max_points = bundle, max_points
+        self.nets = next(o.networks for o in estimator.objects if o.bundle is bundle)
+        self.ious: list[float] = []
+        self.ok = {"predicted_mask": 0, "gt_mask": 0}
+        self.rad_err: list[float] = []
+        self.n = 0
+
+    def frame(self, rec) -> None:
+        from edge import geometry, horn, metrics, voting
+        from edge.infer import output_to_frame_pixels, preprocess, scale_intrinsics
+
+        b, fr = self.b, rec.frame
+        ids = [g.obj_id for g in getattr(fr, "gt", None) or []]
+        if b.obj_id not in ids or not hasattr(fr, "mask_visib"):
+            return
+        gi = ids.index(b.obj_id)
+        vis = fr.mask_visib(gi)
+        if vis is None:
+            return
         g, d = fr.gt[gi], fr.depth_m()
+        hw = (b.input.resize_height, b.input.resize_width)
         rows, cols = output_to_frame_pixels(hw, d.shape)
         ds, Ks = d[rows][:, cols], scale_intrinsics(fr.K, hw, d.shape)
-        outs = nets.run(preprocess(fr.rgb, b.input))
-        seg = outs[0].seg
-        masks = {"predicted_mask": seg > b.seg_threshold, "gt_mask": fr.mask_visib(gi)[rows][:, cols]}
+        outs = self.nets.run(preprocess(fr.rgb, b.input))
+        masks = {"predicted_mask": outs[0].seg > b.seg_threshold, "gt_mask": vis[rows][:, cols]}
         m_p, m_g = masks["predicted_mask"], masks["gt_mask"]
-        ious.append(float((m_p & m_g).sum() / max((m_p | m_g).sum(), 1)))
-        n += 1
+        self.ious.append(float((m_p & m_g).sum() / max((m_p | m_g).sum(), 1)))
+        self.n += 1
         kc = geometry.transform(b.keypoints, g.R, g.t)
         for name, mask in masks.items():
             pts, pix = geometry.backproject(ds, Ks, mask)
@@ -112,16 +110,19 @@ def oracle_radius(bundle_dir: str | Path, scene_dir: str | Path, max_points: int
                 pred = np.zeros_like(r)
                 for o in outs:
                     pred[:, list(o.keypoints)] = o.radius[:, pix[:, 1], pix[:, 0]].T * b.radius_scale
-                rad_err.append(float(np.mean(np.abs(pred - r))))
-            step = max(1, len(pts) // max_points)
+                self.rad_err.append(float(np.mean(np.abs(pred - r))))
+            step = max(1, len(pts) // self.max_points)
             pts, r = pts[::step], r[::step]
             kp, _ = voting.vote_keypoints(pts, np.ascontiguousarray(r))
             R, t = horn.absolute_orientation(b.keypoints, kp)
-            ok[name] += metrics.add(R, t, g.R, g.t, b.model_points) < 0.1 * b.diameter
-    return {"scene": str(scene_dir), "frames": n, "mask_iou": float(np.mean(ious)) if ious else 0.0,
-            "add_accuracy_exact_radii_predicted_mask": ok["predicted_mask"] / max(n, 1),
-            "add_accuracy_exact_radii_gt_mask": ok["gt_mask"] / max(n, 1),
-            "radius_error_mm": float(np.mean(rad_err) * 1000) if rad_err else None}
+            self.ok[name] += metrics.add(R, t, g.R, g.t, b.model_points) < 0.1 * b.diameter
+
+    def figures(self, scene: str) -> dict:
+        n = max(self.n, 1)
+        return {"scene": scene, "frames": self.n, "mask_iou": float(np.mean(self.ious)) if self.ious else 0.0,
+                "add_accuracy_exact_radii_predicted_mask": self.ok["predicted_mask"] / n,
+                "add_accuracy_exact_radii_gt_mask": self.ok["gt_mask"] / n,
+                "radius_error_mm": float(np.mean(self.rad_err) * 1000) if self.rad_err else None}
 
 
 def main(argv: list[str]) -> int:
@@ -137,10 +138,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
-    out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit) for s in a.scenes]
-    if a.oracle_radius:
-        for r, s in zip(out, a.scenes):
-            r["oracle"] = oracle_radius(a.bundle, s, limit=a.limit)
+    out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit, a.oracle_radius) for s in a.scenes]
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "

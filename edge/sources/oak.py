@@ -25,6 +25,7 @@ from dataclasses import dataclass  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from edge import geometry  # noqa: E402
 from edge.stop import stopped  # noqa: E402
 
 RGB_STREAM, DEPTH_STREAM = "rgb", "depth"
@@ -55,7 +56,7 @@ class LiveFrame:
 
 
     def depth_m(self) -> np.ndarray:
-        return self.depth_raw.astype(np.float32) * np.float32(self.depth_scale * 1e-3)
+        return geometry.depth_to_metres(self.depth_raw, self.depth_scale)
 
 
 def _dai():

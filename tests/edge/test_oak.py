@@ -10,7 +10,7 @@ import pytest
 
 from tests.support import synthetic as synth
 from edge import metrics
-from edge.app import format_results
+from edge.sinks import format_results
 from edge.bundle import load_bundle
 from edge.estimator import OK, Estimator, EstimatorConfig
 
@@ -113,7 +113,8 @@ def test_live_loop_streams_poses_to_the_controller(bundle):
         pytest.skip("C pose_decoder not built (make c)")
     import threading
 
-    from edge.app import SerialOut, Summary, live_loop
+    from edge.loop import run_frames
+    from edge.sinks import SerialSink, Summary
 
     rgb, depth, _ = synth.render([BOX])
     est = Estimator([bundle], EstimatorConfig(threads=1))
@@ -126,10 +127,11 @@ def test_live_loop_streams_poses_to_the_controller(bundle):
             time.sleep(1 / 15)
 
     with pty_link.PtyLink() as link, src:
-        serial = SerialOut(link.port)
+        serial = SerialSink(link.port)
         cam = threading.Thread(target=camera)
         cam.start()
-        s = live_loop(src.frames(stop), est, Summary([bundle]), serial, limit=3)
+        s = Summary([bundle])
+        run_frames(src.frames(stop), est, [serial, s], stop, limit=3, score=False)
         cam.join()
         serial.close()
         got = link.wait_for(lambda m: m["type"] == "POSE", 3, timeout=5)

@@ -13,6 +13,7 @@ from tests.support import synthetic as synth
 from edge.bundle import load_bundle
 from edge.estimator import Estimator, EstimatorConfig
 from edge.replay import replay
+from edge.sinks import OverlaySink, ResultsSink
 from edge.results import read_results
 
 bop = pytest.importorskip("edge.sources.bop_scene")
@@ -48,7 +49,7 @@ def _cli(*args, timeout=120):
 
 def test_replay_scores_the_scene(scene, bundle_dir, tmp_path):
     est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
-    s = replay([scene], est, results_csv=tmp_path / "r.csv", overlays=tmp_path / "ov", progress=False)
+    s = replay([scene], est, [ResultsSink(tmp_path / "r.csv"), OverlaySink(tmp_path / "ov", est.bundles)])
     d = s.as_dict()
     assert d["frames"] == 4 and d["errors"] == 0 and d["statuses"]["ok"] == 4
     assert d["add_accuracy"] == 1.0 and d["auc"] > 0.95 and d["keypoint_error_mm"] < 3
@@ -62,7 +63,7 @@ def test_replay_scores_the_scene(scene, bundle_dir, tmp_path):
 
 def test_results_csv_is_bop_format(scene, bundle_dir, tmp_path):
     est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
-    replay([scene], est, results_csv=tmp_path / "r.csv", progress=False, limit=1)
+    replay([scene], est, [ResultsSink(tmp_path / "r.csv")], limit=1)
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
     f = lines[1].split(",")
@@ -81,7 +82,7 @@ def test_bad_frames_are_counted_and_the_loop_goes_on(tmp_path, bundle_dir):
     cv2.imwrite(str(depth_files[3]), np.zeros((480, 640), np.uint16))  # all-zero depth
     cv2.imwrite(str(rgb_files[4]), np.zeros((100, 100, 3), np.uint8))  # wrong size
     est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
-    d = replay([scene], est, progress=False).as_dict()
+    d = replay([scene], est).as_dict()
     assert d["frames"] == 6
     assert d["errors"] == 4, d
     assert d["statuses"]["ok"] == 2
@@ -139,7 +140,8 @@ def test_sigterm_stops_replay_cleanly_with_a_summary(tmp_path, bundle_dir):
     assert first.startswith("frame "), first + p.stderr.read()
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=60)
-    assert p.returncode == 0, err
+    assert p.returncode == 143, err  # 128 + SIGTERM: interrupted, with a summary
+    assert "interrupted: SIGTERM" in out
     d = json.loads(out.strip().splitlines()[-1])
     assert 1 <= d["frames"] < 120
     assert len(read_results(tmp_path / "r.csv")) == d["statuses"]["ok"]  # every estimate was written

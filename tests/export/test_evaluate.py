@@ -26,11 +26,11 @@ def test_shipped_bundle_is_small_and_int8(shipped):
 
 
 def test_evaluation_runs_and_exact_radii_recover_the_pose(shipped):
-    from export.evaluate import evaluate_scene, oracle_radius
+    from export.evaluate import evaluate_scene
 
-    r = evaluate_scene(BUNDLE, SCENE, threads=1, limit=2)
+    r = evaluate_scene(BUNDLE, SCENE, threads=1, limit=2, oracle=True)
     assert r["frames"] == 2 and 0 <= r["add_accuracy"] <= 1 and r["precision"] == ["int8"]
-    o = oracle_radius(BUNDLE, SCENE, limit=2)
+    o = r["oracle"]
     # the bundle's segmentation + exact radii through voting and Horn: the pose is right
     assert o["frames"] == 2 and o["mask_iou"] > 0.5
     assert o["add_accuracy_exact_radii_predicted_mask"] == 1.0
