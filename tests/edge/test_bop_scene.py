@@ -152,22 +152,24 @@ def test_missing_and_corrupt_files_give_frame_errors(tmp_path):
     cv2.imwrite(str(d / "depth" / "000003.png"), np.zeros((24, 32, 3), np.uint8))  # 8-bit colour depth
     out = list(read_scene(d))
     assert [type(f).__name__ for f in out] == ["Frame", "FrameError", "FrameError", "FrameError", "Frame"]
-    assert "missing rgb" in out[1].reason
-    assert "unreadable depth" in out[2].reason
-    assert "single-channel" in out[3].reason
+    assert out[1].reason == "000001/rgb/000001.png: missing rgb image (nor .jpg, .jpeg)"
+    assert out[2].reason == "000001/depth/000002.png: unreadable depth image: not a PNG or JPEG file"
+    assert out[3].reason == "000001/depth/000003.png: depth must be 16-bit single-channel, got uint8 (24, 32, 3)"
     assert all(e.scene_id == 1 for e in out)
     assert [e.im_id for e in out] == [0, 1, 2, 3, 4]
     # corrupt scene_gt.json: every frame says so, none silently loses its GT
     (d / "scene_gt.json").write_text("{not json")
     out = list(read_scene(d))
-    assert len(out) == 5 and all(isinstance(f, FrameError) and "scene_gt.json" in f.reason for f in out)
+    assert len(out) == 5 and all(isinstance(f, FrameError) for f in out)
+    assert {f.reason for f in out} == {"000001/scene_gt.json: not valid JSON: Expecting property name enclosed in "
+                                       "double quotes at line 1 column 2"}
 
 
 def test_not_a_scene_raises(tmp_path):
     with pytest.raises(SceneError, match="scene_camera.json"):
         list(read_scene(tmp_path))
     (tmp_path / "scene_camera.json").write_text("[1, 2")
-    with pytest.raises(SceneError):
+    with pytest.raises(SceneError, match=r"scene_camera.json: not valid JSON: .* at line 1 column 6$"):
         list(read_scene(tmp_path))
     empty = tmp_path / "empty_root"
     empty.mkdir()
