@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 EXTRAS ?= test,oak,train
 
-.PHONY: venv demo test bench clean c
+.PHONY: venv demo test test-fast bench clean c
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -23,6 +23,9 @@ demo: venv c
 
 test: venv c
 	DEPTHAI_PROTOCOL=usb DEPTHAI_TELEMETRY=0 $(BIN)/python -m pytest -q tests
+
+test-fast: venv c
+	DEPTHAI_PROTOCOL=usb DEPTHAI_TELEMETRY=0 $(BIN)/python -m pytest -q -m "not slow" tests
 
 bench: venv
 	$(BIN)/rcvpose-edge bench voting

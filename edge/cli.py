@@ -37,7 +37,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rcvpose-edge: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module, func, _ = COMMANDS[name]
-    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    try:
+        return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    except KeyboardInterrupt as e:  # a second Ctrl-C (edge.stop), or one before the handlers were set
+        print(f"rcvpose-edge {name}: interrupted{f' ({e})' if str(e) else ''}; stopped at once", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

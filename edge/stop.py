@@ -39,11 +39,20 @@ class StopFlag:
         return self.event.wait(timeout)
 
     def install(self) -> "StopFlag":
-        """Handle SIGINT and SIGTERM (main thread only; elsewhere signals stay as they are)."""
+        """Handle SIGINT and SIGTERM (main thread only; elsewhere signals stay as they are).
+
+        The first signal sets the flag (the loop ends after the frame in hand and writes its
+        summary); a second one raises KeyboardInterrupt at once, for a run stuck in a call.
+        """
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda signum, _frame: self.set(signal.Signals(signum).name))
+                signal.signal(sig, self._handle)
         return self
+
+    def _handle(self, signum: int, _frame) -> None:
+        if self.event.is_set():
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
+        self.set(signal.Signals(signum).name)
 
     def __bool__(self) -> bool:
         return self.event.is_set()

@@ -217,3 +217,19 @@ def test_a_sink_that_fails_mid_run_ends_the_loop_with_its_reason(scene, bundle_d
     assert s.outcome.sink_error == "results: OSError: [Errno 28] No space left on device"
     assert s.outcome.frames == 2 and run_exit_code(s.outcome) == ExitCode.OUTPUT_FAILED
     assert s.as_dict()["sink_error"].startswith("results:")
+
+
+def test_a_second_signal_stops_at_once():
+    from edge.stop import StopFlag
+
+    flag = StopFlag().install()
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert flag and flag.signal_name == "SIGINT"
+        with pytest.raises(KeyboardInterrupt, match="second SIGTERM"):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
