@@ -34,8 +34,8 @@ def load_bundles(dirs: list[str]) -> list[Bundle]:
     for d in dirs:
         try:
             out.append(load_bundle(d))
-        except BundleError as e:
-            raise BundleError(f"refusing bundle {d}: {e}") from None
+        except BundleError as e:  # the message starts with "bundle DIR:"
+            raise BundleError(f"refusing {e}" if str(e).startswith("bundle ") else f"refusing bundle {d}: {e}") from None
     ids = [b.obj_id for b in out]
     if len(set(ids)) != len(ids):
         raise BundleError(f"two bundles for the same obj_id: {ids}")
