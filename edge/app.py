@@ -71,15 +71,15 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false",
                    help="Horn on the voted keypoints only (skip edge.radial_fit)")
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points, help="voters per keypoint")
-    p.add_argument("--max-pixels", type=int, default=EstimatorConfig.max_pixels,
-                   help="frames with more pixels than this are refused, frame by frame")
+    p.add_argument("--max-side", type=int, default=EstimatorConfig.max_side,
+                   help="frames wider or taller than this (px) are refused, frame by frame")
 
 
 def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
-    if a.threads < 1 or a.max_points < 3 or a.max_pixels < 1:
-        raise StartupError("--threads must be >= 1, --max-points >= 3 and --max-pixels >= 1")
+    if a.threads < 1 or a.max_points < 3 or a.max_side < 1:
+        raise StartupError("--threads must be >= 1, --max-points >= 3 and --max-side >= 1")
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
-                           max_pixels=a.max_pixels, **extra)
+                           max_side=a.max_side, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser, results: bool = True) -> None:

@@ -80,7 +80,7 @@ class EstimatorConfig:
     # with a zoom pass, also pose the first pass and keep the pose the scene agrees with more
     # (demo bundle, occluded scene: 14 -> 15 of 24 frames right; unoccluded: 23 either way)
     zoom_keep_best: bool = True
-    max_pixels: int = 4096 * 4096  # larger frames are refused (memory), frame by frame
+    max_side: int = 4096  # frames wider or taller than this are refused (memory), frame by frame
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
     # demo bundle on sim_inputs/duck: right poses (ADD < 10% d) scored 0.969-1.0 (1 of 38 below
@@ -114,13 +114,13 @@ class FrameInputError(ValueError):
     """A frame the estimator cannot use (shape, dtype, NaN, no depth)."""
 
 
-def check_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_pixels: int | None = None) -> np.ndarray:
+def check_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_side: int | None = None) -> np.ndarray:
     """Validate one frame; returns K as float64. Raises FrameInputError with the reason."""
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise FrameInputError(f"colour must be (H,W,3), got {getattr(rgb, 'shape', type(rgb))}")
-    if max_pixels is not None and rgb.shape[0] * rgb.shape[1] > max_pixels:
-        raise FrameInputError(f"frame {rgb.shape[1]}x{rgb.shape[0]} has more than {max_pixels} pixels "
-                              f"(--max-pixels)")
+    if max_side is not None and max(rgb.shape[:2]) > max_side:
+        raise FrameInputError(f"frame {rgb.shape[1]}x{rgb.shape[0]} px is over the {max_side} px cap per side "
+                              f"(--max-side)")
     if rgb.dtype != np.uint8:
         raise FrameInputError(f"colour must be uint8, got {rgb.dtype}")
     if not isinstance(depth_m, np.ndarray) or depth_m.ndim != 2:
@@ -176,7 +176,7 @@ class Estimator:
         Returns one PoseResult per bundle, in bundle order.
         """
         try:
-            K = check_frame(rgb, depth_m, K, self.config.max_pixels)
+            K = check_frame(rgb, depth_m, K, self.config.max_side)
         except FrameInputError as e:
             return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, f"bad frame: {e}") for o in self.objects]
         numba.set_num_threads(max(1, min(self.config.vote_threads, numba.config.NUMBA_NUM_THREADS)))

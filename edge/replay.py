@@ -58,13 +58,11 @@ class ReaderFailure:
         self.reason = reason
 
 
-def scene_items(scenes: list[Path], max_pixels: int | None = None):
+def scene_items(scenes: list[Path], max_side: int | None = None):
     """Frames and FrameErrors of every scene; a scene the reader refuses becomes one ReaderFailure."""
     from edge.sources.bop_scene import read_scene
 
-    import inspect  # TEMP until bop_scene takes max_pixels
-
-    kw = {} if max_pixels is None or "max_pixels" not in inspect.signature(read_scene).parameters else {"max_pixels": max_pixels}
+    kw = {} if max_side is None else {"max_side": max_side}
     for scene in scenes:
         try:
             yield from read_scene(scene, **kw)
@@ -128,14 +126,14 @@ class Prefetch:
 
 
 def replay(scenes: list[Path], estimator: Estimator, sinks: list[Sink] = (), progress: bool = False,
-           limit: int = 0, stop=None, prefetch: int = 2, max_pixels: int | None = None) -> Summary:
+           limit: int = 0, stop=None, prefetch: int = 2, max_side: int | None = None) -> Summary:
     """Run the estimator over every frame of the scenes through edge.loop; returns the Summary
     (its ``outcome`` says how the loop ended). sinks: more outputs, after the summary."""
     summary = Summary(estimator.bundles)
     all_sinks: list[Sink] = [summary, *sinks]
     if progress:
         all_sinks.append(ProgressSink(_count_frames(scenes)))
-    items = scene_items(scenes, max_pixels)
+    items = scene_items(scenes, max_side)
     source = Prefetch(items, prefetch) if prefetch else items
     run_frames(source, estimator, all_sinks, stop, limit=limit)
     return summary
@@ -190,7 +188,7 @@ def main(argv: list[str]) -> int:
         print(b.summary(), file=sys.stderr)
     stop = StopFlag().install()
     estimator = Estimator(bundles, cfg)
-    outcome = run_frames(Prefetch(scene_items(scenes, a.max_pixels)), estimator, outputs.sinks, stop, limit=a.limit)
+    outcome = run_frames(Prefetch(scene_items(scenes, a.max_side)), estimator, outputs.sinks, stop, limit=a.limit)
     return finish(prog, outputs, outcome, a.max_failed)
 
 

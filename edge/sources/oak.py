@@ -54,7 +54,6 @@ class LiveFrame:
     read_s: float = 0.0
     capture_s: float = 0.0  # host time.monotonic() of the capture
 
-
     def depth_m(self) -> np.ndarray:
         return geometry.depth_to_metres(self.depth_raw, self.depth_scale)
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tests.support import synthetic as synth
+from tests.support.scenes import BOX, write_box_scene
 from edge.bundle import load_bundle
 from edge.estimator import Estimator, EstimatorConfig
 from edge.replay import replay
@@ -18,17 +19,10 @@ from edge.results import read_results
 
 bop = pytest.importorskip("edge.sources.bop_scene")
 ROOT = Path(__file__).resolve().parents[2]
-BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
 
 
 def write_scene(root: Path, n: int = 4) -> Path:
-    rgb, depth, masks = synth.render([BOX])
-    w = bop.SceneWriter(root, 1)
-    for i in range(n):
-        w.add(i, rgb, depth, synth.K_DEFAULT, 1.0, gt=[bop.GroundTruth(1, BOX.R, BOX.t)], masks=[masks[0]],
-              masks_visib=[masks[0]])
-    w.close()
-    return root
+    return write_box_scene(root, n)
 
 
 @pytest.fixture(scope="module")

@@ -10,26 +10,21 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from edge.exitcodes import ExitCode, run_exit_code
 from edge.loop import LoopOutcome
 from edge.results import read_results
 from tests.support import synthetic as synth
+from tests.support.scenes import BOX, write_box_scene
 
 bop = pytest.importorskip("edge.sources.bop_scene")
 ROOT = Path(__file__).resolve().parents[2]
-BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
 
 
 def write_scene(root: Path, n: int = 3) -> Path:
-    rgb, depth, masks = synth.render([BOX])
-    w = bop.SceneWriter(root, 1)
-    for i in range(n):
-        w.add(i, rgb, depth, synth.K_DEFAULT, 1.0, gt=[bop.GroundTruth(1, BOX.R, BOX.t)], masks=[masks[0]],
-              masks_visib=[masks[0]])
-    w.close()
-    return root
+    return write_box_scene(root, n)
 
 
 @pytest.fixture(scope="module")
@@ -233,3 +228,21 @@ def test_a_second_signal_stops_at_once():
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def test_frames_over_the_size_cap_are_refused_one_by_one(tmp_path, bundle_dir):
+    s = write_scene(tmp_path / "000001")
+    p = _replay(s, bundle_dir, "--max-side", "320")
+    assert p.returncode == ExitCode.NO_FRAMES, p.stderr
+    d = _summary(p)
+    assert d["errors"] == 3 and d["frames"] == 3
+    assert "640x480 px, outside the 1..320 px cap per side (max_side)" in p.stderr
+
+
+def test_the_estimator_refuses_a_frame_over_its_size_cap():
+    from edge.estimator import FrameInputError, check_frame
+
+    rgb, depth = np.zeros((480, 640, 3), np.uint8), np.ones((480, 640), np.float32)
+    with pytest.raises(FrameInputError, match="640x480 px is over the 600 px cap per side"):
+        check_frame(rgb, depth, synth.K_DEFAULT, max_side=600)
+    check_frame(rgb, depth, synth.K_DEFAULT, max_side=640)
