@@ -14,6 +14,10 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "replay": ("edge.replay", "main", "recorded BOP frames -> poses, metrics, CSV, overlays, serial"),
     "run": ("edge.app", "run_main", "live OAK-D -> poses -> serial"),
     "record": ("edge.record", "main", "live OAK-D frames -> BOP scene folder"),
+    "devices": ("edge.devices", "main", "list the OAK cameras this host sees (USB and PoE)"),
+    "calibrate": ("edge.calibrate", "main", "hand-eye calibration from ChArUco views -> extrinsic JSON"),
+    "config": ("edge.config", "main", "config check FILE: validate a run config (TOML), print the settings"),
+    "service": ("edge.service", "main", "service install | uninstall: a systemd unit for `run --config`"),
 }
 
 
