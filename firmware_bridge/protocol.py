@@ -16,6 +16,8 @@ import struct
 from dataclasses import dataclass, field, fields
 from typing import ClassVar, Sequence, Union
 
+import numpy as np
+
 from .cobs import CobsError, cobs_decode, cobs_encode
 from .crc import crc32c
 
@@ -26,7 +28,9 @@ MAX_BODY = 61            # header + payload + CRC
 MAX_ENCODED = MAX_BODY + 1   # COBS adds one byte below 254
 MAX_FRAME = MAX_ENCODED + 2  # with both 0x00 delimiters: 64 bytes
 MAX_SELECTED_OBJECTS = 24
-QUAT_NORM2_TOLERANCE = 2e-3  # receivers reject | |q|^2 - 1 | above this
+MIN_SENT_OBJ_ID = 1  # BOP object ids start at 1; the host never sends obj_id 0 (receivers accept any u16)
+# Receivers reject | |q|^2 - 1 | above this; 0.002 rounded to binary32 (0x3B03126F), as the C side has it.
+QUAT_NORM2_TOLERANCE = np.float32(2e-3)
 FLOAT32_MAX = 3.4028234663852886e38
 
 _HEADER = struct.Struct("<BBHI")
@@ -218,12 +222,21 @@ PAYLOAD_SIZES: dict[MsgType, int] = {
 }
 
 
+def frame_size(mtype: MsgType) -> int:
+    """Wire bytes of a fixed-size message: 2 delimiters + 1 COBS byte + header + payload + CRC (POSE: 64)."""
+    return 3 + HEADER_SIZE + PAYLOAD_SIZES[MsgType(mtype)] + CRC_SIZE
+
+
 # ---------------------------------------------------------------- validation
-def _check_uint(name: str, value: int, bits: int) -> None:
+def _check_int(name: str, value: int, lo: int, hi: int, what: str = "") -> None:
     if not isinstance(value, (int,)) or isinstance(value, bool):
         raise ValueError(f"{name} must be an int, got {type(value).__name__}")
-    if not 0 <= value < (1 << bits):
-        raise ValueError(f"{name}={value} is outside u{bits} [0, {(1 << bits) - 1}]")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name}={value} is outside {what}[{lo}, {hi}]")
+
+
+def _check_uint(name: str, value: int, bits: int) -> None:
+    _check_int(name, value, 0, (1 << bits) - 1, f"u{bits} ")
 
 
 def _check_float32(name: str, value: float) -> None:
@@ -231,28 +244,49 @@ def _check_float32(name: str, value: float) -> None:
         raise ValueError(f"{name}={value} is not a finite float32")
 
 
-def _f32(x: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", x))[0]
+def quat_norm2_error(q: Sequence[float] | np.ndarray) -> np.ndarray:
+    """|q|^2 - 1 in binary32, step by step as rcvl_quat_norm_ok computes it (PROTOCOL.md section 4):
+
+        d = (((w*w + x*x) + y*y) + z*z) - 1,   every * + - rounded to float32.
+
+    q: (..., 4) as (w, x, y, z), rounded to float32 first -> d: (...) float32.
+    numpy rounds each float32 ufunc result (no fused multiply-add, no wider
+    intermediate), so this is bit for bit what a float32 controller gets.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):  # huge or non-finite q: inf / NaN, then refused
+        w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float32), -1, 0)
+        n2 = w * w + x * x
+        n2 = n2 + y * y
+        n2 = n2 + z * z
+        return n2 - np.float32(1.0)
 
 
-def quat_norm_ok(q: Sequence[float]) -> bool:
-    """The receivers' rule: | |q|^2 - 1 | <= QUAT_NORM2_TOLERANCE (on float32 values)."""
-    n2 = sum(_f32(v) ** 2 for v in q)
-    return abs(n2 - 1.0) <= QUAT_NORM2_TOLERANCE
+def quat_norm_ok(q: Sequence[float] | np.ndarray) -> bool | np.ndarray:
+    """The receivers' rule: -TOL <= quat_norm2_error(q) <= TOL, TOL = QUAT_NORM2_TOLERANCE (float32).
+
+    q: (4,) -> bool, or (..., 4) -> bool array. Non-finite q is refused.
+    """
+    d = quat_norm2_error(q)
+    ok = (d <= QUAT_NORM2_TOLERANCE) & (d >= -QUAT_NORM2_TOLERANCE)
+    return bool(ok) if ok.ndim == 0 else ok
 
 
-def validate(msg: Message) -> None:
+def validate(msg: Message, sender: bool = True) -> None:
     """Raise ValueError (with the field name) if ``msg`` cannot be sent as is.
 
-    The same rules are applied by the receivers (Decoder and rcvlink.h), so a
-    message that passes here is accepted at the other end.
+    The receivers (Decoder, with sender=False, and rcvlink.h) apply the same
+    rules, so a message that passes here is accepted at the other end. Senders
+    are stricter in one rule: obj_id >= MIN_SENT_OBJ_ID (PROTOCOL.md section 4).
     """
     if type(msg) not in MESSAGE_CLASSES.values():
         raise TypeError(f"not a protocol message: {type(msg).__name__}")
     _check_uint("seq", msg.seq, 16)
     _check_uint("timestamp_us", msg.timestamp_us, 32)
     if isinstance(msg, (Pose, ObjectStatus)):
-        _check_uint("obj_id", msg.obj_id, 16)
+        if sender:
+            _check_int("obj_id", msg.obj_id, MIN_SENT_OBJ_ID, 0xFFFF, "the u16 object ids ")
+        else:
+            _check_uint("obj_id", msg.obj_id, 16)
         if int(msg.status) not in Status._value2member_map_:
             raise ValueError(f"status={msg.status!r} is not a Status")
         if not (0.0 <= msg.confidence <= 1.0):  # also rejects NaN
@@ -265,7 +299,8 @@ def validate(msg: Message) -> None:
             for i, v in enumerate(vec):
                 _check_float32(f"{name}[{i}]", v)
         if not quat_norm_ok(msg.q):
-            raise ValueError(f"q={msg.q} is not a unit quaternion (|q|^2 must be 1 within {QUAT_NORM2_TOLERANCE})")
+            raise ValueError(f"q={msg.q} is not a unit quaternion (|q|^2 - 1 = {float(quat_norm2_error(msg.q)):.6g} "
+                             f"in float32, tolerance {float(QUAT_NORM2_TOLERANCE):g})")
     elif isinstance(msg, Heartbeat):
         if int(msg.state) not in LinkState._value2member_map_:
             raise ValueError(f"state={msg.state!r} is not a LinkState")
@@ -376,7 +411,7 @@ def decode_body(body: bytes) -> Message:
     values = struct.unpack(cls.FORMAT, payload)
     try:
         msg = _build(mtype, values, seq, ts)
-        validate(msg)
+        validate(msg, sender=False)
     except ValueError as exc:
         raise DecodeError("bad_value", str(exc)) from None
     return msg

@@ -116,12 +116,45 @@ class PtyLink:
         if self._host is None:
             self._plug()
 
-    def send_to_host(self, data: bytes) -> None:
-        """Bytes from the controller to the host (as if the controller wrote them)."""
-        with self._lock:
-            if self._host is None:
-                raise OSError("PtyLink is unplugged")
-            os.write(self._host[0], data)
+    def send_to_host(self, data: bytes, timeout: float = 5.0) -> None:
+        """Bytes from the controller to the host (as if the controller wrote them), every one.
+
+        The pty holds a few KiB: larger writes wait (select) for the host to
+        read. Raises TimeoutError if the host has not taken them all within
+        ``timeout`` seconds, OSError if the cable is (or gets) unplugged.
+        """
+        n = self._write_host(data, timeout)
+        if n < len(data):
+            raise TimeoutError(f"PtyLink.send_to_host: {n} of {len(data)} bytes written in {timeout:g} s "
+                               f"(the host end {self.port} is not reading)")
+
+    def _write_host(self, data: bytes, timeout: float) -> int:
+        """Write into the host pty until done or ``timeout``; returns the bytes written.
+
+        Each os.write runs under the lock (unplug() cannot close the fd under
+        it); the waits do not, so the relay keeps moving host -> controller bytes.
+        """
+        view = memoryview(bytes(data))
+        deadline = time.monotonic() + timeout
+        done = 0
+        while done < len(view):
+            with self._lock:
+                if self._host is None:
+                    raise OSError(f"PtyLink is unplugged ({done} of {len(view)} bytes written)")
+                fd = self._host[0]
+                try:
+                    done += os.write(fd, view[done:])
+                    continue
+                except (BlockingIOError, InterruptedError):
+                    pass
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                select.select([], [fd], [], min(left, 0.05))
+            except (OSError, ValueError):
+                pass  # closed by unplug() meanwhile: the loop reports it
+        return done
 
     def _relay_loop(self) -> None:
         while not self._stop.is_set():
@@ -146,12 +179,10 @@ class PtyLink:
                     self._write_all(self._ctrl_master, data)
                     self.bytes_to_controller += len(data)
                 else:
-                    with self._lock:
-                        if self._host is not None:
-                            try:
-                                os.write(self._host[0], data)
-                            except OSError:
-                                pass
+                    try:  # what the host does not take within 0.5 s is lost, as in a UART overrun
+                        self._write_host(data, 0.5)
+                    except OSError:
+                        pass
             self._relay_busy = False
 
     def _write_all(self, fd: int, data: bytes) -> None:

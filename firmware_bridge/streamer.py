@@ -7,6 +7,14 @@ answers PING, applies SET_RATE / SELECT_OBJECTS, rate-limits POSE/STATUS
 with a token bucket, and when the port fails (USB unplug) closes it and
 reopens it with exponential backoff, queued poses kept (oldest dropped).
 
+PONGs go ahead of poses but have their own token bucket: a PONG (23 bytes)
+is longer than a PING (19), so answering a PING flood would fill the line.
+At most PONG_LINE_SHARE of the line's bytes go to PONGs,
+
+    pong_rate_hz = PONG_LINE_SHARE * (baudrate / 10) / 23    (50 Hz at 115200 8N1),
+
+with bursts of PONG_BURST; the other PINGs are counted (``pings_unanswered``).
+
     s = PoseStreamer("/dev/ttyACM0", baudrate=115200, rate_hz=30, heartbeat_hz=1.0,
                      queue_size=64, camera_to_base=None)
     s.start(); s.submit(pose); s.stats(); s.close()
@@ -27,6 +35,35 @@ from . import protocol as P
 from .transform import CameraToBase
 
 MAX_RATE_HZ = 10000.0
+PONG_LINE_SHARE = 0.1  # of the line's bytes/s, at most, for PONGs
+PONG_BURST = 4.0  # PONGs answered back to back before the bucket limits them
+RX_CHUNK = 1024  # bytes read per loop turn, so a flood of input cannot starve the writes
+
+# stats() keys, stable for the application (edge/app.py).
+STATS_COUNTERS = (
+    "submitted",         # submit() calls accepted (validated)
+    "sent",              # POSE/STATUS frames written to the port (older name of poses_written)
+    "poses_written",     # POSE/STATUS frames written to the port (not just queued)
+    "dropped",           # queued POSE/STATUS dropped because the queue was full (oldest first)
+    "filtered",          # POSE/STATUS discarded: object not selected by the controller
+    "unsent_at_close",   # POSE/STATUS still queued when the streamer stopped (never written)
+    "heartbeats",        # HEARTBEAT frames written
+    "pongs",             # PONG frames written
+    "pings",             # PING frames received
+    "pings_unanswered",  # PINGs not answered: PONG budget spent (see pong_rate_hz) or closed first
+    "commands",          # controller -> host messages applied (PING, SET_RATE, SELECT_OBJECTS)
+    "write_errors",      # writes that timed out (port then reopened)
+    "disconnects",       # times the port failed and was closed
+    "reconnects",        # reopenings after a disconnect
+    "open_failures",     # failed open attempts
+    "bytes_written",     # bytes written to the port, all frame types
+    "frames_written",    # frames written to the port, all frame types
+)
+
+
+def pong_rate_hz(baudrate: int) -> float:
+    """PONGs per second that use PONG_LINE_SHARE of a baudrate 8N1 line (10 bits per byte)."""
+    return PONG_LINE_SHARE * baudrate / 10.0 / P.frame_size(P.MsgType.PONG)
 
 
 def monotonic_us() -> int:
@@ -88,6 +125,9 @@ class PoseStreamer:
         self._wake = threading.Condition(self._lock)
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
         self._urgent: collections.deque = collections.deque(maxlen=16)  # PONGs
+        self._pong_rate_hz = pong_rate_hz(self.baudrate)
+        self._pong_tokens = PONG_BURST
+        self._pong_fill = time.monotonic()
         self._rate_hz = float(rate_hz) if rate_hz else 0.0  # 0 = unlimited
         self._paused = False
         self._selected: frozenset[int] = frozenset()  # empty = all objects
@@ -101,6 +141,7 @@ class PoseStreamer:
         self._seq = 0
         self._stats = collections.Counter()
         self._connected = False
+        self._ever_connected = False
         self._last_error: str | None = None
         # flags accumulated between heartbeats
         self._drops_since_hb = 0
@@ -152,15 +193,18 @@ class PoseStreamer:
             self._app_flags = int(error_flags) & 0xFFFF
 
     def stats(self) -> dict:
-        """Counters for the app: submitted, sent, dropped, filtered, heartbeats, pongs,
-        write_errors, disconnects, reconnects, open_failures, bytes_written,
-        queue_len, connected, rate_hz, paused, selected, last_error, rx (decoder counters)."""
+        """Counters (STATS_COUNTERS, each documented there) and state:
+
+        ever_connected: the port was opened at least once (False: nothing ever reached it),
+        connected: the port is open now, last_error: the last open/write error, naming
+        the port (None if none), queue_len, rate_hz, paused, selected, pong_rate_hz,
+        rx: the decoder counters of what the controller sent.
+        """
         with self._lock:
-            d = {k: self._stats.get(k, 0) for k in (
-                "submitted", "sent", "dropped", "filtered", "heartbeats", "pongs", "commands",
-                "write_errors", "disconnects", "reconnects", "open_failures", "bytes_written", "frames_written")}
-            d.update(queue_len=len(self._queue), connected=self._connected, rate_hz=self._rate_hz,
-                     paused=self._paused, selected=sorted(self._selected), last_error=self._last_error,
+            d = {k: self._stats.get(k, 0) for k in STATS_COUNTERS}
+            d.update(ever_connected=self._ever_connected, connected=self._connected, last_error=self._last_error,
+                     queue_len=len(self._queue), rate_hz=self._rate_hz, paused=self._paused,
+                     selected=sorted(self._selected), pong_rate_hz=self._pong_rate_hz,
                      rx=dict(self._decoder.counters))
         return d
 
@@ -173,6 +217,8 @@ class PoseStreamer:
             self._wake.notify_all()
         if self._thread is not None:
             self._thread.join(timeout + self.write_timeout_s + 1.0)
+        else:
+            self._finish()  # never started: what was queued never goes out
 
     def __enter__(self) -> "PoseStreamer":
         return self.start() if self._thread is None else self
@@ -189,6 +235,35 @@ class PoseStreamer:
     def _frame(self, msg: P.Message) -> bytes:
         msg = dataclasses.replace(msg, seq=self._next_seq(), timestamp_us=monotonic_us() & 0xFFFFFFFF)
         return P.encode(msg)
+
+    def _send(self, ser: serial.SerialBase, msg: P.Message) -> None:
+        """Encode and write one message; count it (by type) only once the port took it."""
+        frame = self._frame(msg)
+        n = ser.write(frame)
+        with self._lock:
+            self._stats["bytes_written"] += n or len(frame)
+            self._stats["frames_written"] += 1
+            if isinstance(msg, (P.Pose, P.ObjectStatus)):
+                self._stats["sent"] += 1
+                self._stats["poses_written"] += 1
+                self._sent_since_hb += 1
+            elif isinstance(msg, P.Pong):
+                self._stats["pongs"] += 1
+            elif isinstance(msg, P.Heartbeat):
+                self._stats["heartbeats"] += 1
+
+    def _answer_ping(self, ping: P.Ping, now: float) -> None:
+        """Queue PONG(nonce) if the PONG bucket has a token, else count the PING unanswered (lock held)."""
+        self._stats["pings"] += 1
+        self._pong_tokens = min(PONG_BURST, self._pong_tokens + (now - self._pong_fill) * self._pong_rate_hz)
+        self._pong_fill = now
+        if self._pong_tokens < 1.0:
+            self._stats["pings_unanswered"] += 1
+            return
+        self._pong_tokens -= 1.0
+        if len(self._urgent) == self._urgent.maxlen:  # the port is stuck: the oldest PONG goes
+            self._stats["pings_unanswered"] += 1
+        self._urgent.append(P.Pong(nonce=ping.nonce, ping_timestamp_us=ping.timestamp_us))
 
     def _heartbeat(self, now: float, stopping: bool = False) -> P.Heartbeat:
         with self._lock:
@@ -217,10 +292,10 @@ class PoseStreamer:
             self._last_hb_time = now
         return hb
 
-    def _handle(self, msg: P.Message) -> None:
+    def _handle(self, msg: P.Message, now: float) -> None:
         with self._lock:
             if isinstance(msg, P.Ping):
-                self._urgent.append(P.Pong(nonce=msg.nonce, ping_timestamp_us=msg.timestamp_us))
+                self._answer_ping(msg, now)
                 self._stats["commands"] += 1
             elif isinstance(msg, P.SetRate):
                 if msg.rate_hz == 0:
@@ -240,12 +315,6 @@ class PoseStreamer:
                 self._stats["commands"] += 1
             # host -> controller messages arriving here are ignored
 
-    def _write(self, ser: serial.SerialBase, frame: bytes) -> None:
-        n = ser.write(frame)
-        with self._lock:
-            self._stats["bytes_written"] += n or len(frame)
-            self._stats["frames_written"] += 1
-
     def _connect(self) -> serial.SerialBase | None:
         try:
             ser = self._open_port(self.port, self.baudrate, self.write_timeout_s)
@@ -259,6 +328,7 @@ class PoseStreamer:
                 self._stats["reconnects"] += 1
                 self._restored_since_hb = True
             self._connected = True
+            self._ever_connected = True
         return ser
 
     def _disconnect(self, ser: serial.SerialBase, exc: BaseException) -> None:
@@ -270,7 +340,7 @@ class PoseStreamer:
             self._connected = False
             self._stats["disconnects"] += 1
             self._stats["write_errors"] += isinstance(exc, serial.SerialTimeoutException)
-            self._last_error = f"{type(exc).__name__}: {exc}"
+            self._last_error = f"{self.port}: {type(exc).__name__}: {exc}"
 
     def _run(self) -> None:
         ser = None
@@ -292,16 +362,15 @@ class PoseStreamer:
             try:
                 waiting = ser.in_waiting
                 if waiting:
-                    for m in self._decoder.feed(ser.read(waiting)):
-                        self._handle(m)
+                    now = time.monotonic()
+                    for m in self._decoder.feed(ser.read(min(waiting, RX_CHUNK))):
+                        self._handle(m, now)
                 now = time.monotonic()
                 if stopping:
                     self._drain(ser)
                     break
                 if now >= next_hb:
-                    self._write(ser, self._frame(self._heartbeat(now)))
-                    with self._lock:
-                        self._stats["heartbeats"] += 1
+                    self._send(ser, self._heartbeat(now))
                     next_hb = max(next_hb + hb_period, now)
                     backoff = self.reconnect_min_s  # the port works again
                 msg = None
@@ -321,15 +390,8 @@ class PoseStreamer:
                             wait = min(wait, (1.0 - tokens) / self._rate_hz)
                         self._wake.wait(max(wait, 0.0005))
                         continue
-                self._write(ser, self._frame(msg))
+                self._send(ser, msg)
                 backoff = self.reconnect_min_s
-                if not isinstance(msg, P.Pong):
-                    with self._lock:
-                        self._stats["sent"] += 1
-                        self._sent_since_hb += 1
-                else:
-                    with self._lock:
-                        self._stats["pongs"] += 1
             except (serial.SerialException, OSError) as exc:
                 self._disconnect(ser, exc)
                 ser = None
@@ -341,8 +403,16 @@ class PoseStreamer:
                 ser.close()
             except Exception:  # noqa: BLE001
                 pass
+        self._finish()
+
+    def _finish(self) -> None:
+        """Stopped: what is still queued was never written; count it and let it go."""
         with self._lock:
             self._connected = False
+            self._stats["unsent_at_close"] += len(self._queue)
+            self._stats["pings_unanswered"] += len(self._urgent)
+            self._queue.clear()
+            self._urgent.clear()
 
     def _drain(self, ser: serial.SerialBase) -> None:
         """On close: send the queue (if flushing and not paused) and a STOPPING heartbeat."""
@@ -352,11 +422,7 @@ class PoseStreamer:
                 if not self._queue or self._paused:
                     break
                 msg = self._queue.popleft()
-            self._write(ser, self._frame(msg))
-            with self._lock:
-                self._stats["sent"] += 1
+            self._send(ser, msg)
         if self.heartbeat_hz > 0:
-            self._write(ser, self._frame(self._heartbeat(time.monotonic(), stopping=True)))
-            with self._lock:
-                self._stats["heartbeats"] += 1
+            self._send(ser, self._heartbeat(time.monotonic(), stopping=True))
         ser.flush()

@@ -7,8 +7,11 @@ R_base = R_bc R, t_base = R_bc t + t_bc.
 """
 from __future__ import annotations
 
+import io
 import json
 import math
+import os
+import stat
 from pathlib import Path
 from typing import Sequence
 
@@ -17,6 +20,10 @@ import numpy as np
 from .protocol import Pose, Status
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| entry and |det R - 1| accepted
+# |t_bc| above this is not a camera on or beside a robot: most likely millimetres
+# written as metres. 100 m also keeps every base-frame t far inside float32.
+MAX_TRANSLATION_M = 100.0
+MAX_FILE_BYTES = 1 << 20  # a 4x4 is < 1 KiB in .json or .npy
 
 
 class TransformError(ValueError):
@@ -107,23 +114,54 @@ def pose_from_rt(obj_id: int, R: np.ndarray, t: Sequence[float], status: Status 
                 t=tuple(t), q=tuple(quat_from_matrix(R)))
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _read_small_file(path: Path) -> bytes:
+    """The bytes of a regular file of at most MAX_FILE_BYTES; OSError / ValueError otherwise.
+
+    stat first: opening a FIFO blocks and opening a tty can reset the device.
+    The open is O_NONBLOCK and re-checked with fstat, in case the path changed.
+    """
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError("not a regular file")
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError("not a regular file")
+        data = f.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise ValueError(f"larger than {MAX_FILE_BYTES} bytes (a 4x4 needs < 1 KiB)")
+    return data
+
+
 class CameraToBase:
     """The hand-eye result T_base_cam (4x4): camera frame -> robot base frame.
 
     Checked on construction: shape (4,4), finite, last row (0, 0, 0, 1),
-    rotation orthonormal with det +1 (within ROTATION_TOLERANCE); the
-    rotation is then projected onto SO(3) (SVD) so rounding in a saved file
-    does not accumulate. Translation in metres.
+    translation |t| <= MAX_TRANSLATION_M metres, rotation orthonormal with
+    det +1 (within ROTATION_TOLERANCE); the rotation is then projected onto
+    SO(3) (SVD) so rounding in a saved file does not accumulate.
     """
 
     def __init__(self, T: np.ndarray | Sequence[Sequence[float]]):
         T = np.asarray(T, dtype=np.float64)
         if T.shape != (4, 4):
             raise TransformError(f"camera_to_base must be 4x4, got shape {T.shape}")
-        if not np.all(np.isfinite(T)):
-            raise TransformError("camera_to_base has non-finite entries")
+        bad = np.argwhere(~np.isfinite(T))
+        if len(bad):
+            i, j = bad[0]
+            raise TransformError(f"camera_to_base has non-finite entries: [{i}][{j}] = {T[i, j]} "
+                                 f"({len(bad)} of 16)")
         if np.max(np.abs(T[3] - (0, 0, 0, 1))) > 1e-9:
             raise TransformError(f"camera_to_base last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+        dist = float(np.linalg.norm(T[:3, 3]))
+        if dist > MAX_TRANSLATION_M:
+            raise TransformError(f"camera_to_base translation {T[:3, 3].tolist()}: |t| = {dist:.6g} m is beyond "
+                                 f"{MAX_TRANSLATION_M:g} m (metres expected, not millimetres)")
         R = check_rotation(T[:3, :3], "camera_to_base rotation")
         U, _, Vt = np.linalg.svd(R)
         self.R = U @ Vt
@@ -132,22 +170,32 @@ class CameraToBase:
 
     @classmethod
     def load(cls, path: str | Path) -> "CameraToBase":
-        """Read a 4x4 from .npy, or .json (a 4x4 list, or {"camera_to_base": 4x4})."""
+        """Read a 4x4 from .npy, or .json (a 4x4 list, or {"camera_to_base": 4x4}).
+
+        Only a regular file of at most MAX_FILE_BYTES is read (a FIFO or a
+        device is refused before it is opened, so nothing blocks). Every
+        problem is one TransformError line naming the file.
+        """
         path = Path(path)
         try:
+            data = _read_small_file(path)
             if path.suffix == ".npy":
-                T = np.load(path, allow_pickle=False)
+                T = np.load(io.BytesIO(data), allow_pickle=False)
             else:
-                data = json.loads(path.read_text())
-                T = data["camera_to_base"] if isinstance(data, dict) else data
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise TransformError(f"cannot read camera_to_base from {path}: {exc}") from None
+                doc = json.loads(data)
+                if isinstance(doc, dict) and "camera_to_base" not in doc:
+                    raise ValueError(f"no \"camera_to_base\" key (keys: {sorted(doc)[:8]})")
+                T = doc["camera_to_base"] if isinstance(doc, dict) else doc
+        except RecursionError:
+            raise TransformError(f"cannot read camera_to_base from {path}: JSON nested too deeply") from None
+        except (OSError, ValueError, TypeError) as exc:
+            raise TransformError(f"cannot read camera_to_base from {path}: {_one_line(exc)}") from None
         try:
             return cls(T)
         except TransformError as exc:
             raise TransformError(f"{path}: {exc}") from None
-        except (ValueError, TypeError) as exc:
-            raise TransformError(f"{path}: camera_to_base is not a 4x4 of numbers ({exc})") from None
+        except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+            raise TransformError(f"{path}: camera_to_base is not a 4x4 of numbers ({_one_line(exc)})") from None
 
     def matrix(self) -> np.ndarray:
         T = np.eye(4)

@@ -3,6 +3,9 @@
 messages.json  valid messages: fields (PROTOCOL.md names) and the exact frame (hex)
 rejected.json  single frames every receiver must refuse, with the counter they go to
 streams.json   byte streams (frames, garbage, damage) with the seqs and counters expected
+quat_edge.json POSE frames whose |q|^2 - 1 sits at the tolerance edge, accepted or not
+               by the binary32 rule of PROTOCOL.md section 4 (where a double or
+               reordered computation would decide otherwise)
 
 The JSON files are the reference; `python -m firmware_bridge.vector_set --write`
 rebuilds them from the definitions below (only on a deliberate protocol change).
@@ -25,6 +28,12 @@ VECTOR_DIR = Path(__file__).resolve().parent / "vectors"
 def f32(x: float) -> float:
     """x rounded to float32, as a Python float (so JSON holds the exact wire value)."""
     return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def f32_step(x: float, k: int) -> float:
+    """The float32 k steps (ulps) from float32 x, for x > 0."""
+    u = struct.unpack("<I", struct.pack("<f", x))[0]
+    return struct.unpack("<f", struct.pack("<I", u + k))[0]
 
 
 def message_from_fields(d: dict) -> P.Message:
@@ -131,6 +140,86 @@ def rejected_frames() -> list[tuple[str, bytes, str]]:
     ]
 
 
+# |q|^2 - 1 just inside / outside the binary32 tolerance: float32 d = n2 - 1 is a multiple
+# of 2^-23 above 1 and of 2^-24 below; TOL = 0.002 (binary32) = 16777.22 x 2^-23 = 33554.43 x 2^-24.
+QUAT_EDGE_D = {"edge_high_accepted": 16777 * 2.0**-23, "edge_high_refused": 16778 * 2.0**-23,
+               "edge_low_accepted": -33554 * 2.0**-24, "edge_low_refused": -33555 * 2.0**-24}
+QUAT_EDGE_PER_KIND = 3
+
+
+def norm2_error_f32(q: tuple[float, ...], order: tuple[int, ...] = (0, 1, 2, 3)) -> float:
+    """(((a*a + b*b) + c*c) + d*d) - 1 with binary32 rounding after each step, q in ``order``.
+
+    Computed in double and rounded with struct, independently of protocol.py's
+    numpy version: double rounding is harmless for + - * since 53 >= 2*24 + 2.
+    """
+    a, b, c, d = (q[i] for i in order)
+    n2 = f32(f32(a * a) + f32(b * b))
+    n2 = f32(n2 + f32(c * c))
+    n2 = f32(n2 + f32(d * d))
+    return f32(n2 - 1.0)
+
+
+def _norm_ok_f32(q, order=(0, 1, 2, 3)) -> bool:
+    tol = f32(P.QUAT_NORM2_TOLERANCE)
+    return -tol <= norm2_error_f32(q, order) <= tol
+
+
+def _norm_ok_f64(q) -> bool:
+    """What a double computation with tolerance 0.002 decides (protocol.py before the rule named binary32)."""
+    return abs(sum(v * v for v in q) - 1.0) <= 0.002
+
+
+def quat_edge_cases() -> list[tuple[str, tuple[float, float, float, float], bool]]:
+    """(kind, q, accepted): QUAT_EDGE_PER_KIND float32 quaternions of each kind.
+
+    Deterministic scan: x, y, z = (k - 2^23) / 2^24 (exact in float32) from a
+    64-bit LCG, w stepped ulp by ulp around sqrt(1 +- 0.002 - x^2 - y^2 - z^2).
+    Kinds: QUAT_EDGE_D's four exact edge values, then where a double
+    computation disagrees with binary32 ("double_accepts_refused",
+    "double_refuses_accepted") and where summing z, y, x, w first would
+    ("order_matters_accepted", "order_matters_refused").
+    """
+    want = {k: QUAT_EDGE_PER_KIND for k in (*QUAT_EDGE_D, "double_accepts_refused", "double_refuses_accepted",
+                                          "order_matters_accepted", "order_matters_refused")}
+    out: list[tuple[str, tuple[float, float, float, float], bool]] = []
+    state = 12345
+
+    def lcg24() -> int:
+        nonlocal state
+        state = (state * 6364136223846793005 + 1442695040888963407) % 2**64
+        return state >> 40
+
+    while any(want.values()):
+        x, y, z = ((lcg24() - 2**23) / 2**24 for _ in range(3))
+        for sign in (1, -1):
+            w0 = f32(math.sqrt(1 + sign * 0.002 - x * x - y * y - z * z))
+            for k in range(-6, 7):
+                q = (f32_step(w0, k), x, y, z)
+                ok = _norm_ok_f32(q)
+                kinds = [kind for kind, d in QUAT_EDGE_D.items() if norm2_error_f32(q) == d]
+                if _norm_ok_f64(q) != ok:
+                    kinds.append("double_refuses_accepted" if ok else "double_accepts_refused")
+                if _norm_ok_f32(q, (3, 2, 1, 0)) != ok:
+                    kinds.append("order_matters_accepted" if ok else "order_matters_refused")
+                kind = next((kd for kd in reversed(kinds) if want[kd]), None)  # the rarer kinds first
+                if kind is not None:
+                    want[kind] -= 1
+                    out.append((kind, q, ok))
+    return sorted(out, key=lambda c: c[0])
+
+
+def quat_edge_frames() -> list[dict]:
+    """quat_edge.json vectors: a POSE frame (seq = frame_seq = index) per quat_edge_cases() entry."""
+    out, count = [], {}
+    for i, (kind, q, ok) in enumerate(quat_edge_cases()):
+        n = count[kind] = count.get(kind, -1) + 1
+        frame = _raw_frame(1, 0x02, i, 0, struct.pack(P.Pose.FORMAT, 7, 0, 65535, i, 0, 0, 0.0, 0.0, 0.5, *q))
+        out.append({"name": f"{kind}_{n}", "q": list(q), "norm2_error_f32": norm2_error_f32(q), "accepted": ok,
+                    "reason": None if ok else "bad_value", "hex": frame.hex()})
+    return out
+
+
 def streams() -> list[dict]:
     """Byte streams with the messages (by seq) and counters a receiver must report."""
     m = [P.encode(P.Ping(i, seq=i, timestamp_us=1000 * i)) for i in range(6)]
@@ -165,6 +254,8 @@ def build() -> dict[str, dict]:
         "messages.json": {**header, "vectors": messages},
         "rejected.json": {**header, "vectors": rejected},
         "streams.json": {**header, "vectors": streams()},
+        "quat_edge.json": {**header, "quat_norm2_tolerance_f32": f32(P.QUAT_NORM2_TOLERANCE),
+                           "vectors": quat_edge_frames()},
     }
 
 

@@ -1,10 +1,12 @@
 # firmware_bridge/c: the C99 side of the serial pose link.
-#   make            pose_decoder (the controller simulator)
+#   make            pose_decoder (the controller simulator), quat_check (the |q| rule on raw floats)
 #   make check      unit tests against the shared vectors, with ASan + UBSan
 #   make fuzz       libFuzzer run of the parser (needs clang); FUZZ_SECONDS=60
 CC ?= cc
 CFLAGS ?= -O2
 WARN := -std=c99 -pedantic -Wall -Wextra -Werror -Wshadow -Wcast-align -Wstrict-prototypes
+# one float rounding per operation, as PROTOCOL.md section 4 specifies (no FMA contraction)
+FP := -ffp-contract=off
 SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -g
 PYTHON ?= python3
 BUILD ?= build
@@ -12,28 +14,32 @@ FUZZ_SECONDS ?= 60
 
 .PHONY: all check fuzz clean
 
-all: pose_decoder
+all: pose_decoder quat_check
 
 pose_decoder: pose_decoder.c rcvlink.h
-	$(CC) $(CFLAGS) $(WARN) -o $@ pose_decoder.c
+	$(CC) $(CFLAGS) $(WARN) $(FP) -o $@ pose_decoder.c
 
-$(BUILD)/rcvlink_vectors.h: gen_vectors.py ../vectors/messages.json ../vectors/rejected.json ../vectors/streams.json
+quat_check: quat_check.c rcvlink.h
+	$(CC) $(CFLAGS) $(WARN) $(FP) -o $@ quat_check.c
+
+$(BUILD)/rcvlink_vectors.h: gen_vectors.py ../vectors/messages.json ../vectors/rejected.json ../vectors/streams.json \
+		../vectors/quat_edge.json
 	@mkdir -p $(BUILD)
 	$(PYTHON) gen_vectors.py ../vectors > $@
 
 $(BUILD)/test_rcvlink: test_rcvlink.c rcvlink.h $(BUILD)/rcvlink_vectors.h
-	$(CC) -O1 $(WARN) $(SAN) -I. -I$(BUILD) -o $@ test_rcvlink.c -lm
+	$(CC) -O1 $(WARN) $(FP) $(SAN) -I. -I$(BUILD) -o $@ test_rcvlink.c -lm
 
 check: $(BUILD)/test_rcvlink
 	$(BUILD)/test_rcvlink
 
 $(BUILD)/fuzz_parser: fuzz_parser.c rcvlink.h
 	@mkdir -p $(BUILD)
-	clang -O1 -g $(WARN) -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o $@ fuzz_parser.c
+	clang -O1 -g $(WARN) $(FP) -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o $@ fuzz_parser.c
 
 fuzz: $(BUILD)/fuzz_parser
 	$(PYTHON) gen_vectors.py ../vectors --corpus $(BUILD)/corpus
 	$(BUILD)/fuzz_parser -max_total_time=$(FUZZ_SECONDS) -print_final_stats=1 $(BUILD)/corpus
 
 clean:
-	rm -rf $(BUILD) pose_decoder
+	rm -rf $(BUILD) pose_decoder quat_check

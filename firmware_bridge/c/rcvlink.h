@@ -25,7 +25,7 @@
 #define RCVL_MAX_ENCODED 62u  /* COBS-encoded body */
 #define RCVL_MAX_FRAME 64u    /* with both 0x00 delimiters */
 #define RCVL_MAX_SELECTED 24u
-#define RCVL_QUAT_NORM2_TOL 2e-3f
+#define RCVL_QUAT_NORM2_TOL 2e-3f /* binary32 0x3B03126F; PROTOCOL.md section 4 */
 #define RCVL_CRC32C_CHECK 0xE3069283u /* CRC-32C of "123456789" */
 
 /* The wire floats are binary32: refuse to build where float is not 4 bytes. */
@@ -236,6 +236,24 @@ static inline int rcvl_finite(float f) {
 
 static inline int rcvl_nonneg_finite(float f) { return rcvl_finite(f) && !(f < 0.0f); }
 
+/* |q|^2 - 1 within RCVL_QUAT_NORM2_TOL, in binary32 and in this order (PROTOCOL.md
+ * section 4): d = (((w*w + x*x) + y*y) + z*z) - 1, each step rounded to float, the
+ * same arithmetic as the Python side. One operation per statement: ISO C (-std=c99)
+ * then rounds at every assignment and never fuses a*b+c; under -std=gnu* GCC may
+ * emit FMA on FPUs that have it, so build with -ffp-contract=off. NaN is refused. */
+static inline int rcvl_quat_norm_ok(const float q[4]) {
+    float n2, sq, d;
+    n2 = q[0] * q[0];
+    sq = q[1] * q[1];
+    n2 = n2 + sq;
+    sq = q[2] * q[2];
+    n2 = n2 + sq;
+    sq = q[3] * q[3];
+    n2 = n2 + sq;
+    d = n2 - 1.0f;
+    return d <= RCVL_QUAT_NORM2_TOL && d >= -RCVL_QUAT_NORM2_TOL;
+}
+
 static inline size_t rcvl_payload_size(const rcvl_message_t *m) {
     switch (m->type) {
     case RCVL_HEARTBEAT: return 15;
@@ -255,17 +273,12 @@ static inline rcvl_result_t rcvl_check_values(const rcvl_message_t *m) {
     switch (m->type) {
     case RCVL_POSE: {
         const rcvl_pose_t *p = &m->u.pose;
-        float n2 = 0.0f, d;
         if (p->status > RCVL_OBJ_ERROR) return RCVL_BAD_VALUE;
         for (i = 0; i < 3; i++)
             if (!rcvl_finite(p->t[i])) return RCVL_BAD_VALUE;
-        for (i = 0; i < 4; i++) {
+        for (i = 0; i < 4; i++)
             if (!rcvl_finite(p->q[i])) return RCVL_BAD_VALUE;
-            n2 += p->q[i] * p->q[i];
-        }
-        d = n2 - 1.0f;
-        if (!(d <= RCVL_QUAT_NORM2_TOL && d >= -RCVL_QUAT_NORM2_TOL)) return RCVL_BAD_VALUE;
-        return RCVL_OK;
+        return rcvl_quat_norm_ok(p->q) ? RCVL_OK : RCVL_BAD_VALUE;
     }
     case RCVL_STATUS:
         return m->u.status.status > RCVL_OBJ_ERROR ? RCVL_BAD_VALUE : RCVL_OK;

@@ -229,6 +229,26 @@ static void test_encoders(void) {
     CHECK(rcvl_encode(&m, frame) == RCVL_MAX_FRAME, "a POSE frame is exactly %u bytes", RCVL_MAX_FRAME);
 }
 
+/* |q|^2 at the tolerance edge: the parser and rcvl_quat_norm_ok decide as the vector says. */
+static void test_quat_edge(void) {
+    size_t i;
+    CHECK(feq(RCVL_QUAT_NORM2_TOL, VEC_QUAT_NORM2_TOL), "header and vectors disagree on the tolerance");
+    for (i = 0; i < VEC_COUNT(VEC_QUAT_EDGE); i++) {
+        const vec_quat_edge_t *v = &VEC_QUAT_EDGE[i];
+        rcvl_parser_t p;
+        rcvl_message_t got[1];
+        size_t n;
+        rcvl_parser_init(&p);
+        n = parse_all(&p, v->frame, v->len, got, 1);
+        CHECK(rcvl_quat_norm_ok(v->q) == v->accepted, "%s: rcvl_quat_norm_ok says %d", v->name, !v->accepted);
+        CHECK(n == (size_t)v->accepted, "%s: %zu decoded (last result %s)", v->name, n,
+              rcvl_result_name(p.last_result));
+        CHECK(v->accepted || p.counters.bad[RCVL_BAD_VALUE] == 1, "%s: refused as %s, expected bad_value", v->name,
+              rcvl_result_name(p.last_result));
+        CHECK(!v->accepted || (n == 1 && memcmp(got[0].u.pose.q, v->q, sizeof v->q) == 0), "%s: q differs", v->name);
+    }
+}
+
 /* Long runs without a delimiter stay bounded and count once. */
 static void test_overflow(void) {
     rcvl_parser_t p;
@@ -250,12 +270,13 @@ int main(void) {
     test_streams();
     test_single_damage();
     test_encoders();
+    test_quat_edge();
     test_overflow();
     if (g_failures) {
         printf("FAILED %d of %d checks\n", g_failures, g_checks);
         return 1;
     }
-    printf("ok %d checks (%zu message, %zu rejected, %zu stream vectors)\n", g_checks, VEC_COUNT(VEC_MESSAGES),
-           VEC_COUNT(VEC_REJECTED), VEC_COUNT(VEC_STREAMS));
+    printf("ok %d checks (%zu message, %zu rejected, %zu stream, %zu quat_edge vectors)\n", g_checks,
+           VEC_COUNT(VEC_MESSAGES), VEC_COUNT(VEC_REJECTED), VEC_COUNT(VEC_STREAMS), VEC_COUNT(VEC_QUAT_EDGE));
     return 0;
 }

@@ -22,6 +22,14 @@ def decoder_bin() -> Path:
     return DECODER_PATH
 
 
+@pytest.fixture(scope="session")
+def quat_check_bin() -> Path:
+    """firmware_bridge/c/quat_check: rcvl_quat_norm_ok on raw float32 quaternions."""
+    res = subprocess.run(["make", "-s", "-C", str(C_DIR), "quat_check"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return C_DIR / "quat_check"
+
+
 @pytest.fixture
 def link(decoder_bin):
     """A pty cable with the C decoder on the controller end."""

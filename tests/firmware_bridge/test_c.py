@@ -15,7 +15,6 @@ from firmware_bridge.pty_link import DECODER_PATH
 C_DIR = DECODER_PATH.parent
 
 
-
 def run_decoder(decoder_bin, data: bytes, *args, timeout=10):
     res = subprocess.run([str(decoder_bin), *args], input=data, capture_output=True, timeout=timeout)
     assert res.returncode == 0, res.stderr.decode()
@@ -127,14 +126,14 @@ def test_pose_decoder_reads_a_tty_path_until_hangup(decoder_bin):
     os.close(slave)
     p = subprocess.Popen([str(decoder_bin), path], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     time.sleep(0.3)  # let it open the tty and set it raw
-    frames = b"".join(P.encode(P.Pose(i, seq=i, t=(0.0, 0.0, 0.5))) for i in range(20))
+    frames = b"".join(P.encode(P.Pose(i, seq=i, t=(0.0, 0.0, 0.5))) for i in range(1, 21))
     os.write(master, frames)
     time.sleep(0.3)
     os.close(master)  # hang up -> EIO -> counters line
     out, err = p.communicate(timeout=10)
     lines = [json.loads(x) for x in out.decode().splitlines()]
     assert p.returncode == 0, err
-    assert [m["obj_id"] for m in lines[:-1]] == list(range(20))
+    assert [m["obj_id"] for m in lines[:-1]] == list(range(1, 21))
     assert lines[-1]["frames_ok"] == 20 and lines[-1]["frames_bad"] == 0
 
 
@@ -143,3 +142,46 @@ def test_pose_decoder_bad_usage(decoder_bin):
     assert subprocess.run([str(decoder_bin), "--bogus"], capture_output=True).returncode == 2
     res = subprocess.run([str(decoder_bin), "/nonexistent/tty"], capture_output=True)
     assert res.returncode == 1 and b"cannot open" in res.stderr
+
+
+def test_pose_decoder_on_the_quat_edge_vectors(decoder_bin):
+    """Every POSE at the |q|^2 edge goes through the real parser: the accepted ones out, the others bad_value."""
+    vectors = load("quat_edge.json")["vectors"]
+    msgs, counters = run_decoder(decoder_bin, b"".join(bytes.fromhex(v["hex"]) for v in vectors))
+    assert [m["frame_seq"] for m in msgs] == [i for i, v in enumerate(vectors) if v["accepted"]]
+    refused = sum(not v["accepted"] for v in vectors)
+    assert counters["bad_value"] == counters["frames_bad"] == refused > 0
+    for m in msgs:
+        assert np.array_equal(np.float32(m["q"]), np.float32(vectors[m["frame_seq"]]["q"]))
+
+
+def edge_quaternions(n: int, seed: int = 0, spread: float = 3e-7) -> np.ndarray:
+    """(n, 4) float32 quaternions with |q|^2 - 1 = +-0.002 + U(-spread, spread): a few ulps of the edge."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 4))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    norm2 = 1.0 + rng.choice([-2e-3, 2e-3], n) + rng.uniform(-spread, spread, n)
+    return (d * np.sqrt(norm2)[:, None]).astype(np.float32)
+
+
+def test_c_and_python_quat_rule_agree_on_200k_edge_quaternions(quat_check_bin):
+    q = edge_quaternions(200_000)
+    res = subprocess.run([str(quat_check_bin)], input=q.astype("<f4").tobytes(), capture_output=True, timeout=30)
+    assert res.returncode == 0, res.stderr.decode()
+    c = np.frombuffer(res.stdout, np.uint8)
+    assert c.shape == (len(q),) and set(np.unique(c)) <= {0, 1}
+    py = P.quat_norm_ok(q)
+    assert np.array_equal(c.astype(bool), py)
+    assert 0.3 < py.mean() < 0.7  # the sample straddles the edge
+    # ... closely enough that a double computation would decide thousands differently
+    double = np.abs((q.astype(np.float64) ** 2).sum(axis=1) - 1.0) <= 2e-3
+    assert np.count_nonzero(double != py) > 1000
+    # the one-quaternion path (validate, Decoder) is the same rule
+    for v, ok in zip(q[:2000], py[:2000]):
+        assert P.quat_norm_ok(tuple(float(x) for x in v)) == ok
+
+
+def test_quat_check_refuses_a_partial_quaternion(quat_check_bin):
+    one = np.array([1, 0, 0, 0], "<f4").tobytes()
+    res = subprocess.run([str(quat_check_bin)], input=one + b"\0" * 4, capture_output=True, timeout=10)
+    assert res.returncode == 1 and b"16-byte" in res.stderr and res.stdout == b"\1"  # the whole one still judged

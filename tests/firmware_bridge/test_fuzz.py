@@ -20,6 +20,7 @@ FUZZ_SECONDS = int(os.environ.get("FB_FUZZ_SECONDS", "3"))
 EXAMPLES = int(os.environ.get("FB_FUZZ_EXAMPLES", "300"))  # hypothesis examples per fuzz test
 
 u = lambda bits: st.integers(0, 2**bits - 1)  # noqa: E731
+obj_id = st.integers(P.MIN_SENT_OBJ_ID, 2**16 - 1)  # what a sender may send
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 rate = st.floats(0, 1e4, width=32)
 
@@ -33,9 +34,9 @@ def unit_quats(draw):
 
 header = dict(seq=u(16), timestamp_us=u(32))
 messages = st.one_of(
-    st.builds(P.Pose, u(16), st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), u(32),
+    st.builds(P.Pose, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), u(32),
               st.tuples(f32, f32, f32), unit_quats(), **header),
-    st.builds(P.ObjectStatus, u(16), st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), **header),
+    st.builds(P.ObjectStatus, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), **header),
     st.builds(P.Heartbeat, st.sampled_from(P.LinkState), u(16), rate, rate, u(32), **header),
     st.builds(P.Pong, u(32), u(32), **header),
     st.builds(P.Ping, u(32), **header),
@@ -116,7 +117,8 @@ def test_c_parser_libfuzzer_bounded_run(tmp_path):
     subprocess.run(["python3", str(C_DIR / "gen_vectors.py"), str(C_DIR.parent / "vectors"), "--corpus", str(corpus)],
                    check=True)
     assert len(list(corpus.iterdir())) == sum(len(load(n)["vectors"]) for n in
-                                              ("messages.json", "rejected.json", "streams.json"))
+                                              ("messages.json", "rejected.json", "streams.json",
+                                               "quat_edge.json"))
     run = subprocess.run([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=2048",
                           str(corpus)], capture_output=True, text=True, timeout=FUZZ_SECONDS + 120)
     log = run.stdout + run.stderr

@@ -4,8 +4,10 @@ import struct
 
 import pytest
 
+import numpy as np
+
 from firmware_bridge import protocol as P
-from firmware_bridge.vector_set import f32, valid_messages
+from firmware_bridge.vector_set import _raw_frame, f32, f32_step, valid_messages
 
 ALL = [m for _, m in valid_messages()]
 
@@ -50,7 +52,12 @@ def test_round_trip_rounds_to_wire_precision():
     (P.Pose(1, t=(0.0, 1e39, 0.0)), r"t\[1\]"),
     (P.Pose(1, confidence=1.5), "confidence"),
     (P.Pose(1, confidence=float("nan")), "confidence"),
-    (P.Pose(70000), "obj_id"),
+    (P.Pose(70000), r"obj_id=70000 is outside the u16 object ids \[1, 65535\]"),
+    (P.Pose(0), r"obj_id=0 is outside the u16 object ids \[1, 65535\]"),
+    (P.Pose(-1), r"obj_id=-1 is outside"),
+    (P.ObjectStatus(0), r"obj_id=0 is outside"),
+    (P.ObjectStatus(65536), r"obj_id=65536 is outside"),
+    (P.Pose(True), "obj_id must be an int"),
     (P.Pose(1, frame_seq=-1), "frame_seq"),
     (P.Pose(1, capture_ts_us=2**64), "capture_ts_us"),
     (P.Pose(1, latency_us=2**32), "latency_us"),
@@ -68,6 +75,30 @@ def test_round_trip_rounds_to_wire_precision():
 def test_encode_refuses_bad_fields_by_name(msg, field):
     with pytest.raises(ValueError, match=field):
         P.encode(msg)
+
+
+def test_obj_id_range_sent_and_received():
+    """Senders send obj_id 1..65535 (BOP ids start at 1); receivers take any u16, as the C side does."""
+    for oid in (1, 65535):
+        assert P.decode(P.encode(P.Pose(oid))).obj_id == oid
+        assert P.decode(P.encode(P.ObjectStatus(oid))).obj_id == oid
+    frame = _raw_frame(1, P.MsgType.STATUS, 0, 0, struct.pack(P.ObjectStatus.FORMAT, 0, 1, 0, 0, 0))
+    (got,) = P.Decoder().feed(frame)
+    assert got.obj_id == 0
+    with pytest.raises(ValueError, match="obj_id=0"):
+        P.encode(got)
+
+
+def test_quat_rule_is_binary32():
+    """|q|^2 - 1 is computed and compared in float32 (PROTOCOL.md section 4; vectors: quat_edge.json)."""
+    assert P.QUAT_NORM2_TOLERANCE.dtype == np.float32 and float(P.QUAT_NORM2_TOLERANCE) == f32(0.002)
+    inside = (f32_step(1.0, 8384), 0.0, 0.0, 0.0)  # w = 1 + 8384 ulp: w*w - 1 = 16776 x 2^-23 in float32
+    outside = (f32_step(1.0, 8385), 0.0, 0.0, 0.0)  # 16778 x 2^-23 > 0.002
+    assert float(P.quat_norm2_error(inside)) == 16776 * 2.0**-23
+    assert float(P.quat_norm2_error(outside)) == 16778 * 2.0**-23
+    assert P.quat_norm_ok(inside) is True and P.quat_norm_ok(outside) is False
+    batch = np.array([inside, outside, (np.nan, 0.0, 0.0, 0.0), (1e30, 0.0, 0.0, 0.0), (1e39, 0.0, 0.0, 0.0)])
+    assert P.quat_norm_ok(batch).tolist() == [True, False, False, False, False]  # no overflow warning either
 
 
 def test_encode_refuses_non_messages():

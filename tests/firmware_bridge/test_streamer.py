@@ -1,11 +1,12 @@
 """PoseStreamer over a real pty cable into the C decoder (the controller simulator)."""
+import threading
 import time
 
 import numpy as np
 import pytest
 
 from firmware_bridge import protocol as P
-from firmware_bridge.streamer import PoseStreamer
+from firmware_bridge.streamer import PONG_BURST, STATS_COUNTERS, PoseStreamer, pong_rate_hz
 from firmware_bridge.transform import TransformError, matrix_from_quat, pose_from_rt
 
 
@@ -41,7 +42,9 @@ def test_streams_poses_heartbeats_and_closes_cleanly(link):
     seqs = [m["seq"] for m in link.messages]
     assert seqs == list(range(len(seqs)))  # one counter for all frames, none lost
     st = s.stats()
-    assert st["sent"] == 10 and st["dropped"] == 0 and not st["connected"]
+    assert st["sent"] == st["poses_written"] == 10 and st["dropped"] == 0 and st["unsent_at_close"] == 0
+    assert st["ever_connected"] and not st["connected"] and st["last_error"] is None
+    assert st["heartbeats"] == len(hb) and st["frames_written"] == len(link.messages)
     assert counters["frames_ok"] == len(link.messages) and counters["frames_bad"] == 0
     assert st["bytes_written"] == counters["bytes"]
 
@@ -131,9 +134,85 @@ def test_bad_configuration_and_bad_poses_are_refused_clearly(tmp_path):
     s = PoseStreamer(str(tmp_path / "no_such_port"), heartbeat_hz=0)
     with pytest.raises(ValueError, match="q="):
         s.submit(P.Pose(1, q=(2.0, 0.0, 0.0, 0.0)))
+    for bad in (0, 65536, -1):
+        with pytest.raises(ValueError, match=rf"obj_id={bad} is outside .*\[1, 65535\]"):
+            s.submit(P.Pose(bad))
+    assert s.stats()["submitted"] == 0
     with pytest.raises(TypeError):
         s.submit(P.Ping(1))
     s.start()
     s.close()
     with pytest.raises(RuntimeError, match="closed"):
         s.submit(P.Pose(1))
+
+
+def test_ping_flood_leaves_the_line_to_poses(link):
+    """The controller floods PING as fast as the pty takes them. A PONG (23 bytes) is longer
+    than a PING (19): answering all would fill the line. PONGs stay within their bucket, the
+    other PINGs are counted, and poses keep reaching the controller during the flood."""
+    s = PoseStreamer(link.port, heartbeat_hz=0).start()
+    assert wait_until(lambda: s.stats()["connected"])
+    t0 = time.monotonic()
+    block = b"".join(P.encode(P.Ping(i, seq=i, timestamp_us=i)) for i in range(100))
+    stop = threading.Event()
+
+    def controller_floods():
+        while not stop.is_set():
+            link.send_to_host(block)
+
+    def vision_loop():
+        i = 0
+        while not stop.is_set():
+            s.submit(P.Pose(1, frame_seq=i, t=(0.0, 0.0, 0.5)))
+            i += 1
+            time.sleep(0.002)
+
+    flood = threading.Thread(target=controller_floods, daemon=True)
+    flood.start()
+    try:
+        assert wait_until(lambda: s.stats()["pings_unanswered"] > 100)  # the flood is on and over budget
+        pings_before = s.stats()["pings"]
+        vision = threading.Thread(target=vision_loop, daemon=True)
+        vision.start()
+        during = link.wait_for(is_pose, 50, timeout=20)
+        still_flooding = flood.is_alive() and s.stats()["pings"] > pings_before
+    finally:
+        stop.set()
+        flood.join(10)
+    vision.join(10)
+    s.close()
+    elapsed = time.monotonic() - t0
+    st = s.stats()
+    counters = link.close()
+    assert len(during) >= 50 and still_flooding  # poses got through while the PINGs kept coming
+    assert st["pings"] == st["pongs"] + st["pings_unanswered"] and st["pings_unanswered"] > st["pongs"]
+    assert st["pongs"] == sum(m["type"] == "PONG" for m in link.messages) > 0
+    assert st["pong_rate_hz"] == pong_rate_hz(115200) and 50 < st["pong_rate_hz"] < 51  # 10% of 11 520 B/s
+    assert st["pongs"] <= PONG_BURST + st["pong_rate_hz"] * elapsed  # the bucket, whatever the machine's speed
+    frame_seqs = [m["frame_seq"] for m in link.messages if m["type"] == "POSE"]
+    assert frame_seqs == sorted(set(frame_seqs)) and st["poses_written"] == len(frame_seqs)
+    assert counters["frames_bad"] == 0
+
+
+def test_a_port_that_never_opens_is_reported(tmp_path):
+    """What the app needs to tell "serial never delivered": never connected, nothing written, why."""
+    port = str(tmp_path / "no_such_dir" / "ttyACM9")
+    s = PoseStreamer(port, queue_size=4, heartbeat_hz=10.0, reconnect_min_s=0.01, reconnect_max_s=0.02).start()
+    for p in poses(10):
+        s.submit(p)
+    assert wait_until(lambda: s.stats()["open_failures"] >= 2)
+    s.close()
+    st = s.stats()
+    assert set(STATS_COUNTERS) | {"ever_connected", "connected", "last_error", "queue_len"} <= set(st)
+    assert st["ever_connected"] is False and st["connected"] is False
+    assert st["poses_written"] == st["sent"] == st["frames_written"] == st["bytes_written"] == st["heartbeats"] == 0
+    assert st["submitted"] == 10 and st["dropped"] == 6 and st["unsent_at_close"] == 4 and st["queue_len"] == 0
+    assert st["last_error"].startswith(f"open {port}:") and "\n" not in st["last_error"]
+
+
+def test_closed_without_start_counts_what_never_went_out(tmp_path):
+    s = PoseStreamer(str(tmp_path / "ttyX"), heartbeat_hz=0)
+    s.submit(poses(1)[0])
+    s.close()
+    st = s.stats()
+    assert st["unsent_at_close"] == 1 and st["poses_written"] == 0 and not st["ever_connected"]

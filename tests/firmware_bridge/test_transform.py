@@ -1,13 +1,15 @@
 """firmware_bridge.transform: quaternions, pose_from_rt, the camera-to-base target frame."""
 import json
+import os
+import threading
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from firmware_bridge import protocol as P
-from firmware_bridge.transform import (CameraToBase, TransformError, check_rotation, matrix_from_quat,
-                                       pose_from_rt, quat_from_matrix, quat_multiply)
+from firmware_bridge.transform import (MAX_FILE_BYTES, CameraToBase, TransformError, check_rotation,
+                                       matrix_from_quat, pose_from_rt, quat_from_matrix, quat_multiply)
 
 
 def random_rotations(n, seed=0):
@@ -145,3 +147,81 @@ def test_camera_to_base_load_formats(tmp_path):
     (tmp_path / "e.json").write_text(json.dumps({"camera_to_base": [["a"] * 4] * 4}))
     with pytest.raises(TransformError, match="e.json"):
         CameraToBase.load(tmp_path / "e.json")
+
+
+def one_line_error(path, match):
+    """CameraToBase.load(path) refuses with a one-line TransformError naming the file."""
+    with pytest.raises(TransformError, match=match) as e:
+        CameraToBase.load(path)
+    msg = str(e.value)
+    assert str(path) in msg and "\n" not in msg, msg
+    return msg
+
+
+@pytest.mark.parametrize("t", [[1e39, 0.0, 0.0], [0.0, 0.0, 100.001], [400.0, -100.0, 800.0]])  # the last: mm
+def test_camera_to_base_refuses_an_implausible_translation(t, tmp_path):
+    T = make_T()
+    T[:3, 3] = t
+    with pytest.raises(TransformError, match=r"translation .* beyond 100 m"):
+        CameraToBase(T)
+    (tmp_path / "far.json").write_text(json.dumps(T.tolist()))
+    np.save(tmp_path / "far.npy", T)
+    for name in ("far.json", "far.npy"):
+        assert "camera_to_base translation" in one_line_error(tmp_path / name, "beyond 100 m")
+
+
+def test_camera_to_base_accepts_a_far_but_plausible_translation():
+    T = make_T()
+    T[:3, 3] = [0.0, 60.0, 79.0]  # |t| = 99.2 m: a camera across a hall; POSEs still encode
+    c2b = CameraToBase(T)
+    P.encode(c2b.apply(pose_from_rt(1, np.eye(3), [0.1, 0.2, 0.3])))
+
+
+def test_camera_to_base_non_finite_entry_is_named(tmp_path):
+    T = make_T()
+    T[1, 3] = np.inf
+    with pytest.raises(TransformError, match=r"non-finite entries: \[1\]\[3\] = inf"):
+        CameraToBase(T)
+    (tmp_path / "inf.json").write_text(json.dumps(T.tolist()))  # json writes Infinity
+    one_line_error(tmp_path / "inf.json", r"\[1\]\[3\] = inf")
+
+
+@pytest.mark.parametrize("name, text, match", [
+    ("deep.json", "[" * 100_000, "nested too deeply"),
+    ("deep_dict.json", '{"camera_to_base": ' + "[" * 100_000, "nested too deeply"),
+    ("bigint.json", json.dumps([[10**400, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), "4x4 of numbers"),
+    ("nokey.json", json.dumps({"T": np.eye(4).tolist()}), 'no "camera_to_base" key'),
+    ("text.json", json.dumps("eye(4)"), "4x4"),
+    ("binary.json", b"\xff\xfe\x00garbage", "cannot read"),
+])
+def test_camera_to_base_bad_files_are_one_line_errors(name, text, match, tmp_path):
+    path = tmp_path / name
+    (path.write_bytes if isinstance(text, bytes) else path.write_text)(text)
+    one_line_error(path, match)
+
+
+def test_camera_to_base_npy_with_objects_is_not_unpickled(tmp_path):
+    np.save(tmp_path / "pickled.npy", np.array([{"camera_to_base": 1}], dtype=object), allow_pickle=True)
+    one_line_error(tmp_path / "pickled.npy", "allow_pickle=False")
+
+
+def test_camera_to_base_huge_file_is_refused_unread(tmp_path):
+    path = tmp_path / "huge.json"
+    with open(path, "wb") as f:
+        f.write(json.dumps(np.eye(4).tolist()).encode())
+        f.truncate(2 * MAX_FILE_BYTES)  # valid JSON then NUL bytes; sparse, so cheap
+    one_line_error(path, f"larger than {MAX_FILE_BYTES} bytes")
+
+
+def test_camera_to_base_refuses_what_is_not_a_regular_file_without_blocking(tmp_path):
+    fifo = tmp_path / "hand_eye.json"
+    os.mkfifo(fifo)  # opening a FIFO for reading blocks until a writer comes
+    result = []
+    th = threading.Thread(target=lambda: result.append(pytest.raises(TransformError, CameraToBase.load, fifo)),
+                          daemon=True)
+    th.start()
+    th.join(10)
+    assert not th.is_alive(), "CameraToBase.load blocked on a FIFO"
+    assert "not a regular file" in str(result[0].value)
+    one_line_error(tmp_path, "not a regular file")  # a directory
+    one_line_error("/dev/null", "not a regular file")  # a device

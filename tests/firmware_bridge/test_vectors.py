@@ -1,15 +1,17 @@
 """The shared vectors, both ways, in Python (the C side: test_c.py)."""
 import json
 
+import numpy as np
 import pytest
 
 from firmware_bridge import protocol as P
 from firmware_bridge.crc import crc32c
-from firmware_bridge.vector_set import VECTOR_DIR, build, load, message_from_fields
+from firmware_bridge.vector_set import VECTOR_DIR, build, load, message_from_fields, norm2_error_f32
 
 MESSAGES = load("messages.json")["vectors"]
 REJECTED = load("rejected.json")["vectors"]
 STREAMS = load("streams.json")["vectors"]
+QUAT_EDGE = load("quat_edge.json")
 
 
 def test_files_match_their_definitions():
@@ -49,3 +51,37 @@ def test_stream_vector(v):
     out = [m for i in range(len(data)) for m in d.feed(data[i:i + 1])]  # byte at a time, like the C parser
     assert [m.seq for m in out] == v["seqs"]
     assert {k: d.counters[k] for k in v["counters"]} == v["counters"]
+
+
+@pytest.mark.parametrize("v", QUAT_EDGE["vectors"], ids=[v["name"] for v in QUAT_EDGE["vectors"]])
+def test_quat_edge_vector(v):
+    """The binary32 |q| rule at its edge: Decoder, encoder and the recorded verdict agree (C: test_c.py)."""
+    q = tuple(v["q"])
+    assert P.quat_norm_ok(q) == v["accepted"]
+    assert float(P.quat_norm2_error(q)) == v["norm2_error_f32"] == norm2_error_f32(q)
+    d = P.Decoder()
+    out = d.feed(bytes.fromhex(v["hex"]))
+    if v["accepted"]:
+        (msg,) = out
+        assert msg.q == q and P.encode(msg).hex() == v["hex"]  # the encoder sends what receivers accept
+    else:
+        assert out == [] and d.counters["bad_value"] == 1, d.last_error
+        with pytest.raises(ValueError, match="unit quaternion"):
+            P.encode(P.Pose(7, q=q))
+
+
+def test_quat_edge_set_pins_binary32_and_the_order():
+    vs = QUAT_EDGE["vectors"]
+    assert QUAT_EDGE["quat_norm2_tolerance_f32"] == float(P.QUAT_NORM2_TOLERANCE) == float(np.float32(0.002))
+    kinds = {v["name"].rsplit("_", 1)[0] for v in vs}
+    assert kinds == {"edge_high_accepted", "edge_high_refused", "edge_low_accepted", "edge_low_refused",
+                     "double_accepts_refused", "double_refuses_accepted", "order_matters_accepted",
+                     "order_matters_refused"}
+    for v in vs:
+        q = v["q"]
+        double_ok = abs(sum(x * x for x in q) - 1.0) <= 0.002
+        reversed_ok = abs(norm2_error_f32(q, (3, 2, 1, 0))) <= float(P.QUAT_NORM2_TOLERANCE)
+        if v["name"].startswith("double_"):
+            assert double_ok != v["accepted"], v["name"]
+        if v["name"].startswith("order_"):
+            assert reversed_ok != v["accepted"], v["name"]
