@@ -20,7 +20,8 @@ from edge.estimator import EstimatorConfig
 from edge.exitcodes import ExitCode, run_exit_code
 from edge.loop import LoopOutcome, Sink
 from edge.outputs import OutputError, check_output_dir, check_output_file, check_serial_port
-from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSink, Summary
+from edge import logs
+from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSink, StatusSink, Summary
 from edge.stop import StopFlag, stopped  # noqa: F401 - re-exported for callers
 
 
@@ -82,18 +83,18 @@ def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
                            max_side=a.max_side, **extra)
 
 
-def add_output_options(p: argparse.ArgumentParser, results: bool = True) -> None:
-    if results:
-        p.add_argument("--results", help="write the BOP results CSV here")
-        p.add_argument("--overlays", help="write overlay PNGs into this folder")
-        p.add_argument("--overwrite", action="store_true", help="replace an existing --results file / "
-                       "write into a non-empty --overlays folder (never into an input)")
+def add_output_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--results", help="write the BOP results CSV here")
+    p.add_argument("--overlays", help="write overlay PNGs into this folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --results file / "
+                   "write into a non-empty --overlays folder (never into an input)")
     p.add_argument("--serial", help="stream poses to this serial port, e.g. /dev/ttyACM0")
     p.add_argument("--baudrate", type=int, default=115200)
     p.add_argument("--extrinsic", help="JSON camera_to_base 4x4 (metres) for the poses sent over serial")
     p.add_argument("--per-frame", action="store_true", help="print one line per frame")
     p.add_argument("--max-failed", type=float, default=0.0, metavar="FRACTION",
                    help="exit 0 while at most this fraction of frames failed (default 0: any failure gives 4)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
 
 
 @dataclass
@@ -103,23 +104,28 @@ class Outputs:
     serial: SerialSink | None = None
     sinks: list[Sink] = field(default_factory=list)
 
+    def close(self) -> None:
+        """Close every sink without a run (start-up failed after they were opened)."""
+        for s in self.sinks:
+            s.close(LoopOutcome())
 
-def build_outputs(prog: str, a: argparse.Namespace, bundles: list[Bundle], extrinsic: np.ndarray | None,
-                  inputs: list[str | Path], extra: list[Sink] = ()) -> Outputs:
+
+def build_outputs(prog: str, bundles: list[Bundle], extrinsic: np.ndarray | None, inputs: list[str | Path],
+                  results: str | None = None, overlays: str | None = None, overwrite: bool = False,
+                  serial: str | None = None, baudrate: int = 115200, rate_hz: float | None = None,
+                  extrinsic_path: str | None = None, per_frame: bool = False, max_failed: float = 0.0,
+                  status_every_s: float = 0.0, extra: list[Sink] = ()) -> Outputs:
     """Check every output against the inputs, then open them; StartupError (one line) when refused."""
-    if not 0.0 <= a.max_failed <= 1.0:
-        raise StartupError(f"--max-failed must be a fraction in [0, 1], got {a.max_failed}")
-    inputs = list(inputs) + [b.root for b in bundles] + ([a.extrinsic] if a.extrinsic else [])
-    results = getattr(a, "results", None)
-    overlays = getattr(a, "overlays", None)
-    overwrite = getattr(a, "overwrite", False)
+    if not 0.0 <= max_failed <= 1.0:
+        raise StartupError(f"--max-failed must be a fraction in [0, 1], got {max_failed}")
+    inputs = list(inputs) + [b.root for b in bundles] + ([extrinsic_path] if extrinsic_path else [])
     try:
         if results:
             check_output_file("--results", results, inputs, overwrite)
         if overlays:
             check_output_dir("--overlays", overlays, inputs, overwrite)
-        if a.serial:
-            check_serial_port("--serial", a.serial)
+        if serial:
+            check_serial_port("--serial", serial)
     except OutputError as e:
         raise StartupError(str(e)) from None
     summary = Summary(bundles)
@@ -130,33 +136,34 @@ def build_outputs(prog: str, a: argparse.Namespace, bundles: list[Bundle], extri
         if overlays:
             sinks.append(OverlaySink(overlays, bundles))
     except OSError as e:
-        for s in sinks:
-            s.close(LoopOutcome())
+        Outputs(summary, None, sinks).close()
         raise StartupError(f"cannot open an output: {e}") from None
+    log = logs.get(prog.split()[-1])
+    link = SerialSink(serial, baudrate, extrinsic, rate_hz or None) if serial else None
     sinks += list(extra)
-    sinks.append(FailureLog(prog))
-    if a.per_frame:
+    sinks.append(FailureLog(log))
+    if status_every_s > 0:
+        sinks.append(StatusSink(log, status_every_s, link))
+    if per_frame:
         sinks.append(FrameLog())
-    serial = None
-    if a.serial:
-        serial = SerialSink(a.serial, a.baudrate, extrinsic)
-        sinks.insert(0, serial)
-    return Outputs(summary, serial, sinks)
+    if link is not None:
+        sinks.insert(0, link)
+    return Outputs(summary, link, sinks)
 
 
 def finish(prog: str, outputs: Outputs, outcome: LoopOutcome, max_failed: float) -> int:
-    """Print what the serial side did and the summary (last line JSON); return the exit code."""
+    """Log what the serial side did, print the summary (last line JSON); return the exit code."""
+    log = logs.get(prog.split()[-1])
     delivered = None
     if outputs.serial is not None:
         outputs.serial.close(outcome)
         delivered = outputs.serial.delivered()
-        print(outputs.serial.report(), file=sys.stderr)
+        log.info("%s", outputs.serial.report())
     code = run_exit_code(outcome, delivered, max_failed)
     if code == ExitCode.SERIAL_UNDELIVERED:
-        print(f"{prog}: nothing was delivered to the serial port {outputs.serial.port}", file=sys.stderr)
+        log.error("nothing was delivered to the serial port %s", outputs.serial.port)
     elif code == ExitCode.FRAMES_FAILED:
-        print(f"{prog}: {outcome.failed} of {outcome.frames} frames failed (more than --max-failed "
-              f"{max_failed:g})", file=sys.stderr)
+        log.error("%d of %d frames failed (more than --max-failed %g)", outcome.failed, outcome.frames, max_failed)
     outputs.summary.exit_code = code
     outputs.summary.print()
     return code
@@ -174,45 +181,58 @@ def open_oak(prog: str, width: int, height: int, fps: float):
 
 
 def run_main(argv: list[str]) -> int:
-    """`rcvpose-edge run`: live OAK-D -> estimator -> serial."""
+    """`rcvpose-edge run`: live OAK-D -> estimator -> serial, configured by --config and flags."""
+    from edge import config as C
     from edge.estimator import Estimator
     from edge.loop import run_frames
+    from edge.service import WatchdogSink, notify
 
     prog = "rcvpose-edge run"
-    p = argparse.ArgumentParser(prog=prog, description="live pose estimation on an OAK-D")
-    p.add_argument("--bundle", action="append", required=True, help="object bundle folder (repeatable)")
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--fps", type=float, default=30.0, help="camera frame rate (newest frame wins)")
-    p.add_argument("--frames", type=int, default=0, help="stop after this many frames (0 = until Ctrl-C)")
-    add_estimator_options(p)
-    add_output_options(p, results=False)
+    p = argparse.ArgumentParser(prog=prog, description="live pose estimation on an OAK-D; settings from "
+                                "--config (TOML, see docs/cell.example.toml), flags override the file")
+    p.add_argument("--config", help="run configuration (TOML)")
+    C.add_flags(p)
     a = p.parse_args(argv)
-    loaded = load_startup(prog, a.bundle, a.extrinsic)
+    try:
+        st = C.resolve(a.config, C.overrides(a))
+    except C.ConfigError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return int(ExitCode.REFUSED)
+    log = logs.setup(st["log.level"])
+    loaded = load_startup(prog, st["run.bundles"], st["serial.extrinsic"] or None)
     if loaded is None:
         return int(ExitCode.REFUSED)
     bundles, extrinsic = loaded
+    for b in bundles:
+        log.info("%s", b.summary())
+    cfg = EstimatorConfig(threads=st["estimator.threads"], icp=st["estimator.icp"],
+                          radial_fit=st["estimator.radial_fit"], zoom=st["estimator.zoom"],
+                          min_confidence=st["estimator.min_confidence"], max_points=st["estimator.max_points"],
+                          max_side=st["estimator.max_side"])
     try:
-        cfg = estimator_config(a)
-        outputs = build_outputs(prog, a, bundles, extrinsic, [])
+        outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
+                                baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],
+                                extrinsic_path=st["serial.extrinsic"] or None, per_frame=st["log.per_frame"],
+                                max_failed=st["run.max_failed"], status_every_s=st["log.status_every_s"],
+                                extra=[WatchdogSink()])
     except StartupError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return int(ExitCode.REFUSED)
     stop = StopFlag().install()
-    source = open_oak(prog, a.width, a.height, a.fps)
+    source = open_oak(prog, st["camera.width"], st["camera.height"], st["camera.fps"])
     if source is None:
-        for s in outputs.sinks:
-            s.close(LoopOutcome())
+        outputs.close()
         return int(ExitCode.NO_FRAMES)
     from edge.sources.oak import OakError
 
     estimator = Estimator(bundles, cfg)
     try:
         with source:
-            outcome = run_frames(source.frames(stop), estimator, outputs.sinks, stop, limit=a.frames, score=False)
+            outcome = run_frames(source.frames(stop), estimator, outputs.sinks, stop, limit=st["run.frames"],
+                                 score=False)
     except OakError as e:  # the pipeline did not start: nothing ran
         print(f"{prog}: {e}", file=sys.stderr)
-        for s in outputs.sinks:
-            s.close(LoopOutcome())
+        notify("STOPPING=1")
+        outputs.close()
         return int(ExitCode.NO_FRAMES)
-    return finish(prog, outputs, outcome, a.max_failed)
+    return finish(prog, outputs, outcome, st["run.max_failed"])

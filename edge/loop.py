@@ -27,8 +27,8 @@ class FrameRecord:
     """One estimated frame. seq: 0-based index among the frames the loop took.
 
     read_s: time waiting for and decoding the frame; estimate_s: the estimator's
-    call; capture_s: time.monotonic() at capture (latency = now - capture_s).
-    score: None when the frame carries no ground truth.
+    call; capture_s: time.monotonic() at capture; latency_s: capture to poses
+    ready (the moment the sinks get them). score: None without ground truth.
     """
     seq: int
     scene_id: int
@@ -38,6 +38,7 @@ class FrameRecord:
     read_s: float
     estimate_s: float
     capture_s: float
+    latency_s: float = 0.0
     score: scoring.FrameScore | None = None
 
     @property
@@ -70,9 +71,13 @@ class FrameFailure:
 
 
 class Sink:
-    """An output of the loop. frame() and failure() are called in loop order; close() once at the end."""
+    """An output of the loop. frame() and failure() are called in loop order; tick() on every turn of
+    the loop, frames or not (a source waiting for a camera yields None); close() once at the end."""
 
     name = "sink"
+
+    def tick(self) -> None:
+        pass
 
     def frame(self, rec: FrameRecord) -> None:
         pass
@@ -142,6 +147,8 @@ def run_frames(source: Iterable, estimator: Estimator, sinks: Sequence[Sink], st
                 out.source_error = _one_line(f"{type(e).__name__}: {e}")
                 break
             if item is None:
+                if not _dispatch(sinks, "tick", None, out):
+                    break
                 continue
             read_s = time.perf_counter() - t0
             seq = out.frames
@@ -192,7 +199,8 @@ def _estimate(estimator: Estimator, item, seq: int, scene_id: int, im_id: int, r
     t0 = time.perf_counter()
     results = estimator.estimate(item.rgb, depth_m, item.K)
     est_s = time.perf_counter() - t0
-    rec = FrameRecord(seq, scene_id, im_id, item, results, read_s, est_s, capture_s)
+    latency = max(0.0, time.monotonic() - capture_s)
+    rec = FrameRecord(seq, scene_id, im_id, item, results, read_s, est_s, capture_s, latency)
     gt = getattr(item, "gt", None)
     if score and gt and not rec.bad_input:
         rec.score = scoring.score_frame(results, gt, estimator.bundles)
@@ -203,7 +211,7 @@ def _dispatch(sinks: Sequence[Sink], method: str, arg, out: LoopOutcome) -> bool
     """Call method on every sink; False (and out.sink_error) when one fails: the run ends."""
     for s in sinks:
         try:
-            getattr(s, method)(arg)
+            getattr(s, method)(*(() if arg is None else (arg,)))
         except Exception as e:  # noqa: BLE001 - an output that fails must not lose the summary
             out.sink_error = _one_line(f"{s.name}: {type(e).__name__}: {e}")
             return False

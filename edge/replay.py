@@ -19,6 +19,7 @@ from pathlib import Path
 
 from edge.app import (StartupError, add_estimator_options, add_output_options, build_outputs, estimator_config,
                       finish, load_bundles, load_startup)
+from edge import logs
 from edge.bundle import BundleError
 from edge.estimator import Estimator, EstimatorConfig
 from edge.exitcodes import ExitCode
@@ -177,15 +178,19 @@ def main(argv: list[str]) -> int:
     if loaded is None:
         return int(ExitCode.REFUSED)
     bundles, extrinsic = loaded
+    log = logs.setup(a.log_level)
     try:
         cfg = estimator_config(a)
         progress = [] if a.no_progress else [ProgressSink(_count_frames(scenes))]
-        outputs = build_outputs(prog, a, bundles, extrinsic, [str(s) for s in scenes], progress)
+        outputs = build_outputs(prog, bundles, extrinsic, [str(s) for s in scenes], results=a.results,
+                                overlays=a.overlays, overwrite=a.overwrite, serial=a.serial, baudrate=a.baudrate,
+                                extrinsic_path=a.extrinsic, per_frame=a.per_frame, max_failed=a.max_failed,
+                                extra=progress)
     except StartupError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return int(ExitCode.REFUSED)
     for b in bundles:
-        print(b.summary(), file=sys.stderr)
+        log.info("%s", b.summary())
     stop = StopFlag().install()
     estimator = Estimator(bundles, cfg)
     outcome = run_frames(Prefetch(scene_items(scenes, a.max_side)), estimator, outputs.sinks, stop, limit=a.limit)

@@ -7,6 +7,7 @@ fails ends the loop with the reason (LoopOutcome.sink_error).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import sys
 import time
@@ -24,6 +25,29 @@ from edge.scoring import Target
 
 STATUSES = (OK, NOT_FOUND, LOW_CONFIDENCE, ERROR)
 MAX_REASONS = 20  # distinct failure reasons kept in the summary (each is also logged as it happens)
+
+
+class LatencyHistogram:
+    """Latencies in 1 ms bins up to max_ms (the last bin holds the rest): percentiles to 1 ms in
+    constant memory, however long a live run lasts."""
+
+    def __init__(self, max_ms: int = 5000):
+        self.bins = np.zeros(max_ms + 1, np.int64)
+        self.n = 0
+
+    def add(self, seconds: float) -> None:
+        self.bins[min(int(seconds * 1000.0), len(self.bins) - 1)] += 1
+        self.n += 1
+
+    def percentile(self, q: float) -> float | None:
+        """The upper edge (ms) of the bin holding the q-th percentile; None when empty."""
+        if not self.n:
+            return None
+        k = int(np.searchsorted(np.cumsum(self.bins), q / 100.0 * self.n))
+        return float(k + 1)
+
+    def as_dict(self) -> dict | None:
+        return {f"p{q}": self.percentile(q) for q in (50, 95, 99)} if self.n else None
 
 
 @dataclass
@@ -46,6 +70,7 @@ class Summary(Sink):
     wall_s: float | None = None
     outcome: LoopOutcome | None = None
     exit_code: int | None = None
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
 
     def _reason(self, reason: str) -> None:
         self.frame_errors += 1
@@ -63,6 +88,7 @@ class Summary(Sink):
         self.estimated += 1
         self.stage_s["read"] += rec.read_s
         self.frame_s += rec.estimate_s
+        self.latency.add(rec.latency_s)
         if rec.failed:
             self._reason(rec.failure_reason())
         for r in rec.results:
@@ -107,6 +133,7 @@ class Summary(Sink):
             "fps": round(self.frames / wall, 2) if wall > 0 else None,
             "estimator_fps": round(self.frames / self.frame_s, 2) if self.frame_s > 0 else None,
             "ms": ms,
+            "latency_ms": self.latency.as_dict(),
         }
         if self.error_reasons:
             d["error_reasons"] = dict(self.error_reasons)
@@ -138,6 +165,10 @@ class Summary(Sink):
         ms = d["ms"]
         stages = "  ".join(f"{k} {v:.1f}" for k, v in ms.items())
         print(f"fps {d['fps']} (estimator alone {d['estimator_fps']})  ms/frame: {stages}", file=file)
+        if d["latency_ms"]:
+            lat = d["latency_ms"]
+            print(f"latency capture -> poses p50 {lat['p50']:.0f} p95 {lat['p95']:.0f} p99 {lat['p99']:.0f} ms",
+                  file=file)
         print(json.dumps(d, sort_keys=True), file=file, flush=True)
 
 
@@ -197,7 +228,7 @@ class SerialSink(Sink):
     def delivered(self) -> int:
         """POSE/STATUS frames written to the port (not just queued)."""
         st = self.stats()
-        return int(st.get("messages_written", st.get("sent", 0)))
+        return int(st.get("poses_written", 0))
 
     def report(self) -> str:
         st = self.stats()
@@ -290,26 +321,79 @@ class ProgressSink(Sink):
 
 
 class FailureLog(Sink):
-    """Each failed frame as one line on stderr, as it happens (the loop goes on)."""
+    """Each failed frame as one warning in the log, as it happens (the loop goes on)."""
 
     name = "failure log"
 
-    def __init__(self, prog: str, file: IO | None = None, max_lines: int = 100):
-        self.prog, self.file, self.max_lines, self.lines = prog, file, max_lines, 0
+    def __init__(self, logger: logging.Logger, max_lines: int = 100):
+        self.log, self.max_lines, self.lines = logger, max_lines, 0
 
     def _line(self, text: str) -> None:
         self.lines += 1
         if self.lines <= self.max_lines:
-            print(f"{self.prog}: {text}", file=self.file or sys.stderr, flush=True)
+            self.log.warning("frame failed: %s", text)
         elif self.lines == self.max_lines + 1:
-            print(f"{self.prog}: more failed frames; the summary counts them", file=self.file or sys.stderr)
+            self.log.warning("more failed frames; the summary counts them")
 
     def failure(self, f: FrameFailure) -> None:
-        self._line(f"frame failed: {f.reason}")
+        self._line(f.reason)
 
     def frame(self, rec: FrameRecord) -> None:
         if rec.failed:
-            self._line(f"frame failed: {rec.failure_reason()}")
+            self._line(rec.failure_reason())
+
+
+class StatusSink(Sink):
+    """One status line every `every_s` seconds (fps, latency percentiles, statuses, failures,
+    serial counters) instead of a line per frame; a live service's heartbeat in the log."""
+
+    name = "status"
+
+    def __init__(self, logger: logging.Logger, every_s: float, serial: "SerialSink | None" = None,
+                 clock=time.monotonic):
+        self.log, self.every_s, self.serial, self.clock = logger, every_s, serial, clock
+        self._reset(clock())
+
+    def _reset(self, now: float) -> None:
+        self.t0, self.frames, self.failed = now, 0, 0
+        self.statuses = {s: 0 for s in STATUSES}
+        self.latency = LatencyHistogram()
+
+    def frame(self, rec: FrameRecord) -> None:
+        self.frames += 1
+        self.failed += rec.failed
+        self.latency.add(rec.latency_s)
+        for r in rec.results:
+            self.statuses[r.status] = self.statuses.get(r.status, 0) + 1
+        self._maybe_log()
+
+    def failure(self, f: FrameFailure) -> None:
+        self.frames += 1
+        self.failed += 1
+        self._maybe_log()
+
+    def tick(self) -> None:
+        self._maybe_log()
+
+    def line(self, now: float) -> str:
+        dt = max(now - self.t0, 1e-9)
+        lat = self.latency.as_dict()
+        parts = [f"{self.frames / dt:.1f} fps"]
+        if lat:
+            parts.append(f"latency p50/p95/p99 {lat['p50']:.0f}/{lat['p95']:.0f}/{lat['p99']:.0f} ms")
+        parts.append(" ".join(f"{k} {v}" for k, v in self.statuses.items()))
+        parts.append(f"failed {self.failed}")
+        if self.serial is not None:
+            st = self.serial.stats()
+            parts.append(f"serial written {self.serial.delivered()} dropped {st.get('dropped', 0)}"
+                         f"{'' if st.get('connected', True) else ' (port closed)'}")
+        return ", ".join(parts)
+
+    def _maybe_log(self) -> None:
+        now = self.clock()
+        if self.every_s > 0 and now - self.t0 >= self.every_s:
+            self.log.info("status: %s", self.line(now))
+            self._reset(now)
 
 
 class FrameLog(Sink):
