@@ -257,5 +257,8 @@ def bench(argv: list[str]) -> int:
         print(f"  {k:<10} {v:8.2f} ms/frame")
     print(f"fps end to end {best['fps']} (estimator alone {best['estimator_fps']}), "
           f"add_accuracy {best['add_accuracy']}")
+    lat = best.get("latency_ms")
+    if lat:
+        print(f"latency frame read -> poses ready: p50 {lat['p50']:.0f} p95 {lat['p95']:.0f} p99 {lat['p99']:.0f} ms")
     print(json.dumps({"bench": "replay", **best}, sort_keys=True))
     return int(ExitCode.OK)
