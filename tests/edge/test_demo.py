@@ -59,6 +59,7 @@ def _replay_shipped(scene_index: int, limit: int) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_shipped_bundle_finds_the_duck():
     """Segmentation works: every frame of both scenes has enough segmented pixels to vote."""
     for scene in (0, 1):
@@ -67,12 +68,14 @@ def test_shipped_bundle_finds_the_duck():
         assert d["statuses"]["not_found"] == 0 and d["statuses"]["error"] == 0
 
 
+@pytest.mark.slow
 def test_shipped_bundle_accuracy_floor():
     d = _replay_shipped(0, 24)
     assert d["errors"] == 0 and d["targets"] == 24
     assert d["add_accuracy"] >= ACCURACY_FLOOR, d
 
 
+@pytest.mark.slow
 def test_shipped_bundle_occluded_floor():
     d = _replay_shipped(1, 24)
     assert d["errors"] == 0 and d["targets"] == 24

@@ -130,6 +130,7 @@ def test_verify_refuses_inconsistent_manifest(bundle_dir, tmp_path, capsys):
         load_bundle(b)
 
 
+@pytest.mark.slow
 def test_per_keypoint_layout_bundle(tmp_path, work_factory):
     from export.onnx_export import export_all
     from export.train import TrainConfig, train_all

@@ -65,6 +65,7 @@ def test_seeded_training_is_repeatable(work):
     assert a["final"]["loss"] == pytest.approx(b["final"]["loss"], rel=1e-4)
 
 
+@pytest.mark.slow
 def test_export_parity(trained_work, tmp_path):
     net, _ = load_network(trained_work / "nets" / "shared")
     x = np.random.default_rng(0).normal(size=(2, 3, 64, 64)).astype(np.float32)

@@ -76,6 +76,7 @@ def test_distractors_load():
         assert 0.01 < d.diameter < 0.6 and len(d.faces) > 0
 
 
+@pytest.mark.slow
 def test_huge_meshes_still_render(tmp_path, small_K):
     """pybullet refuses > 2^17 vertices: a dense vertex-coloured mesh (baked to 3 vertices per face)
     gets a simplified render mesh; the model's own vertices stay as loaded."""
