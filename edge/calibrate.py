@@ -55,7 +55,7 @@ import numpy as np
 
 from edge.exitcodes import ExitCode
 from edge.outputs import OutputError, check_output_file
-from edge.sources.bop_scene import _read_image  # header size-checked before decoding, regular files only
+from edge.sources.bop_scene import read_image  # header size-checked before decoding, regular files only
 
 PROG = "rcvpose-edge calibrate"
 EYE_TO_HAND = "eye-to-hand"
@@ -500,7 +500,7 @@ def detect_views(rows: Sequence[PoseRow], images_dir: Path, board: "cv2.aruco.Ch
     size = intr.size
     for row in rows:
         try:
-            img = _read_image(images_dir / row.image, row.image, MAX_SIDE, "calibration")
+            img = read_image(images_dir / row.image, row.image, MAX_SIDE, "calibration")
         except ValueError as e:  # its message starts with the image name
             skipped.append((row.image, str(e).split(": ", 1)[-1]))
             continue

@@ -86,7 +86,7 @@ class Frame:
             return None
         where = _where(self.scene_dir, folder, name)
         h, w = self.depth_raw.shape
-        m = _read_image(path, where, max(h, w), "mask")
+        m = read_image(path, where, max(h, w), "mask")
         if m.shape != (h, w):
             raise _Refused(f"{where}: mask must be single-channel {w}x{h} like its frame, got {m.dtype} {m.shape}")
         return m > 0
@@ -234,7 +234,7 @@ def _image_size(data: bytes) -> tuple[int, int]:
     raise ValueError("not a PNG or JPEG file")
 
 
-def _read_image(path: Path, where: str, max_side: int, what: str) -> np.ndarray:
+def read_image(path: Path, where: str, max_side: int, what: str) -> np.ndarray:
     """A PNG/JPEG decoded as stored: (H,W) or (H,W,C), uint8 or uint16, BGR order.
 
     The size is checked from the header first, so a small file claiming a huge
@@ -267,7 +267,7 @@ def _read_rgb(scene_dir: Path, im_id: int, max_side: int) -> np.ndarray:
     else:
         raise _Refused(f"{_where(scene_dir, 'rgb', f'{im_id:06d}.png')}: missing rgb image (nor .jpg, .jpeg)")
     where = _where(scene_dir, "rgb", name)
-    img = _read_image(scene_dir / "rgb" / name, where, max_side, "rgb")
+    img = read_image(scene_dir / "rgb" / name, where, max_side, "rgb")
     # 4 channels are refused too: what is behind the alpha, and whether colour is premultiplied, is unknown
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise _Refused(f"{where}: rgb must be 8-bit 3-channel, got {img.dtype} {img.shape}")
@@ -278,7 +278,7 @@ def _read_depth(scene_dir: Path, im_id: int, max_side: int) -> np.ndarray:
     """depth/<im_id:06d>.png -> (H,W) uint16 raw (raw * depth_scale = mm)."""
     name = f"{im_id:06d}.png"
     where = _where(scene_dir, "depth", name)
-    depth = _read_image(scene_dir / "depth" / name, where, max_side, "depth")
+    depth = read_image(scene_dir / "depth" / name, where, max_side, "depth")
     if depth.dtype != np.uint16 or depth.ndim != 2:  # 8-bit "depth" is a visualisation, not millimetres
         raise _Refused(f"{where}: depth must be 16-bit single-channel, got {depth.dtype} {depth.shape}")
     return depth
