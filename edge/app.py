@@ -169,15 +169,49 @@ def finish(prog: str, outputs: Outputs, outcome: LoopOutcome, max_failed: float)
     return code
 
 
-def open_oak(prog: str, width: int, height: int, fps: float):
-    """The live OAK-D source, or None after printing why (no camera, bad settings)."""
+def open_oak(prog: str, width: int, height: int, fps: float, device: str | None = None, reconnect: bool = False,
+             ir_dots: float | None = None):
+    """The live OAK source (a ReconnectingSource with reconnect), or None after printing why (no camera,
+    bad settings). device: MXID, name or IP; None = the first found, over USB or PoE."""
     from edge.sources import oak
 
+    kw = {} if ir_dots is None else {"ir_dots": ir_dots}
     try:
-        return oak.OakSource.open(size=(width, height), fps=fps)
+        return oak.OakSource.open(size=(width, height), fps=fps, device=device or None, reconnect=reconnect, **kw)
     except oak.OakError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
+
+
+class CameraHealth(Sink):
+    """Says when the camera is gone: a warning in the log, and DEGRADED with the CAMERA flag in the
+    HEARTBEAT the controller keeps receiving; RUNNING again with the first frame after it is back."""
+
+    name = "camera health"
+
+    def __init__(self, source, serial: SerialSink | None, logger):
+        self.source, self.serial, self.log = source, serial, logger
+        self.degraded = False
+
+    def _set(self, degraded: bool) -> None:
+        if degraded == self.degraded:
+            return
+        self.degraded = degraded
+        if degraded:
+            self.log.warning("camera lost (%s); reconnecting", getattr(self.source, "last_error", None) or "no frames")
+        else:
+            self.log.info("camera back (%s)", self.source.report() if hasattr(self.source, "report") else "")
+        if self.serial is not None:
+            from firmware_bridge import protocol as P
+
+            self.serial.streamer.set_state(P.LinkState.DEGRADED if degraded else P.LinkState.RUNNING,
+                                           int(P.ErrorFlag.CAMERA) if degraded else 0)
+
+    def tick(self) -> None:
+        self._set(getattr(self.source, "state", "streaming") == "reconnecting")
+
+    def frame(self, rec) -> None:
+        self._set(False)
 
 
 def run_main(argv: list[str]) -> int:
@@ -219,12 +253,14 @@ def run_main(argv: list[str]) -> int:
         print(f"{prog}: {e}", file=sys.stderr)
         return int(ExitCode.REFUSED)
     stop = StopFlag().install()
-    source = open_oak(prog, st["camera.width"], st["camera.height"], st["camera.fps"])
+    source = open_oak(prog, st["camera.width"], st["camera.height"], st["camera.fps"], st["camera.device"],
+                      st["camera.reconnect"], st["camera.ir_dots"])
     if source is None:
         outputs.close()
         return int(ExitCode.NO_FRAMES)
     from edge.sources.oak import OakError
 
+    outputs.sinks.append(CameraHealth(source, outputs.serial, log))
     estimator = Estimator(bundles, cfg)
     try:
         with source:
@@ -235,4 +271,6 @@ def run_main(argv: list[str]) -> int:
         notify("STOPPING=1")
         outputs.close()
         return int(ExitCode.NO_FRAMES)
+    if hasattr(source, "report"):
+        log.info("camera: %s", source.report())
     return finish(prog, outputs, outcome, st["run.max_failed"])

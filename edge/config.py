@@ -57,6 +57,8 @@ SPEC: dict[str, Setting] = {
     "camera.width": Setting("int", 640, _range(64, 4096), "colour width, px"),
     "camera.height": Setting("int", 480, _range(64, 4096), "colour height, px"),
     "camera.fps": Setting("float", 30.0, _range(1, 120), "camera frame rate"),
+    "camera.reconnect": Setting("bool", True, None, "reopen the camera with backoff when it goes away"),
+    "camera.ir_dots": Setting("float", 0.5, _range(0, 1), "IR dot projector intensity on OAK-D Pro (0 = off)"),
     "serial.port": Setting("str", "", None, "serial port to the controller ('' = none), e.g. /dev/ttyACM0"),
     "serial.baudrate": Setting("int", 115200, _range(1200, 12_000_000), "line rate"),
     "serial.rate_hz": Setting("float", 0.0, _range(0, 10000), "max POSE/STATUS messages per second (0 = no cap)"),

@@ -1,10 +1,11 @@
 """`rcvpose-export new-object`: mesh -> verified INT8 bundle, end to end.
 
 Steps (each also a subcommand, all resumable through the work folder):
-  1. object    object.json + model_points.npy from the mesh (keypoints: the
-               documented 3 corners of the x2 bounding box)
+  1. object    object.json + model_points.npy from the mesh (keypoints: 3
+               corners of the bounding box scaled x0.5 about its centre)
   2. samples   render the training frames into WORK/cache (skipped if there)
-  3. train     one network per keypoint (default) or one shared backbone
+  3. train     one shared backbone (default) or one network per keypoint, for
+               what is left of --minutes (the first epoch sizes the schedule)
   4. onnx      opset 17, parity vs torch
   5. quantize  U8S8 static QDQ + accuracy gate (fp32 kept where it fails)
   6. bundle    manifest + ONNX + model points into --out, verified
@@ -14,7 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
+
+EXPORT_RESERVE_MIN = 2.0  # ONNX export, INT8 calibration + gate, bundle check
 
 
 def main(argv: list[str]) -> int:
@@ -29,14 +33,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
     p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
     p.add_argument("--render-seed", type=int, default=0)
-    p.add_argument("--poses", choices=("uniform", "resting"), default="uniform",
+    p.add_argument("--poses", choices=("uniform", "resting"), default="resting",
                    help="training orientations: uniform, or resting on a table seen from above")
     p.add_argument("--keypoints", choices=("corners", "mirror-plane"), default="corners",
                    help="x2 bbox corners, or those corners moved onto the mesh's mirror plane if it has one")
-    p.add_argument("--keypoint-scale", type=float, default=2.0,
-                   help="box scale of the keypoint corners (2: outside the surface, the design default; "
-                        "smaller is more robust to radius errors, see export.workdir.define_object)")
-    add_train_args(p)
+    p.add_argument("--keypoint-scale", type=float, default=0.5,
+                   help="box scale of the keypoint corners (the paper's 2 puts them outside the surface; 0.5 "
+                        "tolerates radius errors far better, see export.workdir.define_object)")
+    add_train_args(p, new_object=True)
     a = p.parse_args(argv)
     work = Path(a.work or Path("work_dirs") / a.name)
     t0 = time.time()
@@ -58,10 +62,17 @@ def main(argv: list[str]) -> int:
 
         render_cache(work, a.frames - have, seed=a.render_seed, start=have, poses=a.poses)
 
-    from export.train import train_all
+    from export.train import network_plan, train_all
 
     cfg, net = config_from_args(a)
-    print(f"[3/6] train {a.layout} networks, {cfg.epochs} epochs")
+    if a.minutes > 0 and not a.epochs:
+        left = a.minutes - (time.time() - t0) / 60 - EXPORT_RESERVE_MIN
+        cfg = replace(cfg, minutes=max(1.0, left) / len(network_plan(a.layout)))
+        print(f"[3/6] train {a.layout} networks, {cfg.minutes:.1f} min each (budget {a.minutes:g} min, "
+              f"{(time.time() - t0) / 60:.1f} spent, {EXPORT_RESERVE_MIN:g} kept for export)")
+    else:
+        cfg = replace(cfg, minutes=0.0)
+        print(f"[3/6] train {a.layout} networks, {cfg.epochs} epochs")
     for s in train_all(work, a.layout, cfg, **net):
         print(f"      {s['name']}: {s['minutes_per_epoch']} min/epoch, final {json.dumps(s['final'])}")
 
@@ -86,5 +97,5 @@ def main(argv: list[str]) -> int:
     print(f"[6/6] bundle -> {a.out}")
     write_bundle(work, a.out)
     print(load_bundle(a.out).summary())
-    print(f"done in {(time.time() - t0) / 60:.1f} min")
+    print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))
     return 0

@@ -43,11 +43,40 @@ class TrainConfig:
     threads: int = 1  # 2 threads ran 4-5x slower than 1 on this shared 2-core host
     augment: bool = True
     init_from: str = ""  # weights to start from (a last.pt or model.pt of the same architecture), not a resume
+    # bf16 autocast + channels_last: 1.84x faster per step than fp32 on this CPU class (AMX-BF16)
+    precision: str = "auto"  # "fp32" | "bf16" | "auto" (bf16 where the CPU or GPU has native bf16)
+    channels_last: bool = True
+    minutes: float = 0.0  # > 0: a time budget; the first epoch's time sizes the number of epochs
 
     def decay_epochs(self) -> list[int]:
         if self.lr_decay_epochs:
             return [int(e) for e in self.lr_decay_epochs]
         return [max(1, int(self.epochs * 0.7)), max(2, int(self.epochs * 0.9))]
+
+
+def epochs_for_budget(minutes: float, epoch_s: float, done: int = 1) -> int:
+    """Total epochs that fit a budget of `minutes` when one epoch takes epoch_s seconds (>= done)."""
+    return max(done, int(minutes * 60.0 / max(epoch_s, 1e-3)))
+
+
+def use_bf16(precision: str, device) -> bool:
+    """bf16 autocast for precision 'bf16', or 'auto' on hardware with native bf16 (AVX512-BF16 / AMX, or a
+    CUDA GPU that supports it); fp32 elsewhere, where emulated bf16 is slower than fp32."""
+    import torch
+
+    if precision not in ("auto", "fp32", "bf16"):
+        raise ValueError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    if precision != "auto":
+        return precision == "bf16"
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    cpu = getattr(torch, "cpu", None)
+    return bool(getattr(cpu, "_is_avx512_bf16_supported", lambda: False)()
+                or getattr(cpu, "_is_amx_tile_supported", lambda: False)())
+
+
+def format_minutes(seconds: float) -> str:
+    return f"{int(seconds // 60)}:{int(seconds % 60):02d}"
 
 
 def auto_crop(mask: np.ndarray, quantile: float = 0.95, margin: float = 1.4, multiple: int = 32,
@@ -179,10 +208,14 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     kps = np.asarray(keypoints, np.float64)[list(keypoint_ids)]
     torch.manual_seed(cfg.seed)
     net = RCVPoseNet(net_config).to(device)
+    fmt = torch.channels_last if cfg.channels_last else torch.contiguous_format
+    net = net.to(memory_format=fmt)
+    bf16 = use_bf16(cfg.precision, device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, cfg.decay_epochs(), cfg.gamma)
     history: list[dict] = []
     start = 0
+    planned = False  # budgeted runs: whether the number of epochs is fixed yet
     ck = out / "last.pt"
     if ck.exists():
         state = torch.load(ck, map_location=device, weights_only=True)
@@ -198,6 +231,10 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         if "keypoints" in state and not np.allclose(np.asarray(state["keypoints"]), kps):
             raise ValueError(f"{ck} was trained for other keypoints; remove it or use another work dir")
         start, history = int(state["epoch"]), json.loads(state["history"])
+        if cfg.minutes > 0 and state.get("planned_epochs"):  # a budgeted run keeps the plan it made
+            cfg = _planned(cfg, int(state["planned_epochs"]))
+            sched.milestones = Counter(cfg.decay_epochs())
+            planned = True
         if progress:
             print(f"resuming {out.name} after epoch {start}/{cfg.epochs}")
 
@@ -208,12 +245,16 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
     cfg = resolve_sizes(cfg, cache.mask[train_idx[:: max(1, len(train_idx) // 500)]])
     if progress and start == 0:
-        print(f"{out.name}: crops {cfg.crop} px, batch {cfg.batch}")
+        print(f"{out.name}: crops {cfg.crop} px, batch {cfg.batch}, {'bf16 autocast' if bf16 else 'fp32'}"
+              f"{', channels_last' if cfg.channels_last else ''}"
+              f"{f', budget {cfg.minutes:g} min' if cfg.minutes > 0 else ''}")
     sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
     if start == 0:
         init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]), pretrained=bool(cfg.init_from))
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
-    for epoch in range(start, cfg.epochs):
+    t_run = time.time()
+    epoch = start
+    while epoch < cfg.epochs or (cfg.minutes > 0 and not planned):
         rng = np.random.default_rng([cfg.seed, epoch])
         torch.manual_seed(cfg.seed * 1000 + epoch)
         order = rng.permutation(np.repeat(train_idx, cfg.crops_per_frame))
@@ -224,8 +265,11 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         for s in bar:
             img, mask, rad, valid = (torch.from_numpy(a).to(device) for a in
                                      sampler.batch(order[s * cfg.batch:(s + 1) * cfg.batch], rng))
-            logit, pred = net.forward_logits(img)
-            loss, parts = rcvpose_loss(logit, pred, mask, rad, valid, cfg.radius_weight, cfg.seg_loss)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                logit, pred = net.forward_logits(img.contiguous(memory_format=fmt))
+            # the loss in fp32: bf16 has 8 bits of mantissa, too few for the mm-level radius error
+            loss, parts = rcvpose_loss(logit.float(), pred.float(), mask, rad, valid, cfg.radius_weight,
+                                       cfg.seg_loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -241,14 +285,23 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
                "lr": float(opt.param_groups[0]["lr"]), **{k: v / steps for k, v in sums.items()},
                **{f"val_{k}": v for k, v in val.items()}}
         history.append(rec)
+        if cfg.minutes > 0 and not planned:  # the first epoch (with validation) sizes the rest of the budget
+            cfg = _planned(cfg, start + epochs_for_budget(cfg.minutes, time.time() - t_run))
+            planned = True
+            from collections import Counter
+
+            sched.milestones = Counter(cfg.decay_epochs())
         with open(out / "log.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         if progress:
-            print(json.dumps(rec), flush=True)
+            left = (time.time() - t_run) / (epoch + 1 - start) * (cfg.epochs - epoch - 1)
+            print(json.dumps(rec), f"ETA {format_minutes(left)} ({epoch + 1}/{cfg.epochs})", flush=True)
         torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
                     "epoch": epoch + 1, "history": json.dumps(history), "net_config": net_config.to_dict(),
-                    "keypoint_ids": list(keypoint_ids), "keypoints": kps.tolist()}, out / "last.pt.tmp")
+                    "keypoint_ids": list(keypoint_ids), "keypoints": kps.tolist(),
+                    "planned_epochs": cfg.epochs}, out / "last.pt.tmp")
         (out / "last.pt.tmp").replace(ck)  # atomic: an interruption never leaves a torn checkpoint
+        epoch += 1
 
     torch.save(net.state_dict(), out / "model.pt")
     last = history[-1] if history else {}
@@ -260,6 +313,12 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
                                                    "val_mask_iou")}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _planned(cfg: TrainConfig, epochs: int) -> TrainConfig:
+    from dataclasses import replace
+
+    return replace(cfg, epochs=epochs)
 
 
 def load_weights(net, path: str | Path, net_config, device) -> None:
@@ -301,15 +360,29 @@ def network_plan(layout: str) -> list[tuple[str, list[int]]]:
     raise ValueError(f"layout must be per_keypoint or shared, got {layout!r}")
 
 
-def add_train_args(p: argparse.ArgumentParser) -> None:
+# What `new-object` trains by default: the recipe of the demo bundle (shared backbone, Adam at 1e-3,
+# crops sized to the object), measured in sim_inputs/duck/bundle/README.md; `train` keeps the paper's.
+NEW_OBJECT_DEFAULTS = {"layout": "shared", "lr": 1e-3, "minutes": 30.0}
+
+
+def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None:
+    """The training flags; new_object: new-object's defaults, and --minutes is the whole command's budget."""
     g = p.add_mutually_exclusive_group()
     g.add_argument("--per-keypoint", dest="layout", action="store_const", const="per_keypoint",
-                   help="one network per keypoint (the paper; default)")
+                   help="one network per keypoint (the paper)")
     g.add_argument("--shared", dest="layout", action="store_const", const="shared",
                    help="one shared backbone with a radius head per keypoint (3x cheaper)")
-    p.set_defaults(layout="per_keypoint")
-    d = TrainConfig()
-    p.add_argument("--epochs", type=int, default=d.epochs)
+    d = TrainConfig(lr=NEW_OBJECT_DEFAULTS["lr"]) if new_object else TrainConfig()
+    p.set_defaults(layout=NEW_OBJECT_DEFAULTS["layout"] if new_object else "per_keypoint")
+    p.add_argument("--minutes", type=float, default=NEW_OBJECT_DEFAULTS["minutes"] if new_object else d.minutes,
+                   help="wall-clock budget of the whole command (render, train, export), minutes"
+                   if new_object else "training time budget per network; the first epoch sizes the epochs "
+                   "(0: use --epochs)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
+                   help="bf16 autocast where the hardware has native bf16 (auto), or force one")
+    p.add_argument("--no-channels-last", dest="channels_last", action="store_false")
+    p.add_argument("--epochs", type=int, default=0 if new_object else d.epochs,
+                   help="epochs (new-object: 0 = as many as --minutes allows)" if new_object else None)
     p.add_argument("--batch", type=int, default=d.batch, help="crops per step (0: auto, same pixels per step)")
     p.add_argument("--crop", type=int, default=d.crop,
                    help="training crop size, px at the network scale (0: auto, from the object's size)")
@@ -327,9 +400,10 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(a) -> tuple[TrainConfig, dict]:
-    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, crop=a.crop, lr=a.lr, lr_decay_epochs=list(a.lr_decay),
+    cfg = TrainConfig(epochs=a.epochs or TrainConfig.epochs, batch=a.batch, crop=a.crop, lr=a.lr, lr_decay_epochs=list(a.lr_decay),
                       crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads, seg_loss=a.seg_loss,
-                      init_from=a.init_from, val_fraction=a.val_fraction)
+                      init_from=a.init_from, val_fraction=a.val_fraction, minutes=a.minutes,
+                      precision=a.precision, channels_last=a.channels_last)
     return cfg, {"depth": a.depth, "width": a.width}
 
 

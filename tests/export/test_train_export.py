@@ -9,7 +9,7 @@ from export.dataset import load_cache  # noqa: E402
 from export.losses import radius_l1, rcvpose_loss, seg_l1  # noqa: E402
 from export.network import NetworkConfig  # noqa: E402
 from export.onnx_export import ParityError, export_checked, ort_forward, ort_session, parity  # noqa: E402
-from export.train import TrainConfig, load_network, train_network  # noqa: E402
+from export.train import TrainConfig, epochs_for_budget, load_network, train_network, use_bf16  # noqa: E402
 
 
 def test_losses_are_l1():
@@ -63,6 +63,38 @@ def test_seeded_training_is_repeatable(work):
     a = train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, work / "nets" / "a", progress=False)
     b = train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, work / "nets" / "b", progress=False)
     assert a["final"]["loss"] == pytest.approx(b["final"]["loss"], rel=1e-4)
+
+
+def test_a_budget_sizes_the_epochs_from_the_first_one():
+    assert epochs_for_budget(10, 30.0) == 20  # 10 min of 30 s epochs
+    assert epochs_for_budget(0.01, 30.0) == 1  # always at least the epoch that measured it
+
+
+def test_budgeted_training_keeps_its_plan_on_resume(work):
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.06, 0.0, 0.0]])
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, lr=1e-3, val_fraction=0.125, minutes=0.05)
+    out = work / "nets" / "budget"
+    s = train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, out, progress=False)
+    planned = torch.load(out / "last.pt", weights_only=True)["planned_epochs"]
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert s["epochs"] == planned == len(log) >= 1
+    took = sum(r["seconds"] for r in log) / 60
+    assert took <= 0.05 + log[0]["seconds"] / 60  # within the budget, give or take the epoch that sized it
+    train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, out, progress=False)  # rerun: done
+    assert len((out / "log.jsonl").read_text().splitlines()) == planned
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_training_in_fp32_and_bf16(work, precision):
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.06, 0.0, 0.0]])
+    cfg = TrainConfig(epochs=2, batch=4, crop=32, lr=3e-3, val_fraction=0.125, precision=precision)
+    s = train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, work / "nets" / precision, progress=False)
+    assert np.isfinite(s["final"]["loss"]) and s["final"]["val_radius_l1"] < 10
+    assert use_bf16("fp32", torch.device("cpu")) is False and use_bf16("bf16", torch.device("cpu")) is True
+    with pytest.raises(ValueError, match="precision"):
+        use_bf16("fp16", torch.device("cpu"))
 
 
 @pytest.mark.slow
