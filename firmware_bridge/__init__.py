@@ -7,7 +7,8 @@
     s.submit(pose_from_rt(obj_id, R, t, Status.OK, confidence, frame_seq, capture_ts_us, latency_us))
     s.stats(); s.close()
 
-Wire format: PROTOCOL.md. Controller side: c/rcvlink.h, c/pose_decoder.
+Wire format: PROTOCOL.md (version 2: POSE says its frame, TargetFrame CAMERA or BASE).
+Controller side: c/rcvlink.h, c/pose_decoder.
 """
 import os
 
@@ -16,10 +17,10 @@ os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
 from .protocol import (Decoder, Heartbeat, LinkState, ErrorFlag, MsgType, ObjectStatus, Ping, Pong, Pose,  # noqa: E402
-                       SelectObjects, SetRate, Status, decode, encode)
+                       SelectObjects, SetRate, Status, TargetFrame, decode, encode)
 from .streamer import PoseStreamer, monotonic_us  # noqa: E402
 from .transform import CameraToBase, TransformError, pose_from_rt  # noqa: E402
 
 __all__ = ["Decoder", "Heartbeat", "LinkState", "ErrorFlag", "MsgType", "ObjectStatus", "Ping", "Pong", "Pose",
-           "SelectObjects", "SetRate", "Status", "decode", "encode", "PoseStreamer", "monotonic_us",
+           "SelectObjects", "SetRate", "Status", "TargetFrame", "decode", "encode", "PoseStreamer", "monotonic_us",
            "CameraToBase", "TransformError", "pose_from_rt"]

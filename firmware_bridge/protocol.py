@@ -1,10 +1,13 @@
-"""The serial pose protocol, version 1: messages, encoder, streaming decoder.
+"""The serial pose protocol, version 2: messages, encoder, streaming decoder.
 
 See PROTOCOL.md beside this file for the byte layouts. A frame on the wire is
 
     0x00 | COBS(header(8) | payload | CRC-32C(header | payload), 4 bytes LE) | 0x00
 
-with every multi-byte field little-endian. A POSE frame is exactly 64 bytes.
+with every multi-byte field little-endian. A POSE frame is exactly 65 bytes
+(the longest frame). Version 2 added POSE.frame (TargetFrame: the frame t and q
+are in); this decoder speaks version 2 only and counts any other version as
+``bad_version`` (PROTOCOL.md section 6 says what a version 1 receiver does).
 Every message dataclass carries the header fields ``seq`` (u16) and
 ``timestamp_us`` (u32, the sender's microsecond clock modulo 2**32) last.
 """
@@ -21,12 +24,12 @@ import numpy as np
 from .cobs import CobsError, cobs_decode, cobs_encode
 from .crc import crc32c
 
-VERSION = 1
+VERSION = 2  # header byte 0; v1 (no POSE.frame) is refused as bad_version
 HEADER_SIZE = 8
 CRC_SIZE = 4
-MAX_BODY = 61            # header + payload + CRC
+MAX_BODY = 62            # header + payload + CRC (POSE: 8 + 50 + 4)
 MAX_ENCODED = MAX_BODY + 1   # COBS adds one byte below 254
-MAX_FRAME = MAX_ENCODED + 2  # with both 0x00 delimiters: 64 bytes
+MAX_FRAME = MAX_ENCODED + 2  # with both 0x00 delimiters: 65 bytes
 MAX_SELECTED_OBJECTS = 24
 MIN_SENT_OBJ_ID = 1  # BOP object ids start at 1; the host never sends obj_id 0 (receivers accept any u16)
 # Receivers reject | |q|^2 - 1 | above this; 0.002 rounded to binary32 (0x3B03126F), as the C side has it.
@@ -55,6 +58,17 @@ class Status(enum.IntEnum):
     NOT_FOUND = 1
     LOW_CONFIDENCE = 2
     ERROR = 3
+
+
+class TargetFrame(enum.IntEnum):
+    """POSE.frame: the coordinate frame of t and q (like MAVLink's MAV_FRAME).
+
+    Values 2..255 are reserved; receivers refuse a POSE with a frame they do
+    not know (bad_value), so a pose is never used in the wrong frame.
+    """
+
+    CAMERA = 0  # the camera's optical frame (OpenCV axes: x right, y down, z forward)
+    BASE = 1  # the robot base frame (the host applied its camera-to-base transform)
 
 
 class LinkState(enum.IntEnum):
@@ -124,6 +138,7 @@ class Pose:
     latency_us: capture -> pose ready, microseconds (u32).
     t: translation (x, y, z) in metres, float32.
     q: rotation as a unit quaternion (w, x, y, z), float32.
+    frame: TargetFrame of t and q (u8): CAMERA, or BASE once camera_to_base was applied.
     x_target = R(q) x_model + t.
     """
 
@@ -135,11 +150,12 @@ class Pose:
     latency_us: int = 0
     t: tuple[float, float, float] = (0.0, 0.0, 0.0)
     q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    frame: TargetFrame = TargetFrame.CAMERA
     seq: int = 0
     timestamp_us: int = 0
 
     TYPE: ClassVar[MsgType] = MsgType.POSE
-    FORMAT: ClassVar[str] = "<HBHIQI3f4f"
+    FORMAT: ClassVar[str] = "<HBHIQI3f4fB"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t", _floats(self.t, 3, "t"))
@@ -223,7 +239,7 @@ PAYLOAD_SIZES: dict[MsgType, int] = {
 
 
 def frame_size(mtype: MsgType) -> int:
-    """Wire bytes of a fixed-size message: 2 delimiters + 1 COBS byte + header + payload + CRC (POSE: 64)."""
+    """Wire bytes of a fixed-size message: 2 delimiters + 1 COBS byte + header + payload + CRC (POSE: 65)."""
     return 3 + HEADER_SIZE + PAYLOAD_SIZES[MsgType(mtype)] + CRC_SIZE
 
 
@@ -295,6 +311,8 @@ def validate(msg: Message, sender: bool = True) -> None:
         _check_uint("capture_ts_us", msg.capture_ts_us, 64)
     if isinstance(msg, Pose):
         _check_uint("latency_us", msg.latency_us, 32)
+        if isinstance(msg.frame, bool) or int(msg.frame) not in TargetFrame._value2member_map_:
+            raise ValueError(f"frame={msg.frame!r} is not a TargetFrame (CAMERA=0, BASE=1)")
         for name, vec in (("t", msg.t), ("q", msg.q)):
             for i, v in enumerate(vec):
                 _check_float32(f"{name}[{i}]", v)
@@ -331,7 +349,7 @@ def validate(msg: Message, sender: bool = True) -> None:
 def _payload(msg: Message) -> bytes:
     if isinstance(msg, Pose):
         return struct.pack(Pose.FORMAT, msg.obj_id, int(msg.status), confidence_to_wire(msg.confidence),
-                           msg.frame_seq, msg.capture_ts_us, msg.latency_us, *msg.t, *msg.q)
+                           msg.frame_seq, msg.capture_ts_us, msg.latency_us, *msg.t, *msg.q, int(msg.frame))
     if isinstance(msg, ObjectStatus):
         return struct.pack(ObjectStatus.FORMAT, msg.obj_id, int(msg.status),
                            confidence_to_wire(msg.confidence), msg.frame_seq, msg.capture_ts_us)
@@ -393,7 +411,7 @@ def decode_body(body: bytes) -> Message:
         raise DecodeError("bad_crc", f"CRC 0x{crc_rx:08X} != computed 0x{crc:08X}")
     version, mtype, seq, ts = _HEADER.unpack_from(body, 0)
     if version != VERSION:
-        raise DecodeError("bad_version", f"version {version}, this decoder speaks {VERSION}")
+        raise DecodeError("bad_version", f"version {version}, this decoder speaks {VERSION} only")
     if mtype not in MsgType._value2member_map_:
         raise DecodeError("bad_type", f"unknown message type 0x{mtype:02X}")
     mtype = MsgType(mtype)
@@ -420,7 +438,7 @@ def decode_body(body: bytes) -> Message:
 def _build(mtype: MsgType, v: tuple, seq: int, ts: int) -> Message:
     if mtype == MsgType.POSE:
         return Pose(v[0], Status(v[1]), confidence_from_wire(v[2]), v[3], v[4], v[5], v[6:9], v[9:13],
-                    seq=seq, timestamp_us=ts)
+                    TargetFrame(v[13]), seq=seq, timestamp_us=ts)
     if mtype == MsgType.STATUS:
         return ObjectStatus(v[0], Status(v[1]), confidence_from_wire(v[2]), v[3], v[4], seq=seq, timestamp_us=ts)
     if mtype == MsgType.HEARTBEAT:

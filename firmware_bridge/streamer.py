@@ -15,6 +15,16 @@ At most PONG_LINE_SHARE of the line's bytes go to PONGs,
 
 with bursts of PONG_BURST; the other PINGs are counted (``pings_unanswered``).
 
+Every POSE carries its frame (protocol v2, POSE.frame): BASE when the
+streamer has camera_to_base (it moves the camera-frame poses it is given),
+else the pose's own frame (CAMERA from pose_from_rt).
+
+Capture-to-serial latency: for every POSE/STATUS written, the host monotonic
+time just after the port took its bytes minus its ``capture_ts_us``, kept in
+1 ms bins (LatencyHistogram, constant memory); stats() gives ``latency_ms``
+{"p50", "p95", "p99"} (None before the first one), ``latency_n`` and
+``latency_max_ms``.
+
     s = PoseStreamer("/dev/ttyACM0", baudrate=115200, rate_hz=30, heartbeat_hz=1.0,
                      queue_size=64, camera_to_base=None)
     s.start(); s.submit(pose); s.stats(); s.close()
@@ -58,7 +68,47 @@ STATS_COUNTERS = (
     "open_failures",     # failed open attempts
     "bytes_written",     # bytes written to the port, all frame types
     "frames_written",    # frames written to the port, all frame types
+    "latency_unknown",   # POSE/STATUS written with capture_ts_us 0 (unset) or later than the write
+                         # (not on the monotonic_us clock): left out of latency_ms
 )
+LATENCY_MAX_MS = 5000  # 1 ms bins for 0 .. 5 s; the last bin holds everything slower
+
+
+class LatencyHistogram:
+    """Latencies in 1 ms bins [k, k+1) ms for k < max_ms, and one bin for >= max_ms:
+    percentiles to 1 ms in constant memory (max_ms + 1 counters), however long a run lasts.
+
+    percentile(q) is the upper edge of the bin holding the q-th percentile (nearest
+    rank), so the true value is at most 1 ms below it; in the last bin it is the
+    largest latency seen (also an upper bound). Not thread-safe (the streamer locks).
+    """
+
+    def __init__(self, max_ms: int = LATENCY_MAX_MS):
+        if max_ms < 1:
+            raise ValueError(f"max_ms must be >= 1, got {max_ms}")
+        self.bins = np.zeros(max_ms + 1, np.int64)
+        self.n = 0
+        self.max_us = 0
+
+    def add_us(self, latency_us: int) -> None:
+        """Count one latency (µs, >= 0)."""
+        self.bins[min(int(latency_us) // 1000, len(self.bins) - 1)] += 1
+        self.n += 1
+        self.max_us = max(self.max_us, int(latency_us))
+
+    def percentile(self, q: float) -> float | None:
+        """q in (0, 100]: ms (see the class docstring); None when empty."""
+        if not self.n:
+            return None
+        rank = max(1, math.ceil(q / 100.0 * self.n))  # nearest rank, 1-based
+        k = int(np.searchsorted(np.cumsum(self.bins), rank))
+        if k >= len(self.bins) - 1:
+            return self.max_us / 1000.0
+        return float(k + 1)
+
+    def as_dict(self) -> dict | None:
+        """{"p50", "p95", "p99"} in ms, or None when nothing was counted."""
+        return {f"p{q}": self.percentile(q) for q in (50, 95, 99)} if self.n else None
 
 
 def pong_rate_hz(baudrate: int) -> float:
@@ -80,7 +130,7 @@ class PoseStreamer:
 
     Args:
         port: serial device path or pyserial URL (e.g. /dev/ttyACM0, a pty path).
-        baudrate: line rate; a POSE frame is 64 bytes, 180 frames/s at 115200 8N1.
+        baudrate: line rate; a POSE frame is 65 bytes, 177 frames/s at 115200 8N1.
         rate_hz: max POSE+STATUS messages per second (None or 0: unlimited).
             The controller may change it with SET_RATE (0 there pauses).
         heartbeat_hz: HEARTBEAT rate (0 disables heartbeats).
@@ -149,6 +199,7 @@ class PoseStreamer:
         self._rx_bad_seen = 0
         self._sent_since_hb = 0
         self._last_hb_time = time.monotonic()
+        self._latency = LatencyHistogram()
 
     # ------------------------------------------------------------ producer side
     def start(self) -> "PoseStreamer":
@@ -160,19 +211,29 @@ class PoseStreamer:
         return self
 
     def submit(self, msg: P.Pose | P.ObjectStatus) -> bool:
-        """Queue a Pose (camera frame; transformed to the base frame if configured) or ObjectStatus.
+        """Queue a Pose or ObjectStatus.
 
+        With camera_to_base, a Pose must be in the camera frame (frame CAMERA);
+        it goes out in the base frame, frame BASE (NOT_FOUND/ERROR poses keep
+        t = 0, q = 1 and are marked BASE too). Without it, a Pose goes out in the
+        frame it says (CAMERA by default).
         Never blocks. Returns False when the object is not selected by the
         controller (discarded). Raises ValueError for a message that cannot be
-        encoded (bad field), TypeError for another type, RuntimeError after close().
+        encoded (bad field) or a BASE pose given to a streamer with camera_to_base,
+        TypeError for another type, RuntimeError after close().
         """
         if not isinstance(msg, (P.Pose, P.ObjectStatus)):
             raise TypeError(f"submit takes Pose or ObjectStatus, got {type(msg).__name__}")
         if self._stop.is_set():
             raise RuntimeError("PoseStreamer is closed")
-        if (isinstance(msg, P.Pose) and self.camera_to_base is not None
-                and msg.status in (P.Status.OK, P.Status.LOW_CONFIDENCE)):  # no pose otherwise: t, q stay 0, 1
-            msg = self.camera_to_base.apply(msg)
+        if isinstance(msg, P.Pose) and self.camera_to_base is not None:
+            if isinstance(msg.frame, bool) or msg.frame != P.TargetFrame.CAMERA:
+                raise ValueError(f"frame={msg.frame!r}: this streamer applies camera_to_base, so it takes "
+                                 f"camera-frame poses (frame CAMERA) only")
+            if msg.status in (P.Status.OK, P.Status.LOW_CONFIDENCE):
+                msg = self.camera_to_base.apply(msg)
+            else:  # no pose: t, q stay 0, 1; the frame still says what the link's poses are in
+                msg = dataclasses.replace(msg, frame=P.TargetFrame.BASE)
         P.validate(msg)
         with self._lock:
             self._stats["submitted"] += 1
@@ -198,10 +259,17 @@ class PoseStreamer:
         ever_connected: the port was opened at least once (False: nothing ever reached it),
         connected: the port is open now, last_error: the last open/write error, naming
         the port (None if none), queue_len, rate_hz, paused, selected, pong_rate_hz,
-        rx: the decoder counters of what the controller sent.
+        rx: the decoder counters of what the controller sent,
+        latency_ms: capture -> written to the port over the POSE/STATUS written,
+        {"p50", "p95", "p99"} in ms (LatencyHistogram: upper bin edges, 1 ms bins),
+        None before the first; latency_n: how many it covers; latency_max_ms: the
+        largest (None before the first).
         """
         with self._lock:
+            lat = self._latency
             d = {k: self._stats.get(k, 0) for k in STATS_COUNTERS}
+            d.update(latency_ms=lat.as_dict(), latency_n=lat.n,
+                     latency_max_ms=lat.max_us / 1000.0 if lat.n else None)
             d.update(ever_connected=self._ever_connected, connected=self._connected, last_error=self._last_error,
                      queue_len=len(self._queue), rate_hz=self._rate_hz, paused=self._paused,
                      selected=sorted(self._selected), pong_rate_hz=self._pong_rate_hz,
@@ -240,6 +308,7 @@ class PoseStreamer:
         """Encode and write one message; count it (by type) only once the port took it."""
         frame = self._frame(msg)
         n = ser.write(frame)
+        written_us = monotonic_us()  # the port took the bytes
         with self._lock:
             self._stats["bytes_written"] += n or len(frame)
             self._stats["frames_written"] += 1
@@ -247,6 +316,10 @@ class PoseStreamer:
                 self._stats["sent"] += 1
                 self._stats["poses_written"] += 1
                 self._sent_since_hb += 1
+                if 0 < msg.capture_ts_us <= written_us:
+                    self._latency.add_us(written_us - msg.capture_ts_us)
+                else:
+                    self._stats["latency_unknown"] += 1
             elif isinstance(msg, P.Pong):
                 self._stats["pongs"] += 1
             elif isinstance(msg, P.Heartbeat):

@@ -3,7 +3,8 @@
 Quaternions are (w, x, y, z), unit norm, w >= 0 (canonical sign). A pose
 maps model points into the camera: x_cam = R x_model + t. With the hand-eye
 transform T_base_cam (4x4), the pose in the robot base frame is
-R_base = R_bc R, t_base = R_bc t + t_bc.
+R_base = R_bc R, t_base = R_bc t + t_bc. A Pose says which one it is in
+(Pose.frame: TargetFrame.CAMERA from pose_from_rt, BASE after CameraToBase.apply).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .protocol import Pose, Status
+from .protocol import Pose, Status, TargetFrame
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| entry and |det R - 1| accepted
 # |t_bc| above this is not a camera on or beside a robot: most likely millimetres
@@ -99,11 +100,13 @@ def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
 
 def pose_from_rt(obj_id: int, R: np.ndarray, t: Sequence[float], status: Status = Status.OK,
                  confidence: float = 1.0, frame_seq: int = 0, capture_ts_us: int = 0,
-                 latency_us: int = 0) -> Pose:
+                 latency_us: int = 0, frame: TargetFrame = TargetFrame.CAMERA) -> Pose:
     """Build a Pose from a model-to-camera R (3,3) and t (3,) metres.
 
     R is checked (orthonormal, det +1, within ROTATION_TOLERANCE) and turned
     into a unit quaternion with quat_from_matrix; raises TransformError.
+    frame: the frame R, t are in (default CAMERA; a PoseStreamer with
+    camera_to_base moves CAMERA poses to BASE itself).
     """
     R = check_rotation(R)
     t = np.asarray(t, dtype=np.float64).reshape(-1)
@@ -111,7 +114,7 @@ def pose_from_rt(obj_id: int, R: np.ndarray, t: Sequence[float], status: Status 
         raise TransformError(f"t must be 3 finite values, got {t}")
     return Pose(obj_id=int(obj_id), status=Status(status), confidence=float(confidence),
                 frame_seq=int(frame_seq), capture_ts_us=int(capture_ts_us), latency_us=int(latency_us),
-                t=tuple(t), q=tuple(quat_from_matrix(R)))
+                t=tuple(t), q=tuple(quat_from_matrix(R)), frame=TargetFrame(frame))
 
 
 def _one_line(exc: BaseException) -> str:
@@ -204,11 +207,17 @@ class CameraToBase:
         return T
 
     def apply(self, pose: Pose) -> Pose:
-        """The pose in the base frame: q_base = q_bc * q, t_base = R_bc t + t_bc."""
+        """The pose in the base frame: q_base = q_bc * q, t_base = R_bc t + t_bc, frame BASE.
+
+        Raises TransformError for a pose not in the camera frame (applying twice).
+        """
+        if pose.frame != TargetFrame.CAMERA:
+            raise TransformError(f"obj {pose.obj_id}: pose is in frame {getattr(pose.frame, 'name', pose.frame)}, not CAMERA: "
+                                 f"camera_to_base applies to camera-frame poses only (not twice)")
         t = self.R @ np.asarray(pose.t) + self.t
         q = quat_multiply(self.q, pose.q)
         q /= np.linalg.norm(q)
         if q[0] < 0:
             q = -q
         return Pose(pose.obj_id, pose.status, pose.confidence, pose.frame_seq, pose.capture_ts_us,
-                    pose.latency_us, tuple(t), tuple(q), seq=pose.seq, timestamp_us=pose.timestamp_us)
+                    pose.latency_us, tuple(t), tuple(q), TargetFrame.BASE, seq=pose.seq, timestamp_us=pose.timestamp_us)

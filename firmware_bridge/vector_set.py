@@ -6,9 +6,14 @@ streams.json   byte streams (frames, garbage, damage) with the seqs and counters
 quat_edge.json POSE frames whose |q|^2 - 1 sits at the tolerance edge, accepted or not
                by the binary32 rule of PROTOCOL.md section 4 (where a double or
                reordered computation would decide otherwise)
+v1_messages.json  the version 1 messages.json, frozen (never rebuilt): real v1 frames,
+               which every version 2 receiver refuses as bad_version
 
 The JSON files are the reference; `python -m firmware_bridge.vector_set --write`
-rebuilds them from the definitions below (only on a deliberate protocol change).
+rebuilds the first four from the definitions below (only on a deliberate protocol
+change). Each messages.json vector also records ``v1_decoder``: the counter a
+version 1 receiver puts it in (PROTOCOL.md section 6; checked against the frozen
+v1 parser in tests/firmware_bridge/v1).
 """
 from __future__ import annotations
 
@@ -23,6 +28,10 @@ from .cobs import cobs_encode
 from .crc import CRC32C_CHECK, crc32c
 
 VECTOR_DIR = Path(__file__).resolve().parent / "vectors"
+V = P.VERSION
+V1_MESSAGES = "v1_messages.json"  # frozen: protocol version 1's messages.json
+V1_MAX_ENCODED = 62  # version 1 receivers refuse a longer COBS block (bad_too_long) before its CRC
+V1_POSE_FORMAT = "<HBHIQI3f4f"  # version 1 POSE payload (49 bytes): no frame byte
 
 
 def f32(x: float) -> float:
@@ -44,6 +53,8 @@ def message_from_fields(d: dict) -> P.Message:
         d["status"] = P.Status(d["status"])
     if "state" in d and cls is P.Heartbeat:
         d["state"] = P.LinkState(d["state"])
+    if "frame" in d:
+        d["frame"] = P.TargetFrame(d["frame"])
     for k in ("t", "q", "obj_ids"):
         if k in d:
             d[k] = tuple(d[k])
@@ -69,18 +80,24 @@ def _quat(axis, angle_deg):
 def valid_messages() -> list[tuple[str, P.Message]]:
     """The canonical valid messages (floats already float32-exact)."""
     c = lambda q16: q16 / 65535.0  # noqa: E731 - confidences exact on the wire
-    S, L = P.Status, P.LinkState
+    S, L, F = P.Status, P.LinkState, P.TargetFrame
     return [
-        ("pose_identity", P.Pose(1, S.OK, 1.0, 0, 0, 0, (0.0, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0), seq=0, timestamp_us=0)),
+        ("pose_identity", P.Pose(1, S.OK, 1.0, 0, 0, 0, (0.0, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0), F.CAMERA,
+                                 seq=0, timestamp_us=0)),
         ("pose_typical", P.Pose(5, S.OK, c(58982), 1234, 98765432101, 41250,
                                 tuple(f32(v) for v in (0.0412, -0.0731, 0.6123)), _quat((0.3, -0.5, 0.8), 37.0),
-                                seq=513, timestamp_us=98765473351 & 0xFFFFFFFF)),
+                                F.CAMERA, seq=513, timestamp_us=98765473351 & 0xFFFFFFFF)),
+        ("pose_typical_base", P.Pose(5, S.OK, c(58982), 1234, 98765432101, 41250,
+                                     tuple(f32(v) for v in (0.4512, 0.1203, 0.0815)), _quat((0.3, -0.5, 0.8), 37.0),
+                                     F.BASE, seq=514, timestamp_us=98765473400 & 0xFFFFFFFF)),
         ("pose_near_180deg", P.Pose(21, S.LOW_CONFIDENCE, c(19660), 4294967295, 2**64 - 1, 4294967295,
-                                    (f32(-1.5), f32(2.25), f32(-0.001)), _quat((1.0, 1.0, 0.0), 179.9),
+                                    (f32(-1.5), f32(2.25), f32(-0.001)), _quat((1.0, 1.0, 0.0), 179.9), F.BASE,
                                     seq=65535, timestamp_us=4294967295)),
         ("pose_zero_bytes", P.Pose(256, S.OK, 0.0, 256, 2**32, 65536, (0.0, -0.0, 1.0), (0.0, 0.0, 1.0, 0.0),
-                                   seq=256, timestamp_us=65536)),
+                                   F.CAMERA, seq=256, timestamp_us=65536)),
         ("pose_not_found", P.Pose(3, S.NOT_FOUND, 0.0, 77, 1_000_000, 0, seq=2, timestamp_us=1_000_500)),
+        ("pose_not_found_base", P.Pose(3, S.NOT_FOUND, 0.0, 78, 1_033_333, 0, frame=F.BASE, seq=3,
+                                       timestamp_us=1_034_000)),
         ("status_not_found", P.ObjectStatus(3, S.NOT_FOUND, c(1234), 78, 1_033_333, seq=3, timestamp_us=1_034_000)),
         ("status_error", P.ObjectStatus(65535, S.ERROR, 0.0, 0, 0, seq=4, timestamp_us=5)),
         ("heartbeat_running", P.Heartbeat(L.RUNNING, 0, 30.0, f32(29.5), 0, seq=10, timestamp_us=2_000_000)),
@@ -98,8 +115,13 @@ def valid_messages() -> list[tuple[str, P.Message]]:
     ]
 
 
-def _pose_payload(obj_id=5, status=0, conf=65535, t=(0.0, 0.0, 0.5), q=(1.0, 0.0, 0.0, 0.0)) -> bytes:
-    return struct.pack(P.Pose.FORMAT, obj_id, status, conf, 1, 2, 3, *t, *q)
+def _pose_payload(obj_id=5, status=0, conf=65535, t=(0.0, 0.0, 0.5), q=(1.0, 0.0, 0.0, 0.0), frame=0) -> bytes:
+    return struct.pack(P.Pose.FORMAT, obj_id, status, conf, 1, 2, 3, *t, *q, frame)
+
+
+def _v1_pose_payload() -> bytes:
+    """A valid version 1 POSE payload (49 bytes, no frame)."""
+    return struct.pack(V1_POSE_FORMAT, 5, 0, 65535, 1, 2, 3, 0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0)
 
 
 def rejected_frames() -> list[tuple[str, bytes, str]]:
@@ -114,29 +136,36 @@ def rejected_frames() -> list[tuple[str, bytes, str]]:
     return [
         ("payload_bit_flip", _frame_from_body(bytes(flipped)), "bad_crc"),
         ("crc_bit_flip", _frame_from_body(bytes(bad_crc_field)), "bad_crc"),
-        ("crc_off_by_one_bit", _raw_frame(1, 0x10, 1, 2, struct.pack("<I", 7), crc_ok=False), "bad_crc"),
-        ("version_2", _raw_frame(2, 0x02, 1, 2, _pose_payload()), "bad_version"),
+        ("crc_off_by_one_bit", _raw_frame(V, 0x10, 1, 2, struct.pack("<I", 7), crc_ok=False), "bad_crc"),
+        ("version_1_pose", _raw_frame(1, 0x02, 1, 2, _v1_pose_payload()), "bad_version"),
+        ("version_1_ping", _raw_frame(1, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
+        ("version_1_with_v2_pose_layout", _raw_frame(1, 0x02, 1, 2, _pose_payload()), "bad_version"),
+        ("version_3", _raw_frame(3, 0x02, 1, 2, _pose_payload()), "bad_version"),
+        ("version_255", _raw_frame(255, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
         ("version_0", _raw_frame(0, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
-        ("unknown_type", _raw_frame(1, 0x7F, 1, 2, b"\x01\x02"), "bad_type"),
-        ("pose_short_payload", _raw_frame(1, 0x02, 1, 2, _pose_payload()[:-1]), "bad_length"),
-        ("ping_long_payload", _raw_frame(1, 0x10, 1, 2, struct.pack("<IB", 7, 0)), "bad_length"),
-        ("select_count_mismatch", _raw_frame(1, 0x12, 1, 2, struct.pack("<B2H", 3, 1, 2)), "bad_length"),
-        ("select_empty_payload", _raw_frame(1, 0x12, 1, 2, b""), "bad_length"),
-        ("body_11_bytes", _frame_from_body(b"\x01\x10\x00\x00\x00\x00\x00\x00\x01\x02\x03"), "bad_too_short"),
+        ("version_2_with_v1_pose_layout", _raw_frame(V, 0x02, 1, 2, _v1_pose_payload()), "bad_length"),
+        ("unknown_type", _raw_frame(V, 0x7F, 1, 2, b"\x01\x02"), "bad_type"),
+        ("pose_short_payload", _raw_frame(V, 0x02, 1, 2, _pose_payload()[:-1]), "bad_length"),
+        ("ping_long_payload", _raw_frame(V, 0x10, 1, 2, struct.pack("<IB", 7, 0)), "bad_length"),
+        ("select_count_mismatch", _raw_frame(V, 0x12, 1, 2, struct.pack("<B2H", 3, 1, 2)), "bad_length"),
+        ("select_empty_payload", _raw_frame(V, 0x12, 1, 2, b""), "bad_length"),
+        ("body_11_bytes", _frame_from_body(bytes([V]) + b"\x10\x00\x00\x00\x00\x00\x00\x01\x02\x03"), "bad_too_short"),
         ("single_byte", b"\x00\x05\x00", "bad_cobs"),
-        ("63_encoded_bytes", b"\x00" + b"\xff" * 63 + b"\x00", "bad_too_long"),
+        ("64_encoded_bytes", b"\x00" + b"\xff" * 64 + b"\x00", "bad_too_long"),
         ("truncated_pose", good[:-5] + b"\x00", "bad_cobs"),
-        ("pose_nan_t", _raw_frame(1, 0x02, 1, 2, _pose_payload(t=(nan, 0.0, 0.5))), "bad_value"),
-        ("pose_inf_q", _raw_frame(1, 0x02, 1, 2, _pose_payload(q=(float("inf"), 0.0, 0.0, 0.0))), "bad_value"),
-        ("pose_not_unit_q", _raw_frame(1, 0x02, 1, 2, _pose_payload(q=(0.9, 0.0, 0.0, 0.0))), "bad_value"),
-        ("pose_zero_q", _raw_frame(1, 0x02, 1, 2, _pose_payload(q=(0.0, 0.0, 0.0, 0.0))), "bad_value"),
-        ("pose_status_9", _raw_frame(1, 0x02, 1, 2, _pose_payload(status=9)), "bad_value"),
-        ("status_status_4", _raw_frame(1, 0x03, 1, 2, struct.pack(P.ObjectStatus.FORMAT, 1, 4, 0, 0, 0)), "bad_value"),
-        ("heartbeat_state_6", _raw_frame(1, 0x01, 1, 2, struct.pack(P.Heartbeat.FORMAT, 6, 0, 1.0, 1.0, 0)), "bad_value"),
-        ("heartbeat_negative_rate", _raw_frame(1, 0x01, 1, 2, struct.pack(P.Heartbeat.FORMAT, 1, 0, -1.0, 1.0, 0)), "bad_value"),
-        ("set_rate_negative", _raw_frame(1, 0x11, 1, 2, struct.pack("<f", -5.0)), "bad_value"),
-        ("set_rate_nan", _raw_frame(1, 0x11, 1, 2, struct.pack("<f", nan)), "bad_value"),
-        ("set_rate_inf", _raw_frame(1, 0x11, 1, 2, struct.pack("<f", float("inf"))), "bad_value"),
+        ("pose_nan_t", _raw_frame(V, 0x02, 1, 2, _pose_payload(t=(nan, 0.0, 0.5))), "bad_value"),
+        ("pose_inf_q", _raw_frame(V, 0x02, 1, 2, _pose_payload(q=(float("inf"), 0.0, 0.0, 0.0))), "bad_value"),
+        ("pose_not_unit_q", _raw_frame(V, 0x02, 1, 2, _pose_payload(q=(0.9, 0.0, 0.0, 0.0))), "bad_value"),
+        ("pose_zero_q", _raw_frame(V, 0x02, 1, 2, _pose_payload(q=(0.0, 0.0, 0.0, 0.0))), "bad_value"),
+        ("pose_status_9", _raw_frame(V, 0x02, 1, 2, _pose_payload(status=9)), "bad_value"),
+        ("pose_frame_2", _raw_frame(V, 0x02, 1, 2, _pose_payload(frame=2)), "bad_value"),
+        ("pose_frame_255", _raw_frame(V, 0x02, 1, 2, _pose_payload(frame=255)), "bad_value"),
+        ("status_status_4", _raw_frame(V, 0x03, 1, 2, struct.pack(P.ObjectStatus.FORMAT, 1, 4, 0, 0, 0)), "bad_value"),
+        ("heartbeat_state_6", _raw_frame(V, 0x01, 1, 2, struct.pack(P.Heartbeat.FORMAT, 6, 0, 1.0, 1.0, 0)), "bad_value"),
+        ("heartbeat_negative_rate", _raw_frame(V, 0x01, 1, 2, struct.pack(P.Heartbeat.FORMAT, 1, 0, -1.0, 1.0, 0)), "bad_value"),
+        ("set_rate_negative", _raw_frame(V, 0x11, 1, 2, struct.pack("<f", -5.0)), "bad_value"),
+        ("set_rate_nan", _raw_frame(V, 0x11, 1, 2, struct.pack("<f", nan)), "bad_value"),
+        ("set_rate_inf", _raw_frame(V, 0x11, 1, 2, struct.pack("<f", float("inf"))), "bad_value"),
     ]
 
 
@@ -214,7 +243,7 @@ def quat_edge_frames() -> list[dict]:
     out, count = [], {}
     for i, (kind, q, ok) in enumerate(quat_edge_cases()):
         n = count[kind] = count.get(kind, -1) + 1
-        frame = _raw_frame(1, 0x02, i, 0, struct.pack(P.Pose.FORMAT, 7, 0, 65535, i, 0, 0, 0.0, 0.0, 0.5, *q))
+        frame = _raw_frame(V, 0x02, i, 0, struct.pack(P.Pose.FORMAT, 7, 0, 65535, i, 0, 0, 0.0, 0.0, 0.5, *q, 0))
         out.append({"name": f"{kind}_{n}", "q": list(q), "norm2_error_f32": norm2_error_f32(q), "accepted": ok,
                     "reason": None if ok else "bad_value", "hex": frame.hex()})
     return out
@@ -241,12 +270,21 @@ def streams() -> list[dict]:
     add("long_garbage", m[3] + b"\x01" * 200 + m[4], [3, 4], bad_too_long=1)
     add("pose_then_truncated_then_pose", pose + pose[:40] + pose, [100, 100], bad_crc=1)
     add("empty_frames_only", b"\x00" * 10, [])
+    add("other_versions_between", m[0] + _raw_frame(1, 0x10, 1, 1000, struct.pack("<I", 1)) + m[2]
+        + _raw_frame(3, 0x10, 3, 3000, struct.pack("<I", 3)) + m[4], [0, 2, 4], bad_version=2)
     return out
 
 
+def v1_decoder_verdict(frame: bytes) -> str:
+    """The counter a version 1 receiver puts a version 2 frame in (PROTOCOL.md section 6):
+    bad_too_long when its COBS block is longer than v1's 62 bytes (a v2 POSE: 63), checked
+    before the CRC; otherwise the CRC passes and the version byte (2) is refused."""
+    return "bad_too_long" if len(frame.strip(b"\x00")) > V1_MAX_ENCODED else "bad_version"
+
+
 def build() -> dict[str, dict]:
-    messages = [{"name": n, "message": P.message_fields(msg), "hex": P.encode(msg).hex()}
-                for n, msg in valid_messages()]
+    messages = [{"name": n, "message": P.message_fields(msg), "hex": P.encode(msg).hex(),
+                 "v1_decoder": v1_decoder_verdict(P.encode(msg))} for n, msg in valid_messages()]
     rejected = [{"name": n, "hex": data.hex(), "reason": reason} for n, data, reason in rejected_frames()]
     header = {"protocol_version": P.VERSION,
               "crc": {"name": "CRC-32C", "check_input": "123456789", "check": f"0x{CRC32C_CHECK:08X}"}}

@@ -1,12 +1,17 @@
 /*
- * libFuzzer target for rcvlink.h (clang -fsanitize=fuzzer,address,undefined).
- * Input: data[0] picks the mode. Even: the rest is raw line bytes. Odd: the
- * rest is cut into chunks (a length byte, then header+payload bytes) that
- * get a correct CRC and COBS framing, so the fuzzer reaches the checks
- * behind the CRC (version, type, length, values). Either way every message
- * the parser accepts must pass the field rules, re-encode to at most
- * RCVL_MAX_FRAME bytes and decode again to the same bytes, and the counters
- * must add up.
+ * libFuzzer target for rcvlink.h (clang -fsanitize=fuzzer,address,undefined;
+ * `make fuzz`). Without clang, fuzz_replay.c runs it on files and on
+ * deterministic mutations of them (any C compiler; `make check` does).
+ * Input: data[0] picks the mode. Bit 0 clear: the rest is raw line bytes.
+ * Bit 0 set: the rest is cut into chunks (a length byte, then header+payload
+ * bytes) that get a correct CRC and COBS framing, so the fuzzer reaches the
+ * checks behind the CRC (version, type, length, values); with bit 1 set too,
+ * each chunk's first byte is forced to RCVL_VERSION, so it gets past the
+ * version check to the type, length and value checks (POSE.frame included).
+ * Either way every message the parser accepts must be of RCVL_VERSION, pass
+ * the field rules (a POSE's frame a known enum rcvl_frame), re-encode to at
+ * most RCVL_MAX_FRAME bytes and decode again to the same bytes, and the
+ * counters must add up.
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -17,7 +22,7 @@
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
 
 /* Odd mode: build CRC-correct frames from the input; returns the stream length. */
-static size_t make_frames(const uint8_t *data, size_t size, uint8_t *out, size_t cap) {
+static size_t make_frames(const uint8_t *data, size_t size, uint8_t *out, size_t cap, int force_version) {
     size_t i = 0, o = 0;
     uint8_t body[RCVL_MAX_BODY + 8];
     while (i < size && o + RCVL_MAX_FRAME + 16 <= cap) {
@@ -25,6 +30,7 @@ static size_t make_frames(const uint8_t *data, size_t size, uint8_t *out, size_t
         if (n > size - i) n = size - i;
         memcpy(body, data + i, n);
         i += n;
+        if (force_version && n > 0) body[0] = (uint8_t)RCVL_VERSION;
         rcvl_wr32(body + n, rcvl_crc32c(body, n));
         o += rcvl_frame(body, n + RCVL_CRC_SIZE, out + o);
     }
@@ -37,7 +43,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
     static uint8_t framed[1 << 16];
     if (size == 0) return 0;
     if (data[0] & 1)
-        check_stream(framed, make_frames(data + 1, size - 1, framed, sizeof framed));
+        check_stream(framed, make_frames(data + 1, size - 1, framed, sizeof framed, (data[0] & 2) != 0));
     else
         check_stream(data + 1, size - 1);
     return 0;
@@ -53,7 +59,9 @@ static void check_stream(const uint8_t *data, size_t size) {
     for (i = 0; i < size; i++) {
         if (!rcvl_parse_byte(&p, data[i], &m)) continue;
         frames++;
+        if (m.version != RCVL_VERSION) abort(); /* another version is never delivered */
         if (rcvl_check_values(&m) != RCVL_OK) abort();
+        if (m.type == RCVL_POSE && m.u.pose.frame > RCVL_FRAME_LAST) abort();
         len = rcvl_encode(&m, frame);
         if (len == 0 || len > RCVL_MAX_FRAME) abort();
         rcvl_parser_init(&p2);

@@ -5,7 +5,8 @@
  *
  * Reads stdin, or PATH (a tty is set raw at --baud, default 115200), and
  * prints one JSON line per decoded message, with the field names of
- * PROTOCOL.md plus "type", "seq" and "timestamp_us". It stops at end of
+ * PROTOCOL.md plus "type", "seq" and "timestamp_us" (a POSE's "frame": 0
+ * camera, 1 robot base). It stops at end of
  * input (EOF, or EIO when the other end of a pty closes), on SIGINT/SIGTERM,
  * after N decoded messages, or after SECONDS without a byte, and then prints
  * {"type":"COUNTERS",...} and exits 0 (1 on a read error, 2 on bad usage).
@@ -84,6 +85,7 @@ static void print_message(const rcvl_message_t *m) {
         print_floats(p->t, 3);
         fputs(",\"q\":", stdout);
         print_floats(p->q, 4);
+        printf(",\"frame\":%u", (unsigned)p->frame);
         break;
     }
     case RCVL_STATUS: {

@@ -1,5 +1,5 @@
 /*
- * rcvlink.h - the rcvpose-edge serial pose protocol, version 1 (PROTOCOL.md).
+ * rcvlink.h - the rcvpose-edge serial pose protocol, version 2 (PROTOCOL.md).
  *
  * Header-only C99, no malloc, no libc beyond <stdint.h>/<stddef.h>/<string.h>.
  * Receive: feed bytes one at a time to rcvl_parse_byte(); it returns 1 when a
@@ -9,7 +9,9 @@
  * host messages (PING, SET_RATE, SELECT_OBJECTS).
  *
  * Wire frame: 0x00 | COBS(header(8) | payload | CRC-32C LE(4)) | 0x00,
- * all fields little-endian, floats IEEE-754 binary32; at most 64 bytes.
+ * all fields little-endian, floats IEEE-754 binary32; at most 65 bytes (POSE).
+ * Version 2 added POSE.frame (enum rcvl_frame: camera or robot base frame);
+ * frames of any other version are refused (RCVL_BAD_VERSION).
  */
 #ifndef RCVLINK_H
 #define RCVLINK_H
@@ -18,12 +20,12 @@
 #include <stdint.h>
 #include <string.h>
 
-#define RCVL_VERSION 1u
+#define RCVL_VERSION 2u
 #define RCVL_HEADER_SIZE 8u
 #define RCVL_CRC_SIZE 4u
-#define RCVL_MAX_BODY 61u     /* header + payload + CRC */
-#define RCVL_MAX_ENCODED 62u  /* COBS-encoded body */
-#define RCVL_MAX_FRAME 64u    /* with both 0x00 delimiters */
+#define RCVL_MAX_BODY 62u     /* header + payload + CRC (POSE: 8 + 50 + 4) */
+#define RCVL_MAX_ENCODED 63u  /* COBS-encoded body */
+#define RCVL_MAX_FRAME 65u    /* with both 0x00 delimiters (a POSE frame) */
 #define RCVL_MAX_SELECTED 24u
 #define RCVL_QUAT_NORM2_TOL 2e-3f /* binary32 0x3B03126F; PROTOCOL.md section 4 */
 #define RCVL_CRC32C_CHECK 0xE3069283u /* CRC-32C of "123456789" */
@@ -47,6 +49,15 @@ enum rcvl_object_status {
     RCVL_OBJ_LOW_CONFIDENCE = 2,
     RCVL_OBJ_ERROR = 3
 };
+
+/* POSE.frame: the coordinate frame of t and q (as MAVLink's MAV_FRAME).
+ * 2..255 are reserved: a POSE with a frame this header does not know is
+ * refused (RCVL_BAD_VALUE), so a pose is never used in the wrong frame. */
+enum rcvl_frame {
+    RCVL_FRAME_CAMERA = 0, /* camera optical frame: x right, y down, z forward */
+    RCVL_FRAME_BASE = 1    /* robot base frame (the host applied camera_to_base) */
+};
+#define RCVL_FRAME_LAST RCVL_FRAME_BASE
 
 enum rcvl_link_state {
     RCVL_STATE_STARTING = 0,
@@ -81,8 +92,9 @@ typedef struct {
     uint32_t frame_seq;
     uint64_t capture_ts_us;
     uint32_t latency_us;
-    float t[3]; /* metres, target frame */
-    float q[4]; /* unit quaternion w, x, y, z */
+    float t[3];    /* metres, in `frame` */
+    float q[4];    /* unit quaternion w, x, y, z, in `frame` */
+    uint8_t frame; /* enum rcvl_frame */
 } rcvl_pose_t;
 
 typedef struct {
@@ -257,7 +269,7 @@ static inline int rcvl_quat_norm_ok(const float q[4]) {
 static inline size_t rcvl_payload_size(const rcvl_message_t *m) {
     switch (m->type) {
     case RCVL_HEARTBEAT: return 15;
-    case RCVL_POSE: return 49;
+    case RCVL_POSE: return 50;
     case RCVL_STATUS: return 17;
     case RCVL_PONG: return 8;
     case RCVL_PING: return 4;
@@ -274,6 +286,7 @@ static inline rcvl_result_t rcvl_check_values(const rcvl_message_t *m) {
     case RCVL_POSE: {
         const rcvl_pose_t *p = &m->u.pose;
         if (p->status > RCVL_OBJ_ERROR) return RCVL_BAD_VALUE;
+        if (p->frame > RCVL_FRAME_LAST) return RCVL_BAD_VALUE;
         for (i = 0; i < 3; i++)
             if (!rcvl_finite(p->t[i])) return RCVL_BAD_VALUE;
         for (i = 0; i < 4; i++)
@@ -348,6 +361,7 @@ static inline rcvl_result_t rcvl_decode_body(const uint8_t *b, size_t n, rcvl_me
         m->u.pose.latency_us = rcvl_rd32(pl + 17);
         for (i = 0; i < 3; i++) m->u.pose.t[i] = rcvl_rdf(pl + 21 + 4 * i);
         for (i = 0; i < 4; i++) m->u.pose.q[i] = rcvl_rdf(pl + 33 + 4 * i);
+        m->u.pose.frame = pl[49];
         break;
     case RCVL_STATUS:
         m->u.status.obj_id = rcvl_rd16(pl);
@@ -496,6 +510,7 @@ static inline size_t rcvl_encode(const rcvl_message_t *m, uint8_t out[RCVL_MAX_F
         rcvl_wr32(pl + 17, m->u.pose.latency_us);
         for (i = 0; i < 3; i++) rcvl_wrf(pl + 21 + 4 * i, m->u.pose.t[i]);
         for (i = 0; i < 4; i++) rcvl_wrf(pl + 33 + 4 * i, m->u.pose.q[i]);
+        pl[49] = m->u.pose.frame;
         break;
     case RCVL_STATUS:
         rcvl_wr16(pl, m->u.status.obj_id);

@@ -35,7 +35,8 @@ static int msg_equal(const rcvl_message_t *a, const rcvl_message_t *b) {
     case RCVL_POSE: {
         const rcvl_pose_t *p = &a->u.pose, *q = &b->u.pose;
         if (p->obj_id != q->obj_id || p->status != q->status || p->confidence_q16 != q->confidence_q16 ||
-            p->frame_seq != q->frame_seq || p->capture_ts_us != q->capture_ts_us || p->latency_us != q->latency_us)
+            p->frame_seq != q->frame_seq || p->capture_ts_us != q->capture_ts_us || p->latency_us != q->latency_us ||
+            p->frame != q->frame)
             return 0;
         for (i = 0; i < 3; i++)
             if (!feq(p->t[i], q->t[i])) return 0;
@@ -110,6 +111,58 @@ static void test_messages(void) {
         CHECK(len == v->len && memcmp(frame, v->frame, len) == 0, "%s: encoded %zu bytes differ from the vector", v->name,
               len);
         CHECK(len <= RCVL_MAX_FRAME, "%s: frame of %zu bytes", v->name, len);
+    }
+}
+
+/* The frozen protocol version 1 frames (vectors/v1_messages.json): every one refused as bad_version. */
+static void test_v1_frames(void) {
+    size_t i;
+    CHECK(VEC_PROTOCOL_VERSION == RCVL_VERSION && RCVL_VERSION == 2u, "header speaks %u, vectors %u",
+          (unsigned)RCVL_VERSION, (unsigned)VEC_PROTOCOL_VERSION);
+    CHECK(VEC_V1_PROTOCOL_VERSION == 1u, "v1 vectors of version %u", (unsigned)VEC_V1_PROTOCOL_VERSION);
+    CHECK(VEC_COUNT(VEC_V1_FRAMES) > 0, "no v1 vectors");
+    for (i = 0; i < VEC_COUNT(VEC_V1_FRAMES); i++) {
+        const vec_rejected_t *v = &VEC_V1_FRAMES[i];
+        rcvl_parser_t p;
+        rcvl_message_t got[1];
+        size_t n;
+        rcvl_parser_init(&p);
+        n = parse_all(&p, v->frame, v->len, got, 1);
+        CHECK(n == 0 && p.counters.frames_bad == 1 && p.counters.bad[RCVL_BAD_VERSION] == 1 &&
+                  p.last_result == RCVL_BAD_VERSION,
+              "%s: %zu decoded, last result %s", v->name, n, rcvl_result_name(p.last_result));
+    }
+}
+
+/* Every version byte but RCVL_VERSION: a CRC-correct PING is counted in bad_version and not delivered;
+ * the same PING with the right version after it decodes. */
+static void test_every_other_version(void) {
+    unsigned ver;
+    for (ver = 0; ver < 256; ver++) {
+        uint8_t body[16], stream[2 * RCVL_MAX_FRAME];
+        rcvl_parser_t p;
+        rcvl_message_t got[2];
+        size_t n, len = 0;
+        int k;
+        for (k = 0; k < 2; k++) {
+            body[0] = (uint8_t)(k == 0 ? ver : RCVL_VERSION);
+            body[1] = RCVL_PING;
+            rcvl_wr16(body + 2, (uint16_t)(ver + 256u * (unsigned)k));
+            rcvl_wr32(body + 4, 1000u + ver);
+            rcvl_wr32(body + 8, 0xC0FFEE00u + ver);
+            rcvl_wr32(body + 12, rcvl_crc32c(body, 12));
+            len += rcvl_frame(body, 16, stream + len);
+        }
+        rcvl_parser_init(&p);
+        n = parse_all(&p, stream, len, got, 2);
+        if (ver == RCVL_VERSION) {
+            CHECK(n == 2 && p.counters.frames_bad == 0, "version %u: %zu decoded", ver, n);
+        } else {
+            CHECK(n == 1 && got[0].seq == ver + 256u && got[0].version == RCVL_VERSION, "version %u: %zu decoded", ver,
+                  n);
+            CHECK(p.counters.frames_bad == 1 && p.counters.bad[RCVL_BAD_VERSION] == 1, "version %u: counted as %s", ver,
+                  rcvl_result_name(p.last_result));
+        }
     }
 }
 
@@ -211,7 +264,7 @@ static void test_encoders(void) {
 
     len = rcvl_encode_select_objects(11, 12, ids, RCVL_MAX_SELECTED, frame);
     rcvl_parser_init(&p);
-    CHECK(len == RCVL_MAX_FRAME && parse_all(&p, frame, len, got, 1) == 1 &&
+    CHECK(len == RCVL_MAX_FRAME - 1 && parse_all(&p, frame, len, got, 1) == 1 &&
               got[0].u.select_objects.count == RCVL_MAX_SELECTED &&
               got[0].u.select_objects.obj_ids[RCVL_MAX_SELECTED - 1] == 1000 + RCVL_MAX_SELECTED - 1,
           "select_objects round trip, %zu bytes", len);
@@ -227,6 +280,18 @@ static void test_encoders(void) {
     CHECK(rcvl_encode(&m, frame) == 0, "unknown status refused");
     m.u.pose.status = RCVL_OBJ_OK;
     CHECK(rcvl_encode(&m, frame) == RCVL_MAX_FRAME, "a POSE frame is exactly %u bytes", RCVL_MAX_FRAME);
+    m.u.pose.frame = RCVL_FRAME_LAST + 1;
+    CHECK(rcvl_encode(&m, frame) == 0, "unknown frame refused");
+    m.u.pose.frame = 255;
+    CHECK(rcvl_encode(&m, frame) == 0, "frame 255 refused");
+    for (k = RCVL_FRAME_CAMERA; k <= RCVL_FRAME_LAST; k++) {
+        m.u.pose.frame = (uint8_t)k;
+        len = rcvl_encode(&m, frame);
+        rcvl_parser_init(&p);
+        CHECK(len == RCVL_MAX_FRAME && parse_all(&p, frame, len, got, 1) == 1 && got[0].type == RCVL_POSE &&
+                  got[0].u.pose.frame == k && got[0].version == RCVL_VERSION,
+              "pose in frame %zu round trip", k);
+    }
 }
 
 /* |q|^2 at the tolerance edge: the parser and rcvl_quat_norm_ok decide as the vector says. */
@@ -267,6 +332,8 @@ int main(void) {
     test_crc();
     test_messages();
     test_rejected();
+    test_v1_frames();
+    test_every_other_version();
     test_streams();
     test_single_damage();
     test_encoders();
@@ -276,7 +343,8 @@ int main(void) {
         printf("FAILED %d of %d checks\n", g_failures, g_checks);
         return 1;
     }
-    printf("ok %d checks (%zu message, %zu rejected, %zu stream, %zu quat_edge vectors)\n", g_checks,
-           VEC_COUNT(VEC_MESSAGES), VEC_COUNT(VEC_REJECTED), VEC_COUNT(VEC_STREAMS), VEC_COUNT(VEC_QUAT_EDGE));
+    printf("ok %d checks (%zu message, %zu rejected, %zu stream, %zu quat_edge, %zu v1 vectors)\n", g_checks,
+           VEC_COUNT(VEC_MESSAGES), VEC_COUNT(VEC_REJECTED), VEC_COUNT(VEC_STREAMS), VEC_COUNT(VEC_QUAT_EDGE),
+           VEC_COUNT(VEC_V1_FRAMES));
     return 0;
 }

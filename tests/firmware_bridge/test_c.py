@@ -51,13 +51,15 @@ def test_header_is_malloc_free_c99():
 
 
 def test_c_unit_tests_with_sanitizers(tmp_path):
-    """`make check`: test_rcvlink.c against the vectors, built with -fsanitize=address,undefined."""
+    """`make check`: test_rcvlink.c against the vectors, then the fuzz target replayed on the vectors and
+    mutations of them (fuzz_replay.c: no libFuzzer needed), both built with -fsanitize=address,undefined."""
     assert "-fsanitize=address,undefined -fno-sanitize-recover=all" in (C_DIR / "Makefile").read_text()
     res = subprocess.run(["make", "-s", "-C", str(C_DIR), "check", f"BUILD={tmp_path}"], capture_output=True,
                          text=True, timeout=180)
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-4000:]
     assert (tmp_path / "test_rcvlink").exists()
     assert "ok " in res.stdout and "FAIL" not in res.stdout
+    assert re.search(r"fuzz_replay: ok \d{4,} inputs", res.stdout), res.stdout[-2000:]
     assert "runtime error" not in res.stderr and "AddressSanitizer" not in res.stderr
 
 
@@ -70,6 +72,21 @@ def test_pose_decoder_decodes_every_message_vector(decoder_bin):
         assert same_fields(got, v["message"]), (v["name"], got)
     assert counters["frames_ok"] == len(vectors) and counters["frames_bad"] == 0
     assert counters["bytes"] == len(data) and counters["exit"] == "eof"
+
+
+def test_pose_decoder_prints_the_frame_of_a_pose(decoder_bin):
+    data = b"".join(P.encode(P.Pose(i + 1, frame=f, t=(0.0, 0.0, 0.5))) for i, f in enumerate(P.TargetFrame))
+    msgs, _ = run_decoder(decoder_bin, data)
+    assert [(m["obj_id"], m["frame"]) for m in msgs] == [(1, 0), (2, 1)]
+
+
+def test_pose_decoder_refuses_every_version_1_frame(decoder_bin):
+    """The frozen v1 vectors (vectors/v1_messages.json): bad_version, one each, nothing delivered."""
+    vectors = load("v1_messages.json")["vectors"]
+    assert load("v1_messages.json")["protocol_version"] == 1 and len(vectors) >= 10
+    msgs, counters = run_decoder(decoder_bin, b"".join(bytes.fromhex(v["hex"]) for v in vectors))
+    assert msgs == []
+    assert counters["bad_version"] == counters["frames_bad"] == len(vectors) and counters["frames_ok"] == 0
 
 
 def test_pose_decoder_refuses_every_rejected_vector(decoder_bin):

@@ -17,6 +17,7 @@ from firmware_bridge.vector_set import load
 
 C_DIR = DECODER_PATH.parent
 FUZZ_SECONDS = int(os.environ.get("FB_FUZZ_SECONDS", "3"))
+REPLAY_MUTATIONS = int(os.environ.get("FB_FUZZ_REPLAY_MUTATIONS", "2000"))  # per seed, fuzz_replay (any cc)
 EXAMPLES = int(os.environ.get("FB_FUZZ_EXAMPLES", "300"))  # hypothesis examples per fuzz test
 
 u = lambda bits: st.integers(0, 2**bits - 1)  # noqa: E731
@@ -35,7 +36,7 @@ def unit_quats(draw):
 header = dict(seq=u(16), timestamp_us=u(32))
 messages = st.one_of(
     st.builds(P.Pose, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), u(32),
-              st.tuples(f32, f32, f32), unit_quats(), **header),
+              st.tuples(f32, f32, f32), unit_quats(), st.sampled_from(P.TargetFrame), **header),
     st.builds(P.ObjectStatus, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), **header),
     st.builds(P.Heartbeat, st.sampled_from(P.LinkState), u(16), rate, rate, u(32), **header),
     st.builds(P.Pong, u(32), u(32), **header),
@@ -104,6 +105,24 @@ def test_damaged_frame_is_never_accepted_as_something_else(msg, edits):
     assert all(m == wire for m in out)  # a damaged frame is refused (or was damaged back to itself)
 
 
+@pytest.mark.slow
+def test_c_fuzz_target_replayed_without_libfuzzer(tmp_path):
+    """fuzz_parser.c's invariants with any C compiler (gcc + ASan + UBSan): fuzz_replay.c feeds it every
+    vector and FB_FUZZ_REPLAY_MUTATIONS (default 2000) deterministic mutations of each."""
+    exe = tmp_path / "fuzz_replay"
+    res = subprocess.run(["make", "-s", "-C", str(C_DIR), f"BUILD={tmp_path}", str(exe)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    corpus = tmp_path / "corpus"
+    subprocess.run(["python3", str(C_DIR / "gen_vectors.py"), str(C_DIR.parent / "vectors"), "--corpus", str(corpus)],
+                   check=True)
+    seeds = sorted(str(p) for p in corpus.iterdir())
+    run = subprocess.run([str(exe), "-m", str(REPLAY_MUTATIONS), *seeds], capture_output=True, text=True, timeout=600)
+    log = run.stdout + run.stderr
+    assert run.returncode == 0, log[-4000:]
+    assert "runtime error" not in log and "AddressSanitizer" not in log
+    assert f"fuzz_replay: ok {len(seeds) * (REPLAY_MUTATIONS + 1)} inputs" in run.stdout
+
+
 def test_c_parser_libfuzzer_bounded_run(tmp_path):
     """libFuzzer + ASan + UBSan on rcvl_parse_byte for FB_FUZZ_SECONDS (default 3) seconds."""
     if shutil.which("clang") is None:
@@ -118,7 +137,7 @@ def test_c_parser_libfuzzer_bounded_run(tmp_path):
                    check=True)
     assert len(list(corpus.iterdir())) == sum(len(load(n)["vectors"]) for n in
                                               ("messages.json", "rejected.json", "streams.json",
-                                               "quat_edge.json"))
+                                               "quat_edge.json", "v1_messages.json"))
     run = subprocess.run([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=2048",
                           str(corpus)], capture_output=True, text=True, timeout=FUZZ_SECONDS + 120)
     log = run.stdout + run.stderr

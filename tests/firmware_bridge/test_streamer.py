@@ -1,4 +1,5 @@
 """PoseStreamer over a real pty cable into the C decoder (the controller simulator)."""
+import math
 import threading
 import time
 
@@ -6,7 +7,8 @@ import numpy as np
 import pytest
 
 from firmware_bridge import protocol as P
-from firmware_bridge.streamer import PONG_BURST, STATS_COUNTERS, PoseStreamer, pong_rate_hz
+from firmware_bridge.streamer import (LATENCY_MAX_MS, PONG_BURST, STATS_COUNTERS, LatencyHistogram, PoseStreamer,
+                                      monotonic_us, pong_rate_hz)
 from firmware_bridge.transform import TransformError, matrix_from_quat, pose_from_rt
 
 
@@ -116,10 +118,24 @@ def test_camera_to_base_applied_before_sending(link):
     s.submit(pose_from_rt(3, np.eye(3), [0.1, 0.2, 0.3]))
     s.submit(P.Pose(4, P.Status.NOT_FOUND))  # no pose: sent as is, not moved to t_bc
     m, nf = link.wait_for(is_pose, 2)
+    with pytest.raises(ValueError, match="camera-frame poses"):  # camera_to_base must not apply twice
+        s.submit(pose_from_rt(3, np.eye(3), [0.1, 0.2, 0.3], frame=P.TargetFrame.BASE))
     s.close()
     assert np.allclose(m["t"], [0.5 - 0.2, 0.1, 0.5], atol=1e-6)
     assert np.allclose(matrix_from_quat(m["q"]), T[:3, :3], atol=1e-6)
     assert nf["obj_id"] == 4 and nf["t"] == [0, 0, 0] and nf["q"] == [1, 0, 0, 0]
+    assert m["frame"] == nf["frame"] == P.TargetFrame.BASE == 1  # the wire says which frame (protocol v2)
+
+
+def test_without_camera_to_base_poses_say_camera_frame(link):
+    s = PoseStreamer(link.port, heartbeat_hz=0).start()
+    s.submit(pose_from_rt(3, np.eye(3), [0.1, 0.2, 0.3]))
+    s.submit(P.Pose(4, P.Status.NOT_FOUND))
+    s.submit(pose_from_rt(5, np.eye(3), [0.1, 0.2, 0.3], frame=P.TargetFrame.BASE))  # moved by the caller: as is
+    got = link.wait_for(is_pose, 3)
+    s.close()
+    assert [(m["obj_id"], m["frame"]) for m in got] == [(3, 0), (4, 0), (5, 1)]
+    assert got[0]["t"] == [np.float32(v) for v in (0.1, 0.2, 0.3)]
 
 
 def test_bad_configuration_and_bad_poses_are_refused_clearly(tmp_path):
@@ -216,3 +232,60 @@ def test_closed_without_start_counts_what_never_went_out(tmp_path):
     s.close()
     st = s.stats()
     assert st["unsent_at_close"] == 1 and st["poses_written"] == 0 and not st["ever_connected"]
+
+
+# ------------------------------------------------------------ capture-to-serial latency
+def test_latency_histogram_percentiles_and_constant_memory():
+    h = LatencyHistogram()
+    assert h.as_dict() is None and h.percentile(50) is None
+    for us in [200] * 50 + [1500] * 45 + [250_400] * 4 + [7_300_000]:  # 0.2 ms x50, 1.5 ms x45, 250.4 ms x4, 7.3 s
+        h.add_us(us)
+    # nearest rank; upper edge of the 1 ms bin; beyond LATENCY_MAX_MS the largest seen
+    assert h.as_dict() == {"p50": 1.0, "p95": 2.0, "p99": 251.0}
+    assert h.percentile(100) == 7300.0 and h.n == 100 and h.max_us == 7_300_000
+    assert len(h.bins) == LATENCY_MAX_MS + 1 == 5001
+    for _ in range(3):
+        h.add_us(10**12)  # 11.6 days: still one counter
+    assert len(h.bins) == 5001 and h.percentile(99) == 1e9
+
+
+def test_stats_latency_keys_before_anything_is_written(tmp_path):
+    s = PoseStreamer(str(tmp_path / "ttyNone"), heartbeat_hz=0)
+    st = s.stats()
+    assert st["latency_ms"] is None and st["latency_n"] == 0 and st["latency_max_ms"] is None
+    assert st["latency_unknown"] == 0
+
+
+def test_capture_to_serial_latency_over_a_pty(link):
+    """Poses and statuses captured a known time ago: 90 at 100 ms, 10 at 400 ms. stats() reports
+    p50 just above 100 ms and p95, p99 just above 400 ms; and the controller's own view (header
+    timestamp_us, stamped just before the write, minus capture_ts_us) agrees to the bin."""
+    s = PoseStreamer(link.port, heartbeat_hz=20.0, queue_size=256).start()
+    assert wait_until(lambda: s.stats()["connected"])
+    ages_ms = [400 if i % 10 == 3 else 100 for i in range(100)]
+    for i, age in enumerate(ages_ms):
+        cap = monotonic_us() - age * 1000
+        if i % 4 == 0:
+            assert s.submit(P.ObjectStatus(2, P.Status.NOT_FOUND, 0.0, i, cap))
+        else:
+            assert s.submit(P.Pose(1, P.Status.OK, 0.9, i, cap, 0, (0.0, 0.0, 0.5)))
+    s.submit(P.Pose(1, frame_seq=100, capture_ts_us=0, t=(0.0, 0.0, 0.5)))  # unset: not a latency
+    s.submit(P.Pose(1, frame_seq=101, capture_ts_us=monotonic_us() + 10**9, t=(0.0, 0.0, 0.5)))  # another clock
+    got = link.wait_for(lambda m: m["type"] in ("POSE", "STATUS"), 102, timeout=20)
+    time.sleep(0.1)  # a few heartbeats more: they are not latencies
+    s.close()
+    st = s.stats()
+    assert len(got) == 102 and st["poses_written"] == 102 and st["heartbeats"] >= 2
+    assert st["latency_n"] == 100 and st["latency_unknown"] == 2
+    lat = st["latency_ms"]
+    assert set(lat) == {"p50", "p95", "p99"}
+    slack = 150.0  # queueing + writing on a loaded machine; still far from the other group
+    assert 100 < lat["p50"] <= 100 + slack
+    assert 400 < lat["p95"] <= 400 + slack and 400 < lat["p99"] <= 400 + slack
+    assert 400 < st["latency_max_ms"] <= 400 + slack
+    # the decoder's view of the same frames, by the same nearest-rank rule
+    wire_ms = sorted(((m["timestamp_us"] - m["capture_ts_us"]) % 2**32) / 1000.0 for m in got[:100])
+    assert wire_ms[0] >= 100
+    for q in (50, 95, 99):
+        w = wire_ms[math.ceil(q / 100 * len(wire_ms)) - 1]
+        assert w < lat[f"p{q}"] <= w + 1 + 50, (q, w, lat)  # written after the stamp; + the 1 ms bin

@@ -67,6 +67,11 @@ def test_pose_from_rt_fields_and_wire_validity():
     assert np.allclose(matrix_from_quat(p.q), R, atol=1e-12)
     d = P.decode(P.encode(p))  # float32 on the wire still a valid unit quaternion
     assert np.allclose(matrix_from_quat(d.q), R, atol=1e-6)
+    assert p.frame is P.TargetFrame.CAMERA and d.frame is P.TargetFrame.CAMERA  # R, t are model-to-camera
+    b = pose_from_rt(4, R, [0.1, -0.2, 0.7], frame=P.TargetFrame.BASE)
+    assert P.decode(P.encode(b)).frame is P.TargetFrame.BASE
+    with pytest.raises(ValueError):
+        pose_from_rt(4, R, [0.1, -0.2, 0.7], frame=7)
 
 
 @pytest.mark.parametrize("R, why", [
@@ -111,6 +116,15 @@ def test_camera_to_base_apply_equals_matrix_product():
     got = (matrix_from_quat(out.q) @ pts.T + np.array(out.t)[:, None]).T
     assert np.allclose(got, want, atol=1e-12)
     assert out.frame_seq == 9 and out.obj_id == 2 and out.q[0] >= 0
+    assert pose.frame is P.TargetFrame.CAMERA and out.frame is P.TargetFrame.BASE
+    assert P.decode(P.encode(out)).frame is P.TargetFrame.BASE  # the wire says so (protocol v2)
+
+
+def test_camera_to_base_is_not_applied_twice():
+    c2b = CameraToBase(make_T())
+    once = c2b.apply(pose_from_rt(2, np.eye(3), [0.0, 0.0, 0.6]))
+    with pytest.raises(TransformError, match="frame BASE, not CAMERA"):
+        c2b.apply(once)
 
 
 @pytest.mark.parametrize("mutate, why", [

@@ -85,3 +85,38 @@ def test_quat_edge_set_pins_binary32_and_the_order():
             assert double_ok != v["accepted"], v["name"]
         if v["name"].startswith("order_"):
             assert reversed_ok != v["accepted"], v["name"]
+
+
+def test_pose_vectors_cover_both_frames_and_record_the_v1_verdict():
+    poses = [v for v in MESSAGES if v["message"]["type"] == "POSE"]
+    assert {v["message"]["frame"] for v in poses} == {int(f) for f in P.TargetFrame}
+    assert all(v["v1_decoder"] == ("bad_too_long" if v in poses else "bad_version") for v in MESSAGES)
+
+
+def test_v1_vectors_are_frozen_version_1_frames():
+    """vectors/v1_messages.json is never rebuilt: real v1 frames (CRC intact, version byte 1)."""
+    from firmware_bridge.cobs import cobs_decode
+
+    v1 = load("v1_messages.json")
+    assert v1["protocol_version"] == 1 and "v1_messages.json" not in build()
+    for v in v1["vectors"]:
+        body = cobs_decode(bytes.fromhex(v["hex"]).strip(b"\x00"))
+        assert body[0] == 1 and crc32c(body[:-4]) == int.from_bytes(body[-4:], "little"), v["name"]
+        assert "frame" not in v["message"]
+
+
+def test_protocol_md_examples_are_the_vectors():
+    """PROTOCOL.md section 5's bytes are the pose_typical and ping vectors, and it states version 2."""
+    import re
+
+    doc = (VECTOR_DIR.parent / "PROTOCOL.md").read_text()
+    assert doc.startswith(f"# rcvpose-edge serial pose protocol, version {P.VERSION}\n")
+    by_name = {v["name"]: v["hex"] for v in MESSAGES}
+    line = re.search(r"On the line \((\d+) bytes\):\n```\n(.*?)```", doc, re.S)
+    assert int(line.group(1)) == P.MAX_FRAME and "".join(line.group(2).split()) == by_name["pose_typical"]
+    body = re.search(r"Body \((\d+) bytes\):\n```\n(.*?)```", doc, re.S)
+    hexes = "".join(re.findall(r"^((?:[0-9a-f]{2} )*[0-9a-f]{2})(?:\s{2,}|$)", body.group(2), re.M)).replace(" ", "")
+    assert int(body.group(1)) == P.MAX_BODY and bytes.fromhex(hexes) == P.encode_body(
+        message_from_fields(next(v["message"] for v in MESSAGES if v["name"] == "pose_typical")))
+    ping = re.search(r"PING\(nonce 0xdeadbeef\), seq 1, timestamp_us 123456:\n`([0-9a-f ]+)`", doc)
+    assert ping.group(1).replace(" ", "") == by_name["ping"]
