@@ -158,6 +158,7 @@ def finish(prog: str, outputs: Outputs, outcome: LoopOutcome, max_failed: float)
     if outputs.serial is not None:
         outputs.serial.close(outcome)
         delivered = outputs.serial.delivered()
+        outputs.summary.serial = outputs.serial.figures()
         log.info("%s", outputs.serial.report())
     code = run_exit_code(outcome, delivered, max_failed)
     if code == ExitCode.SERIAL_UNDELIVERED:

@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
             summary = replay(scenes, estimator, [serial], progress=True, limit=a.limit, stop=StopFlag().install())
         finally:
             serial.close()
+        summary.serial = serial.figures()
         sent = serial.sent
         stats = serial.stats()
         link.wait_for(lambda m: m.get("type") in ("POSE", "STATUS"), sent, timeout=5.0)

@@ -71,6 +71,7 @@ class Summary(Sink):
     outcome: LoopOutcome | None = None
     exit_code: int | None = None
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)
+    serial: dict | None = None  # what the serial link did (set after it closed): written, latency to the wire
 
     def _reason(self, reason: str) -> None:
         self.frame_errors += 1
@@ -137,6 +138,8 @@ class Summary(Sink):
         }
         if self.error_reasons:
             d["error_reasons"] = dict(self.error_reasons)
+        if self.serial is not None:
+            d["serial"] = dict(self.serial)
         o = self.outcome
         if o is not None:
             for k in ("interrupted", "source_error", "sink_error"):
@@ -167,8 +170,10 @@ class Summary(Sink):
         print(f"fps {d['fps']} (estimator alone {d['estimator_fps']})  ms/frame: {stages}", file=file)
         if d["latency_ms"]:
             lat = d["latency_ms"]
-            print(f"latency capture -> poses p50 {lat['p50']:.0f} p95 {lat['p95']:.0f} p99 {lat['p99']:.0f} ms",
-                  file=file)
+            wire = (d.get("serial") or {}).get("latency_ms")
+            print(f"latency capture -> poses p50 {lat['p50']:.0f} p95 {lat['p95']:.0f} p99 {lat['p99']:.0f} ms"
+                  + (f"; capture -> bytes on the serial line p50 {wire['p50']:.0f} p95 {wire['p95']:.0f} "
+                     f"p99 {wire['p99']:.0f} ms" if wire else ""), file=file)
         print(json.dumps(d, sort_keys=True), file=file, flush=True)
 
 
@@ -229,6 +234,12 @@ class SerialSink(Sink):
         """POSE/STATUS frames written to the port (not just queued)."""
         st = self.stats()
         return int(st.get("poses_written", 0))
+
+    def figures(self) -> dict:
+        """For the summary: frames written, dropped, refused, and capture-to-wire latency percentiles."""
+        st = self.stats()
+        return {"written": self.delivered(), "submitted": self.sent, "refused": self.refused,
+                "dropped": int(st.get("dropped", 0)), "latency_ms": st.get("latency_ms")}
 
     def report(self) -> str:
         st = self.stats()
@@ -385,8 +396,10 @@ class StatusSink(Sink):
         parts.append(f"failed {self.failed}")
         if self.serial is not None:
             st = self.serial.stats()
+            wire = st.get("latency_ms")
             parts.append(f"serial written {self.serial.delivered()} dropped {st.get('dropped', 0)}"
-                         f"{'' if st.get('connected', True) else ' (port closed)'}")
+                         + (f" wire p95 {wire['p95']:.0f} ms" if wire else "")
+                         + ("" if st.get("connected", True) else " (port closed)"))
         return ", ".join(parts)
 
     def _maybe_log(self) -> None:

@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "verify": ("export.verify", "main", "verify a bundle folder (exit 0 when sound)"),
     "new-object": ("export.new_object", "main", "mesh -> verified INT8 bundle, end to end"),
     "evaluate": ("export.evaluate", "main", "ADD accuracy of a bundle on recorded BOP scenes"),
+    "trial": ("export.trial", "main", "benchmark: new-object with its defaults on a mesh, ADD on unseen scenes"),
 }
 
 

@@ -246,3 +246,18 @@ def test_the_estimator_refuses_a_frame_over_its_size_cap():
     with pytest.raises(FrameInputError, match="640x480 px is over the 600 px cap per side"):
         check_frame(rgb, depth, synth.K_DEFAULT, max_side=600)
     check_frame(rgb, depth, synth.K_DEFAULT, max_side=640)
+
+
+def test_poses_reach_a_controller_on_a_pty_with_their_wire_latency(scene, bundle_dir):
+    pty_link = pytest.importorskip("firmware_bridge.pty_link")
+    if not pty_link.DECODER_PATH.exists():
+        pytest.skip("C pose_decoder not built (make c)")
+    with pty_link.PtyLink() as link:
+        p = _replay(scene, bundle_dir, "--serial", link.port)
+        got = link.wait_for(lambda m: m["type"] == "POSE", 3, timeout=5)
+    assert p.returncode == 0, p.stderr
+    d = _summary(p)
+    assert d["serial"]["written"] == 3 and len(got) == 3 and all(m["frame"] == "CAMERA" or m["frame"] == 0
+                                                                    for m in got)
+    lat = d["serial"]["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"]  # capture -> bytes written, 1 ms bins
