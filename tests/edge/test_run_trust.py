@@ -261,3 +261,36 @@ def test_poses_reach_a_controller_on_a_pty_with_their_wire_latency(scene, bundle
                                                                     for m in got)
     lat = d["serial"]["latency_ms"]
     assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"]  # capture -> bytes written, 1 ms bins
+
+
+def test_a_lost_camera_shows_in_the_heartbeat_and_the_log(caplog):
+    """run's CameraHealth sink: DEGRADED + CAMERA in the HEARTBEAT while the source reconnects."""
+    pty_link = pytest.importorskip("firmware_bridge.pty_link")
+    if not pty_link.DECODER_PATH.exists():
+        pytest.skip("C pose_decoder not built (make c)")
+    import logging
+
+    from edge.app import CameraHealth
+    from edge.sinks import SerialSink
+
+    class Source:
+        state, last_error = "streaming", None
+
+        def report(self):
+            return "1 reopen"
+
+    src = Source()
+    with pty_link.PtyLink() as link:
+        serial = SerialSink(link.port)
+        health = CameraHealth(src, serial, logging.getLogger("rcvpose.test-health"))
+        src.state, src.last_error = "reconnecting", "device gone"
+        with caplog.at_level(logging.INFO, logger="rcvpose.test-health"):
+            health.tick()
+            hb = link.wait_for(lambda m: m["type"] == "HEARTBEAT" and m["state"] == 3, 1, timeout=5)
+            src.state = "streaming"
+            health.tick()
+            back = link.wait_for(lambda m: m["type"] == "HEARTBEAT" and m["state"] == 1, 1, timeout=5)
+        serial.close()
+    assert hb and hb[0]["error_flags"] & 8  # ErrorFlag.CAMERA
+    assert back and not back[0]["error_flags"] & 8
+    assert "camera lost (device gone); reconnecting" in caplog.text and "camera back (1 reopen)" in caplog.text
