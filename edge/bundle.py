@@ -17,12 +17,13 @@ import json
 import math
 import os
 import re
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+
+from edge import files
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -41,8 +42,6 @@ MAX_KEYPOINT_REACH = 3.0
 SEG_RANGE_TOLERANCE = 0.01  # an int8 sigmoid dequantizes a little past [0, 1]
 
 _SHA256 = re.compile(r"[0-9a-f]{64}")
-_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)  # a FIFO swapped in after the stat must not block the open
-_O_BINARY = getattr(os, "O_BINARY", 0)
 
 
 class BundleError(ValueError):
@@ -186,32 +185,12 @@ def _numbers(v: Any, n: int, name: str) -> list[float]:
 # --- files ------------------------------------------------------------------------------------
 
 def _read_regular(path: Path, field_name: str | None = None, limit: int | None = None) -> bytes:
-    """All bytes of a regular file; a FIFO, device or folder is refused before it is opened.
-
-    field_name: the manifest field that names the file, for the messages.
-    """
+    """All bytes of a regular file (edge.files); field_name: the manifest field that names it."""
     what = path.name if field_name is None else f"{path.name} ({MANIFEST} {field_name})"
     try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise BundleError(f"missing file {what}") from None
-    except (OSError, ValueError) as e:
-        raise BundleError(f"cannot stat {what} ({_one_line(e)})") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise BundleError(f"{what} is not a regular file")
-    if limit is not None and st.st_size > limit:
-        raise BundleError(f"{what} is {st.st_size} bytes, over the {limit} byte limit")
-    try:
-        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | _O_BINARY)
-    except OSError as e:
-        raise BundleError(f"cannot open {what} ({_one_line(e)})") from None
-    with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):  # swapped since the stat
-            raise BundleError(f"{what} is not a regular file")
-        data = f.read() if limit is None else f.read(limit + 1)
-    if limit is not None and len(data) > limit:
-        raise BundleError(f"{what} grew over the {limit} byte limit while read")
-    return data
+        return files.read_regular(path, what, limit)
+    except files.FileRefused as e:
+        raise BundleError(str(e)) from None
 
 
 def _inside(real_root: Path, rel: str, name: str) -> Path:
@@ -267,13 +246,10 @@ def _read_manifest(real_root: Path) -> dict:
         raise BundleError(f"{MANIFEST} cannot be resolved ({_one_line(e)})") from None
     if not real.is_relative_to(real_root):
         raise BundleError(f"{MANIFEST} resolves outside the bundle folder (to {real})")
-    data = _read_regular(real, limit=MAX_MANIFEST_BYTES)
     try:
-        m = json.loads(data.decode("utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"{MANIFEST} is not valid JSON: {_one_line(e)}") from None
-    except RecursionError:
-        raise BundleError(f"{MANIFEST} is nested too deeply to parse") from None
+        m = files.parse_json(_read_regular(real, limit=MAX_MANIFEST_BYTES), MANIFEST)
+    except files.FileRefused as e:
+        raise BundleError(str(e)) from None
     if _json_depth(m) > MAX_JSON_DEPTH:
         raise BundleError(f"{MANIFEST} nests deeper than {MAX_JSON_DEPTH} levels")
     if not isinstance(m, dict):

@@ -43,7 +43,6 @@ import io
 import json
 import math
 import os
-import stat
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -53,6 +52,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from edge import files
 from edge.exitcodes import ExitCode
 from edge.outputs import OutputError, check_output_file
 from edge.sources.bop_scene import read_image  # header size-checked before decoding, regular files only
@@ -170,33 +170,11 @@ class Intrinsics:
 
 
 def _read_regular(path: Path, what: str, max_bytes: int) -> bytes:
-    """Bytes of a regular file of at most max_bytes; Refused otherwise (a FIFO is refused before open: it blocks)."""
+    """Bytes of a regular file of at most max_bytes (edge.files); Refused otherwise."""
     try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise Refused(f"{what} {path}: not a regular file")
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
-        with os.fdopen(fd, "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise Refused(f"{what} {path}: not a regular file")
-            data = f.read(max_bytes + 1)
-    except FileNotFoundError:
-        raise Refused(f"{what} {path}: no such file") from None
-    except OSError as e:
-        raise Refused(f"{what} {path}: cannot read ({e.strerror or e})") from None
-    if len(data) > max_bytes:
-        raise Refused(f"{what} {path}: larger than {max_bytes} bytes")
-    return data
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
-    """json object_pairs_hook: a repeated key is ambiguous (json keeps the last one silently)."""
-    d = dict(pairs)
-    if len(d) != len(pairs):
-        seen: set[str] = set()
-        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise ValueError(f"duplicate key {dup!r}")
-    return d
+        return files.read_regular(path, f"{what} {path}", max_bytes)
+    except files.FileRefused as e:
+        raise Refused(str(e)) from None
 
 
 def _reals(value: Any, n: int, where: str) -> np.ndarray:
@@ -229,13 +207,9 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
     path = Path(path)
     where = f"--intrinsics {path}"
     try:
-        doc = json.loads(_read_regular(path, "--intrinsics", MAX_JSON_BYTES), object_pairs_hook=_unique_keys)
-    except RecursionError:
-        raise Refused(f"{where}: JSON nested too deeply") from None
-    except ValueError as e:
-        if isinstance(e, Refused):
-            raise
-        raise Refused(f"{where}: not JSON ({' '.join(str(e).split())})") from None
+        doc = files.read_json(path, where, MAX_JSON_BYTES)
+    except files.FileRefused as e:
+        raise Refused(str(e)) from None
     if not isinstance(doc, dict):
         raise Refused(f"{where}: expected a JSON object with \"K\" or \"cam_K\"")
     if "K" in doc:

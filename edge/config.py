@@ -154,17 +154,17 @@ def _suggest(name: str, names) -> str:
 
 def read_config(path: str | Path) -> dict[str, Any]:
     """The settings a TOML file sets, as {"section.key": value}; ConfigError naming file and key."""
+    from edge import files
+
     p = Path(path)
     try:
-        if not p.is_file():
-            raise ConfigError(f"{p}: no such file" if not p.exists() else f"{p}: not a regular file")
-        if p.stat().st_size > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES} bytes")
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        data = tomllib.loads(files.read_regular(p, str(p), MAX_CONFIG_BYTES).decode("utf-8"))
+    except files.FileRefused as e:
+        raise ConfigError(str(e)) from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    except (OSError, UnicodeDecodeError, RecursionError) as e:
-        raise ConfigError(f"{p}: cannot read: {e}") from None
+    except (UnicodeDecodeError, RecursionError) as e:
+        raise ConfigError(f"{p}: cannot read: {' '.join(str(e).split())}") from None
     sections = {k.split(".")[0] for k in SPEC}
     base = p.resolve().parent
     out: dict[str, Any] = {}

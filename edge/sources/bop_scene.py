@@ -22,7 +22,6 @@ import json
 import math
 import os
 import reprlib
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
@@ -30,6 +29,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
+from edge import files
 from edge.geometry import depth_to_metres
 
 RGB_EXTS = (".png", ".jpg", ".jpeg")
@@ -157,38 +157,11 @@ def _check_max_side(max_side: int) -> None:
 
 # -- files -----------------------------------------------------------------------------
 
-_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-
-
-def _check_regular(st: os.stat_result, where: str, max_bytes: int) -> None:
-    if not stat.S_ISREG(st.st_mode):
-        kind = next((name for test, name in _KINDS if test(st.st_mode)), "a special file")
-        raise _Refused(f"{where}: is {kind}, not a regular file")
-    if st.st_size > max_bytes:
-        raise _Refused(f"{where}: {st.st_size} bytes, over the {max_bytes}-byte cap")
-
-
-def _read_regular(path: Path, where: str, max_bytes: int, what: str = "file") -> bytes:
-    """The bytes of a regular file of at most max_bytes.
-
-    Anything else is refused before it is opened: open() or read() on a FIFO blocks
-    forever and a device may never end. fstat checks again after a non-blocking open,
-    in case the file was swapped after the stat.
-    """
-    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
+def _read_regular(path: Path, where: str, max_bytes: int) -> bytes:
     try:
-        _check_regular(os.stat(path), where, max_bytes)
-        with os.fdopen(os.open(path, flags), "rb") as f:
-            _check_regular(os.fstat(f.fileno()), where, max_bytes)
-            data = f.read(max_bytes + 1)
-    except FileNotFoundError:
-        raise _Refused(f"{where}: missing {what}") from None
-    except OSError as e:
-        raise _Refused(f"{where}: cannot read {what}: {e.strerror or e}") from None
-    if len(data) > max_bytes:
-        raise _Refused(f"{where}: over the {max_bytes}-byte cap")
-    return data
+        return files.read_regular(path, where, max_bytes)
+    except files.FileRefused as e:
+        raise _Refused(str(e)) from None
 
 
 # -- images ----------------------------------------------------------------------------
@@ -242,7 +215,7 @@ def read_image(path: Path, where: str, max_side: int, what: str) -> np.ndarray:
     IMREAD_UNCHANGED: no silent conversion of bit depth or channels, and no EXIF
     rotation (K describes the stored pixels).
     """
-    data = _read_regular(path, where, max_side * max_side * 8 + (1 << 20), f"{what} image")  # 16-bit RGBA, raw
+    data = _read_regular(path, where, max_side * max_side * 8 + (1 << 20))  # 16-bit RGBA, raw
     try:
         w, h = _image_size(data)
     except ValueError as e:
@@ -286,29 +259,12 @@ def _read_depth(scene_dir: Path, im_id: int, max_side: int) -> np.ndarray:
 
 # -- JSON ------------------------------------------------------------------------------
 
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
-    """object_pairs_hook: a repeated key is ambiguous (json keeps the last one silently)."""
-    d = dict(pairs)
-    if len(d) != len(pairs):
-        seen: set[str] = set()
-        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise ValueError(f"duplicate key {_short(dup)}")
-    return d
-
-
 def _load_json(path: Path, where: str) -> dict:
     """A JSON file whose top level is an object; any problem is a one-line _Refused naming `where`."""
-    data = _read_regular(path, where, MAX_JSON_BYTES)
     try:
-        obj = json.loads(data, object_pairs_hook=_unique_keys)
-    except json.JSONDecodeError as e:
-        raise _Refused(f"{where}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    except RecursionError:
-        raise _Refused(f"{where}: not valid JSON: nested too deeply") from None
-    except UnicodeDecodeError as e:
-        raise _Refused(f"{where}: not valid JSON: undecodable byte at offset {e.start}") from None
-    except ValueError as e:  # duplicate keys; integers too long to convert
-        raise _Refused(f"{where}: not valid JSON: {e}") from None
+        obj = files.read_json(path, where, MAX_JSON_BYTES)
+    except files.FileRefused as e:
+        raise _Refused(str(e)) from None
     if not isinstance(obj, dict):
         raise _Refused(f"{where}: top level must be an object, got {type(obj).__name__}")
     return obj

@@ -211,23 +211,23 @@ def test_file_names_must_be_relative_and_inside(root, name):
 def test_fifo_is_refused_without_blocking(root, name):
     (root / name).unlink()
     os.mkfifo(root / name)  # nobody writes: an open() for reading would block for ever
-    _refused(root, f"{name}", "is not a regular file")
+    _refused(root, f"{name}", "is a FIFO, not a regular file")
 
 
 def test_folder_in_place_of_a_file_is_refused(root):
     (root / "kp0.onnx").unlink()
     (root / "kp0.onnx").mkdir()
-    _refused(root, "kp0.onnx (manifest.json networks[0].file) is not a regular file")
+    _refused(root, "kp0.onnx (manifest.json networks[0].file): is a directory, not a regular file")
 
 
 def test_huge_manifest_is_refused(root):
     _edit(root, lambda m: m["training"].update(note="x" * (1 << 20)))
-    _refused(root, ": manifest.json is", "bytes, over the 1048576 byte limit")
+    _refused(root, ": manifest.json:", "bytes, over the 1048576-byte cap")
 
 
 def test_deeply_nested_manifest_is_refused_not_a_traceback(root):
     (root / MANIFEST).write_text("[" * 100000)
-    _refused(root, "manifest.json is nested too deeply to parse")
+    _refused(root, "manifest.json: not valid JSON: nested too deeply")
     (root / MANIFEST).write_text('{"training": ' + "[" * 40 + "]" * 40 + "}")
     _refused(root, "manifest.json nests deeper than 32 levels")
 

@@ -244,7 +244,7 @@ def test_too_few_usable_views(eye_to_hand, tmp_path, capsys):
     write_csv(eye_to_hand["dir"] / "few.csv", names, eye_to_hand["flanges"][:4])
     assert main(args(eye_to_hand, "eye-to-hand", tmp_path / "x.json", "few.csv")) == 3
     err = capsys.readouterr().err
-    assert "skipping empty.png: board not found" in err and "skipping missing.png: missing" in err
+    assert "skipping empty.png: board not found" in err and "skipping missing.png: " in err and "no such file" in err
     assert "not enough usable views" in err
     assert not (tmp_path / "x.json").exists()
 

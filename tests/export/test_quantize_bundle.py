@@ -113,7 +113,7 @@ def test_verify_refuses_missing_file(bundle_dir, tmp_path, capsys):
     b = _copy(bundle_dir, tmp_path)
     (b / "model_points.npy").unlink()
     assert verify.main([str(b)]) == 1
-    assert "missing file" in capsys.readouterr().out
+    assert "no such file" in capsys.readouterr().out
 
 
 def test_verify_refuses_inconsistent_manifest(bundle_dir, tmp_path, capsys):
