@@ -243,7 +243,7 @@ def run_main(argv: list[str]) -> int:
     cfg = EstimatorConfig(threads=st["estimator.threads"], icp=st["estimator.icp"],
                           radial_fit=st["estimator.radial_fit"], zoom=st["estimator.zoom"],
                           min_confidence=st["estimator.min_confidence"], max_points=st["estimator.max_points"],
-                          max_side=st["estimator.max_side"])
+                          max_side=st["estimator.max_side"], sensor=st["estimator.sensor"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

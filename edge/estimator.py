@@ -20,7 +20,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import geometry, horn, icp, radial_fit, voting, zoom
+from edge import geometry, horn, icp, radial_fit, sensors, voting, zoom
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
 
@@ -87,6 +87,7 @@ class EstimatorConfig:
     # 0.98), wrong ones 0.67-0.999 (8 of 10 below 0.98)
     min_confidence: float = 0.98
     inlier_distance: float = 0.01  # metres, for the confidence
+    sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005
     icp_points: int = 800
     icp_iterations: int = 12
@@ -243,7 +244,7 @@ class Estimator:
             t4 = time.perf_counter()
             R, t, res.icp_applied = self._refine(obj, depth_m, K, h.masks, h.window, h.points, R, t)
             if res.icp_applied:
-                res.confidence = surface_agreement(h.points, obj.surface, R, t, cfg.inlier_distance)
+                res.confidence = surface_agreement(h.points, obj.surface, R, t, cfg.inlier_distance, cfg.sensor)
             tm["icp"] = time.perf_counter() - t4
 
         res.R, res.t = R, t
@@ -296,7 +297,7 @@ class Estimator:
             tm["fit"] += time.perf_counter() - t4
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, window,
-                           surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance))
+                           surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance, cfg.sensor))
 
     def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the
@@ -342,14 +343,17 @@ def fit_residual(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t
 
 
 def surface_agreement(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,
-                      distance: float) -> float:
+                      distance: float, sensor: str = "none") -> float:
     """Fraction of camera-frame points within ``distance`` of the posed model points.
 
     Each point goes into the model frame, x_m = R^T (x - t), and counts when
-    its nearest model point is closer than distance.
+    its nearest model point is closer than max(distance, 3 sigma_z(z)) of the
+    sensor's depth noise at the point's depth z (edge.sensors; "none": distance).
     """
     if len(points) == 0:
         return 0.0
-    xm = (np.asarray(points, np.float64) - t) @ R
-    d, _ = surface.tree.query(xm, distance_upper_bound=distance)
-    return float(np.mean(np.isfinite(d)))
+    pts = np.asarray(points, np.float64)
+    thr = sensors.inlier_thresholds(sensor, pts[:, 2], distance)
+    xm = (pts - t) @ R
+    d, _ = surface.tree.query(xm, distance_upper_bound=float(thr.max()))
+    return float(np.mean(d <= thr))
