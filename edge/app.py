@@ -15,55 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import Bundle, BundleError, load_bundle
+from edge.bundle import Bundle
 from edge.estimator import EstimatorConfig
 from edge.exitcodes import ExitCode, run_exit_code
 from edge.loop import LoopOutcome, Sink
 from edge.outputs import OutputError, check_output_dir, check_output_file, check_serial_port
 from edge import logs
 from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSink, StatusSink, Summary
-from edge.stop import StopFlag, stopped  # noqa: F401 - re-exported for callers
+from edge.startup import load_startup
+from edge.stop import StopFlag
 
 
 class StartupError(ValueError):
     """Something refused before the first frame; the message is the one line to print."""
-
-
-def load_bundles(dirs: list[str]) -> list[Bundle]:
-    """Load and verify every bundle; BundleError (with the folder) on the first bad one."""
-    out = []
-    for d in dirs:
-        try:
-            out.append(load_bundle(d))
-        except BundleError as e:  # the message starts with "bundle DIR:"
-            raise BundleError(f"refusing {e}" if str(e).startswith("bundle ") else f"refusing bundle {d}: {e}") from None
-    ids = [b.obj_id for b in out]
-    if len(set(ids)) != len(ids):
-        raise BundleError(f"two bundles for the same obj_id: {ids}")
-    return out
-
-
-def load_extrinsic(path: str | None) -> np.ndarray | None:
-    """camera-to-base 4x4 (metres) from .json ({"camera_to_base": 4x4} or a bare 4x4) or .npy.
-
-    Checked as the serial link checks it (firmware_bridge.transform.CameraToBase:
-    finite, rigid, orthonormal, det +1), so a bad file is refused before start.
-    """
-    if not path:
-        return None
-    from firmware_bridge.transform import CameraToBase
-
-    return CameraToBase.load(path).matrix()
-
-
-def load_startup(prog: str, bundle_dirs: list[str], extrinsic: str | None
-                 ) -> tuple[list[Bundle], np.ndarray | None] | None:
-    """What is refused before start (bundles, extrinsic): the pair, or None after printing why."""
-    try:
-        return load_bundles(bundle_dirs), load_extrinsic(extrinsic)
-    except (BundleError, ValueError, OSError) as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return None
 
 
 def add_estimator_options(p: argparse.ArgumentParser) -> None:

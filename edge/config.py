@@ -225,7 +225,7 @@ def main(argv: list[str]) -> int:
         print(f"rcvpose-edge config: {e}", file=sys.stderr)
         return 2
     if not a.no_load:
-        from edge.app import load_startup
+        from edge.startup import load_startup
 
         if load_startup("rcvpose-edge config", settings["run.bundles"], settings["serial.extrinsic"] or None) is None:
             return 2

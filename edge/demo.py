@@ -15,7 +15,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from edge.app import load_bundles
+from edge.startup import load_bundles
 from edge.bundle import BundleError
 from edge.estimator import Estimator, EstimatorConfig
 from edge.sinks import SerialSink

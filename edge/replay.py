@@ -18,7 +18,8 @@ import threading
 from pathlib import Path
 
 from edge.app import (StartupError, add_estimator_options, add_output_options, build_outputs, estimator_config,
-                      finish, load_bundles, load_startup)
+                      finish)
+from edge.startup import load_bundles, load_startup
 from edge import logs
 from edge.bundle import BundleError
 from edge.estimator import Estimator, EstimatorConfig

@@ -17,7 +17,7 @@ from edge.exitcodes import ExitCode, run_exit_code
 from edge.loop import LoopOutcome
 from edge.results import read_results
 from tests.support import synthetic as synth
-from tests.support.scenes import BOX, write_box_scene
+from tests.support.scenes import write_box_scene
 
 bop = pytest.importorskip("edge.sources.bop_scene")
 ROOT = Path(__file__).resolve().parents[2]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tests.support import synthetic as synth
-from edge.app import load_extrinsic
+from edge.startup import load_extrinsic
 from edge.bundle import load_bundle
 from edge.estimator import ERROR, LOW_CONFIDENCE, NOT_FOUND, OK, PoseResult
 from edge.loop import FrameFailure, FrameRecord
