@@ -8,7 +8,10 @@ network lives in ``WORK/nets/NAME/``:
     log.jsonl     one line per epoch (losses, validation, seconds)
     summary.json  what the bundle writer needs (config, keypoints, figures)
 Interrupt and rerun the same command: it resumes from last.pt. Randomness
-is a function of (seed, epoch), so a resumed run repeats the same crops.
+is a function of (seed, epoch): each crop draws from its own generator keyed
+by (seed, epoch, position in the epoch), so a resumed run repeats the same
+crops, and so does a run under torchrun, whose ranks split each step's
+global batch (export.distributed; rank 0 writes the files).
 """
 from __future__ import annotations
 
@@ -162,6 +165,13 @@ def torch_forward(net, device):
     return f
 
 
+def crop_batch(sampler: CropSampler, indices: np.ndarray, key: list[int], first: int) -> tuple[np.ndarray, ...]:
+    """sampler's crops of frames `indices`, the j-th drawn from the generator (key..., first + j): a crop
+    depends on its place in the epoch only, not on which process draws it or what it drew before."""
+    items = [sampler.item(int(i), np.random.default_rng([*key, first + j])) for j, i in enumerate(indices)]
+    return tuple(np.stack(x) for x in zip(*items))
+
+
 def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Generator, crops: int = 64,
               pretrained: bool = False) -> None:
     """Start the output layer at the data's prior: seg bias = logit(object fraction), radius bias = mean radius.
@@ -194,20 +204,32 @@ def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Gen
 
 def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], net_config, cfg: TrainConfig,
                   out_dir: str | Path, radius_scale: float = 0.1, progress: bool = True) -> dict:
-    """Train one network (resuming from out_dir/last.pt); returns its summary dict."""
+    """Train one network (resuming from out_dir/last.pt); returns its summary dict.
+
+    In an initialised process group (torchrun, see export.distributed) every
+    rank calls this: cfg.batch is the global batch, split between the ranks;
+    only rank 0 prints and writes files.
+    """
     import torch
     from tqdm import tqdm
 
+    from export import distributed
     from export.losses import rcvpose_loss
     from export.network import RCVPoseNet
 
+    w = distributed.world()
+    progress = progress and w.lead
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if w.lead:
+        out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
-    device = pick_device()
+    device = distributed.device_of(w) if w.size > 1 else pick_device()
     kps = np.asarray(keypoints, np.float64)[list(keypoint_ids)]
     torch.manual_seed(cfg.seed)
-    net = RCVPoseNet(net_config).to(device)
+    net = RCVPoseNet(net_config)
+    if w.size > 1:  # batch statistics over the global batch, as in one process
+        net = distributed.sync_batchnorm(net, device)
+    net = net.to(device)
     fmt = torch.channels_last if cfg.channels_last else torch.contiguous_format
     net = net.to(memory_format=fmt)
     bf16 = use_bf16(cfg.precision, device)
@@ -248,9 +270,13 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         print(f"{out.name}: crops {cfg.crop} px, batch {cfg.batch}, {'bf16 autocast' if bf16 else 'fp32'}"
               f"{', channels_last' if cfg.channels_last else ''}"
               f"{f', budget {cfg.minutes:g} min' if cfg.minutes > 0 else ''}")
+    if cfg.batch < w.size:
+        raise ValueError(f"batch {cfg.batch} is the global batch: at least one crop per process ({w.size})")
     sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
     if start == 0:
         init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]), pretrained=bool(cfg.init_from))
+    model = distributed.data_parallel(net, device) if w.size > 1 else net.forward_logits
+    lo, hi = distributed.share(cfg.batch, w.size, w.rank)  # this rank's part of every step's crops
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
     t_run = time.time()
     epoch = start
@@ -263,13 +289,18 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         bar = tqdm(range(steps), desc=f"{out.name} epoch {epoch + 1}/{cfg.epochs}", unit="step",
                    disable=not progress, mininterval=2.0)
         for s in bar:
+            first = s * cfg.batch + lo
             img, mask, rad, valid = (torch.from_numpy(a).to(device) for a in
-                                     sampler.batch(order[s * cfg.batch:(s + 1) * cfg.batch], rng))
+                                     crop_batch(sampler, order[first:s * cfg.batch + hi], [cfg.seed, epoch], first))
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                logit, pred = net.forward_logits(img.contiguous(memory_format=fmt))
+                logit, pred = model(img.contiguous(memory_format=fmt))
             # the loss in fp32: bf16 has 8 bits of mantissa, too few for the mm-level radius error
-            loss, parts = rcvpose_loss(logit.float(), pred.float(), mask, rad, valid, cfg.radius_weight,
-                                       cfg.seg_loss)
+            if w.size > 1:
+                loss, parts = distributed.global_batch_loss(logit.float(), pred.float(), mask, rad, valid,
+                                                            cfg.radius_weight, cfg.seg_loss, hi - lo, cfg.batch)
+            else:
+                loss, parts = rcvpose_loss(logit.float(), pred.float(), mask, rad, valid, cfg.radius_weight,
+                                           cfg.seg_loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -280,17 +311,26 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         sched.step()
         net.eval()
         train_s = time.time() - t0
-        val = evaluate_frames(torch_forward(net, device), cache, val_idx, kps, radius_scale) if len(val_idx) else {}
+        # validation on rank 0 (the others wait for its record in broadcast_json)
+        val = evaluate_frames(torch_forward(net, device), cache, val_idx, kps, radius_scale) \
+            if len(val_idx) and w.lead else {}
         rec = {"epoch": epoch + 1, "seconds": round(train_s, 1), "steps": steps,
                "lr": float(opt.param_groups[0]["lr"]), **{k: v / steps for k, v in sums.items()},
                **{f"val_{k}": v for k, v in val.items()}}
-        history.append(rec)
+        plan = None
         if cfg.minutes > 0 and not planned:  # the first epoch (with validation) sizes the rest of the budget
-            cfg = _planned(cfg, start + epochs_for_budget(cfg.minutes, time.time() - t_run))
+            plan = start + epochs_for_budget(cfg.minutes, time.time() - t_run)
+        rec, plan = distributed.broadcast_json([rec, plan], w, device)  # rank 0's record and plan on every rank
+        history.append(rec)
+        if plan is not None:
+            cfg = _planned(cfg, plan)
             planned = True
             from collections import Counter
 
             sched.milestones = Counter(cfg.decay_epochs())
+        if not w.lead:
+            epoch += 1
+            continue
         with open(out / "log.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         if progress:
@@ -303,7 +343,6 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         (out / "last.pt.tmp").replace(ck)  # atomic: an interruption never leaves a torn checkpoint
         epoch += 1
 
-    torch.save(net.state_dict(), out / "model.pt")
     last = history[-1] if history else {}
     summary = {"name": out.name, "keypoints": list(keypoint_ids), "net_config": net_config.to_dict(),
                "train_config": asdict(cfg), "device": str(device), "frames": len(train_idx),
@@ -311,7 +350,12 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
                "minutes_per_epoch": round(float(np.mean([h["seconds"] for h in history])) / 60, 2) if history else None,
                "final": {k: last.get(k) for k in ("loss", "seg", "radius", "val_seg_l1", "val_radius_l1",
                                                    "val_mask_iou")}}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if w.size > 1:
+        summary["processes"] = w.size
+    if w.lead:
+        torch.save(net.state_dict(), out / "model.pt")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    distributed.barrier(w)  # every rank returns once the files are there
     return summary
 
 
@@ -430,6 +474,10 @@ def main(argv: list[str]) -> int:
     add_train_args(p)
     a = p.parse_args(argv)
     cfg, net = config_from_args(a)
-    for s in train_all(a.work, a.layout, cfg, **net):
-        print(json.dumps({k: s[k] for k in ("name", "epochs", "minutes_per_epoch", "final")}))
+    from export import distributed
+
+    with distributed.from_env() as w:  # under torchrun: one process group for all the networks
+        for s in train_all(a.work, a.layout, cfg, **net):
+            if w.lead:
+                print(json.dumps({k: s[k] for k in ("name", "epochs", "minutes_per_epoch", "final")}))
     return 0
