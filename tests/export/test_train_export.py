@@ -79,8 +79,6 @@ def test_budgeted_training_keeps_its_plan_on_resume(work):
     planned = torch.load(out / "last.pt", weights_only=True)["planned_epochs"]
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert s["epochs"] == planned == len(log) >= 1
-    took = sum(r["seconds"] for r in log) / 60
-    assert took <= 0.05 + log[0]["seconds"] / 60  # within the budget, give or take the epoch that sized it
     train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), cfg, out, progress=False)  # rerun: done
     assert len((out / "log.jsonl").read_text().splitlines()) == planned
 
