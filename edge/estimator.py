@@ -20,7 +20,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import geometry, horn, icp, radial_fit, sensors, voting, zoom
+from edge import candidates, geometry, horn, icp, radial_fit, sensors, voting, zoom
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
 
@@ -39,6 +39,11 @@ class PoseResult:
     vote_scores (3,): each keypoint's vote support (fraction of voters whose
     sphere passes the peak). keypoints (3,3): the voted scene keypoints.
     timings: seconds per stage (STAGES).
+    n_candidates: blobs of the mask (edge.candidates) found in the pass the pose comes
+    from (0: not looked for, config candidates <= 1); candidate: the one posed, largest
+    first from 0, or -1 for all segmented pixels together (the only choice with fewer
+    than 2 blobs). coverage: fraction of the posed model's expected visible surface the
+    posed pixels explain; None unless candidates were compared.
     """
     obj_id: int
     name: str
@@ -53,6 +58,9 @@ class PoseResult:
     zoom: float = 1.0  # magnification of the pass the pose comes from (1: the whole-frame pass)
     icp_applied: bool = False
     timings: dict[str, float] = field(default_factory=dict)
+    n_candidates: int = 0
+    candidate: int = -1
+    coverage: float | None = None
 
     @property
     def has_pose(self) -> bool:
@@ -83,6 +91,12 @@ class EstimatorConfig:
     max_side: int = 4096  # frames wider or taller than this are refused (memory), frame by frame
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
+    # with 2 or more blobs in the mask (edge.candidates: connected on the grid, split where the
+    # depth jumps by more than candidate_gap x the diameter), pose the largest `candidates` of them
+    # one by one besides all pixels together, and keep the pose the scene supports best
+    # (agreement x coverage); the zoom pass centres on the blob kept. 0 or 1: all pixels only.
+    candidates: int = 4
+    candidate_gap: float = 0.25
     # demo bundle on sim_inputs/duck: right poses (ADD < 10% d) scored 0.969-1.0 (1 of 38 below
     # 0.98), wrong ones 0.67-0.999 (8 of 10 below 0.98)
     min_confidence: float = 0.98
@@ -109,6 +123,16 @@ class _Hypothesis:
     window: zoom.Window | None = None
     confidence: float = 0.0
     reason: str = ""  # set when the pass found too few points (no pose)
+    grid_K: np.ndarray | None = None  # the pass's grid (intrinsics, depth), for the coverage
+    grid_depth: np.ndarray | None = None
+    region: np.ndarray | None = None  # the blob posed (grid bool mask); None: every segmented pixel
+    candidate: int = -1
+    n_candidates: int = 0
+    coverage: float | None = None
+
+    @property
+    def support(self) -> float:
+        return candidates.support(self.confidence, self.coverage or 0.0)
 
 
 class FrameInputError(ValueError):
@@ -213,10 +237,16 @@ class Estimator:
         hw = (b.input.resize_height, b.input.resize_width)
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)
         first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None)
-        passes = [first]
+        blobs = self._blobs(obj, *first, tm)
+        h_first = None
         window = None
         if cfg.zoom and b.zoom is not None:
-            window = zoom.zoom_window(outputs[0].seg > b.seg_threshold, depth_m.shape, b.input, b.zoom)
+            seg = outputs[0].seg > b.seg_threshold
+            if len(blobs) > 1:  # the scene picks a blob first, and the zoom looks closer at that one
+                h_first = self._pass(obj, *first, blobs, tm)
+                if h_first.region is not None:
+                    seg = h_first.region
+            window = zoom.zoom_window(seg, depth_m.shape, b.input, b.zoom)
         if window is not None:
             zoomed_input = zoom.preprocess_window(rgb, b.input, window)
             t2b = time.perf_counter()
@@ -225,18 +255,27 @@ class Estimator:
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)
+            hyps = [self._pass(obj, *second, self._blobs(obj, *second, tm), tm)]
             # both passes give a pose; the scene decides (zoom wins ties)
-            passes = [second, first] if cfg.zoom_keep_best else [second]
+            if cfg.zoom_keep_best:
+                hyps.append(h_first or self._pass(obj, *first, blobs, tm))
+        else:
+            hyps = [h_first or self._pass(obj, *first, blobs, tm)]
 
-        hyps = [self._hypothesis(obj, *p, tm) for p in passes]
         found = [h for h in hyps if h.reason == ""]
         if not found:
             res.n_points = max(h.n_points for h in hyps)
             res.status, res.reason = NOT_FOUND, hyps[0].reason
             return res
-        h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
+        if any(x.n_candidates > 1 for x in found):  # candidates were compared: the passes compare alike
+            for x in found:
+                self._cover(obj, x)
+            h = max(found, key=lambda x: x.support)
+        else:
+            h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
         res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
         res.zoom = h.window.zoom if h.window is not None else 1.0
+        res.n_candidates, res.candidate, res.coverage = h.n_candidates, h.candidate, h.coverage
         R, t, res.confidence = h.R, h.t, h.confidence
 
         tm["icp"] = 0.0
@@ -255,9 +294,47 @@ class Estimator:
             res.status = OK
         return res
 
-    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict) -> "_Hypothesis":
+    def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict) -> list[np.ndarray]:
+        """The candidate blobs of one pass's masks (edge.candidates), largest first; [] when switched off."""
+        cfg = self.config
+        if cfg.candidates <= 1:
+            return []
+        t0 = time.perf_counter()
+        seg = outputs[0].seg > obj.bundle.seg_threshold
+        for o in outputs[1:]:
+            seg = seg | (o.seg > obj.bundle.seg_threshold)
+        found = candidates.blobs(seg, depth_small, Ks, cfg.candidate_gap * obj.bundle.diameter, cfg.min_points)
+        tm["vote"] += time.perf_counter() - t0
+        return found
+
+    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, blobs: list, tm: dict) -> "_Hypothesis":
+        """One pass's pose. With 2 or more blobs, every segmented pixel together and each of the
+        largest config.candidates blobs alone are posed, and the pose with the most support is kept
+        (ties: all pixels together); otherwise all pixels together, as without candidates."""
+        whole = self._hypothesis(obj, outputs, depth_small, Ks, window, tm)
+        whole.n_candidates = len(blobs)
+        if len(blobs) < 2 or whole.reason:
+            return whole
+        hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, tm, region=m, candidate=i)
+                          for i, m in enumerate(blobs[:self.config.candidates])]
+        found = [h for h in hyps if h.reason == ""]
+        for h in found:
+            h.n_candidates = len(blobs)
+            self._cover(obj, h)
+        return max(found, key=lambda h: h.support)
+
+    def _cover(self, obj: ObjectModel, h: "_Hypothesis") -> None:
+        """h.coverage, once (edge.candidates.coverage)."""
+        if h.coverage is None:
+            cfg = self.config
+            h.coverage = candidates.coverage(h.points, obj.surface, h.R, h.t, h.grid_K, h.grid_depth,
+                                             cfg.inlier_distance, cfg.sensor)
+
+    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict,
+                    region: np.ndarray | None = None, candidate: int = -1) -> "_Hypothesis":
         """One pass's pose: mask -> back-project -> vote -> Horn -> radial fit, and its confidence.
 
+        region: (h,w) bool, pose only the segmented pixels in it (a blob); candidate: its index.
         Adds its time to tm's vote, horn and fit; reason is set (and no pose) when too few points.
         """
         b, cfg = obj.bundle, self.config
@@ -269,11 +346,13 @@ class Estimator:
         try:
             for o in outputs:
                 mask = o.seg > b.seg_threshold
+                if region is not None:
+                    mask &= region
                 masks.append(mask)
                 points, pixels = geometry.backproject(depth_small, Ks, mask)
                 n_points = max(n_points, len(points))
                 if len(points) < cfg.min_points:
-                    return _Hypothesis(n_points=n_points, window=window,
+                    return _Hypothesis(n_points=n_points, window=window, region=region, candidate=candidate,
                                        reason=f"{len(points)} segmented pixels with depth (< {cfg.min_points})")
                 radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
                 sel = voting.subsample(len(points), cfg.max_points)
@@ -297,7 +376,8 @@ class Estimator:
             tm["fit"] += time.perf_counter() - t4
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, window,
-                           surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance, cfg.sensor))
+                           surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance, cfg.sensor),
+                           grid_K=Ks, grid_depth=depth_small, region=region, candidate=candidate)
 
     def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the

@@ -104,11 +104,15 @@ def keypoints_of(extent: np.ndarray = EXTENT) -> np.ndarray:
 
 
 def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarray,
-               resize=(160, 120), size=(FRAME_W, FRAME_H), radius_scale: float = 0.1, kp_pose=None):
+               resize=(160, 120), size=(FRAME_W, FRAME_H), radius_scale: float = 0.1, kp_pose=None,
+               decoys: dict | None = None):
     """seg (h,w) in {0,1} and radius (3,h,w) in radius units on the output grid.
 
     kp_pose: (R, t) placing the keypoints (default: the box's own pose); another
     pose gives radius maps of a biased network, for ICP tests.
+    decoys: {box index: (R, t) or None}, more boxes the seg map also covers (a network's
+    false blobs); their radii are the distances to the keypoints placed at (R, t), or
+    garbage (uniform 0..0.3 m, fixed seed) for None.
     """
     (w, h), (W, H) = resize, size
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -120,6 +124,15 @@ def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarra
     kp_cam = keypoints @ np.asarray(R).T + np.asarray(t)
     seg = (hit == which).astype(np.float32)
     radius = np.stack([np.linalg.norm(pts - kp, axis=-1) for kp in kp_cam]) / radius_scale
+    rng = np.random.default_rng(7)
+    for i, pose in (decoys or {}).items():
+        on = hit == i
+        seg[on] = 1.0
+        if pose is None:
+            radius[:, on] = rng.uniform(0.0, 0.3, (len(kp_cam), int(on.sum()))) / radius_scale
+        else:
+            kp_d = keypoints @ np.asarray(pose[0]).T + np.asarray(pose[1])
+            radius[:, on] = np.stack([np.linalg.norm(pts[on] - kp, axis=-1) for kp in kp_d]) / radius_scale
     return seg, radius.astype(np.float32)
 
 
@@ -179,15 +192,16 @@ def _net_entry(f: Path, keypoints: list[int]) -> dict:
 
 
 def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
-                shared: bool = True, obj_id: int | None = None, name: str = "box", kp_pose=None) -> Path:
-    """Write a verified tiny bundle for boxes[which] into out; returns out."""
+                shared: bool = True, obj_id: int | None = None, name: str = "box", kp_pose=None,
+                decoys: dict | None = None) -> Path:
+    """Write a verified tiny bundle for boxes[which] into out; returns out (decoys: see baked_maps)."""
     boxes = boxes or [Box(EXTENT, R_DEFAULT, T_DEFAULT)]
     bx = boxes[which]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pts = box_points(bx.extent)
     kps = keypoints_of(bx.extent)
-    seg, radius = baked_maps(boxes, which, K, kps, kp_pose=kp_pose)
+    seg, radius = baked_maps(boxes, which, K, kps, kp_pose=kp_pose, decoys=decoys)
     nets = []
     groups = [[0, 1, 2]] if shared else [[0], [1], [2]]
     for i, g in enumerate(groups):

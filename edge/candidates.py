@@ -1,0 +1,114 @@
+"""Candidate blobs: the separate things a segmentation mask covers, and how well the scene supports each pose.
+
+A network trained on synthetic images also segments similarly coloured things
+in a real scene. Voting over every segmented pixel at once then mixes the
+object's votes with theirs (measured outside the repo: 34 mm off, 441 mm in
+clutter). Each blob is posed on its own instead, and the scene picks one.
+
+Blobs. On the network grid, the segmented pixels with depth are nodes of a
+graph; 8-neighbours are joined when their back-projected points are closer
+than ``gap`` (metres). Its connected components are the blobs: single linkage
+on the grid, so a blob ends where the mask ends or where the depth jumps (a
+thing standing in front of the object, touching it in the image, is a blob of
+its own). Blobs with fewer than ``min_points`` points are dropped; the rest
+come largest first.
+
+Support of a pose of one blob, both factors in 0..1:
+
+    agreement  a = |{p in blob : d(p, posed model) <= thr}| / |blob|
+    coverage   c = |{m in V : d(m, blob) <= thr}| / |V|
+    support    s = a * c
+
+V: the posed model's points expected to be seen, i.e. whose normal faces the
+camera and which project onto a grid pixel that has depth. Agreement alone
+ranks a small blob that the model fits well above the object (a 35-65 px
+false blob scored 0.97); coverage asks how much of the surface the object
+would show the blob explains, so the small blob loses to the whole object.
+Both are fractions, so passes on different grids (first pass, zoom) compare.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from edge import geometry, sensors
+from edge.icp import ModelSurface
+
+# the 4 neighbour offsets (dy, dx) that, with their mirror images, make 8-connectivity
+_NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_points: int) -> list[np.ndarray]:
+    """The blobs of a segmentation on the network grid, largest first.
+
+    mask: (h,w) bool, segmented pixels; depth: (h,w) metres on the same grid (<= 0: none);
+    K: that grid's intrinsics; gap: metres between neighbouring points that still join them.
+    Returns (h,w) bool masks (segmented pixels with depth only), each with >= min_points pixels.
+    """
+    valid = mask & np.isfinite(depth) & (depth > 0)
+    n = int(valid.sum())
+    if n < max(1, min_points):
+        return []
+    h, w = valid.shape
+    index = np.full((h, w), -1, np.int64)
+    index[valid] = np.arange(n)
+    pts = geometry.backproject_image(np.where(valid, depth, 0), K)
+    rows, cols = [], []
+    for dy, dx in _NEIGHBOURS:
+        # pixel (y, x) and its neighbour (y + dy, x + dx), both inside the grid
+        ya, yb = slice(0, h - dy), slice(dy, h)
+        xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+        both = valid[ya, xa] & valid[yb, xb]
+        d2 = np.sum((pts[ya, xa][both] - pts[yb, xb][both]) ** 2, axis=-1)
+        near = d2 < gap * gap
+        rows.append(index[ya, xa][both][near])
+        cols.append(index[yb, xb][both][near])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    out = []
+    for lab in np.argsort(-sizes, kind="stable"):
+        if sizes[lab] < min_points:
+            break
+        m = np.zeros((h, w), bool)
+        m[valid] = labels == lab
+        out.append(m)
+    return out
+
+
+def coverage(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+             depth: np.ndarray, distance: float, sensor: str = "none") -> float:
+    """Fraction of the posed model's expected visible points with a scene point within the inlier distance.
+
+    points: (N,3) camera-frame points of the blob; surface: the model (points, normals);
+    K, depth: the grid the blob comes from. Expected visible: normal facing the camera
+    (n_c . x_c < 0) and projecting onto a grid pixel with depth. The distance widens with
+    the sensor's depth noise at each model point's depth, as in the agreement.
+    """
+    if len(points) == 0:
+        return 0.0
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    xc = surface.points @ R.T + t
+    nc = surface.normals @ R.T
+    seen = (np.einsum("ij,ij->i", xc, nc) < 0) & (xc[:, 2] > 1e-6)
+    xc = xc[seen]
+    if len(xc) == 0:
+        return 0.0
+    uv = np.floor(geometry.project(xc, K) + 0.5)
+    h, w = depth.shape
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    xc, uv = xc[inside], uv[inside].astype(np.int64)
+    xc = xc[depth[uv[:, 1], uv[:, 0]] > 0]
+    if len(xc) == 0:
+        return 0.0
+    thr = sensors.inlier_thresholds(sensor, xc[:, 2], distance)
+    d, _ = cKDTree(np.asarray(points, np.float64)).query(xc, distance_upper_bound=float(thr.max()))
+    return float(np.mean(d <= thr))
+
+
+def support(agreement: float, covered: float) -> float:
+    """How well the scene supports a blob's pose: agreement x coverage (module docstring)."""
+    return float(agreement) * float(covered)
