@@ -29,6 +29,9 @@ SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 PRECISIONS = ("fp32", "fp16", "int8")
 NUM_KEYPOINTS = 3
+# manifest input.channels -> network input channels: the colour (3), then for "rgbn" the
+# camera-frame surface normals of the depth (edge.geometry.depth_normals) on the same grid
+INPUT_CHANNELS = {"rgb": 3, "rgbn": 6}
 
 MAX_MANIFEST_BYTES = 1 << 20
 MAX_JSON_DEPTH = 32  # the demo manifest nests 6 deep
@@ -84,6 +87,17 @@ class InputSpec:
     channel_order: str
     mean: tuple[float, float, float]
     std: tuple[float, float, float]
+    channels: str = "rgb"  # manifest input.channels, a key of INPUT_CHANNELS
+
+    @property
+    def num_channels(self) -> int:
+        """Channels of the network input tensor (1, num_channels, height, width)."""
+        return INPUT_CHANNELS[self.channels]
+
+    @property
+    def needs_depth(self) -> bool:
+        """Whether preprocessing needs the frame's depth and K (normals), not only its colour."""
+        return self.channels != "rgb"
 
 
 @dataclass(frozen=True)
@@ -114,7 +128,8 @@ class Bundle:
         nets = ", ".join(f"{n.file.name}[{n.precision}] kp{list(n.keypoints)}" for n in self.networks)
         return (f"bundle {self.root}: object {self.name!r} (obj_id {self.obj_id}), "
                 f"diameter {self.diameter * 1000:.1f} mm, symmetric={self.symmetric}, "
-                f"input {self.input.width}x{self.input.height} "
+                f"input {self.input.width}x{self.input.height}"
+                f"{'' if self.input.channels == 'rgb' else ' ' + self.input.channels} "
                 f"(resize {self.input.resize_width}x{self.input.resize_height}), "
                 f"radius unit {self.radius_scale} m, seg threshold {self.seg_threshold}, "
                 f"{len(self.model_points)} model points, networks: {nets}")
@@ -382,7 +397,10 @@ def _parse_input(d: dict) -> InputSpec:
     std = _numbers(_get(d, "std", list, "input."), 3, "input.std")
     if any(s <= 0 for s in std):
         raise _bad("input.std", f"must be > 0, got {std}")
-    return InputSpec(w, h, rw, rh, order, tuple(mean), tuple(std))
+    channels = _opt(d, "channels", str, "input.", "rgb")
+    if channels not in INPUT_CHANNELS:
+        raise _bad("input.channels", f"must be one of {', '.join(INPUT_CHANNELS)}, got {_show(channels)}")
+    return InputSpec(w, h, rw, rh, order, tuple(mean), tuple(std), channels)
 
 
 def _parse_zoom(d) -> ZoomSpec:
@@ -546,9 +564,10 @@ def _check_session_io(sess, net: NetworkSpec, where: str, inp: InputSpec) -> Non
         raise BundleError(f"{net.file.name}: no input {net.input_name!r} ({MANIFEST} {where}input_name; "
                           f"has {list(ins)})")
     shape = ins[net.input_name].shape
-    want = [1, 3, inp.height, inp.width]
+    want = [1, inp.num_channels, inp.height, inp.width]
     if len(shape) != 4 or any(isinstance(s, int) and s != w for s, w in zip(shape, want)):
-        raise BundleError(f"{net.file.name}: input shape {shape} != {want} ({MANIFEST} input.width/height)")
+        raise BundleError(f"{net.file.name}: input shape {shape} != {want} ({MANIFEST} input.channels "
+                          f"{inp.channels!r}, input.width/height)")
     for role, name, ch in (("seg", net.seg_output, 1), ("radius", net.radius_output, len(net.keypoints))):
         if name not in outs:
             raise BundleError(f"{net.file.name}: no {role} output {name!r} ({MANIFEST} {where}outputs.{role}; "
@@ -574,7 +593,7 @@ def _check_network(net: NetworkSpec, i: int, inp: InputSpec) -> None:
     except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types
         raise BundleError(f"{net.file.name}: onnxruntime cannot load it ({_one_line(e)})") from None
     _check_session_io(sess, net, where, inp)
-    blank = np.zeros((1, 3, inp.height, inp.width), np.float32)
+    blank = np.zeros((1, inp.num_channels, inp.height, inp.width), np.float32)
     try:
         seg, radius = sess.run([net.seg_output, net.radius_output], {net.input_name: blank})
     except Exception as e:  # noqa: BLE001

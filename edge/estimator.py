@@ -189,7 +189,7 @@ class Estimator:
         voting.warm_up()
         for obj in self.objects:
             s = obj.bundle.input
-            obj.networks.run(np.zeros((1, 3, s.height, s.width), np.float32))
+            obj.networks.run(np.zeros((1, s.num_channels, s.height, s.width), np.float32))
 
     @property
     def bundles(self) -> list[Bundle]:
@@ -225,7 +225,7 @@ class Estimator:
         t0 = time.perf_counter()
         key = b.input
         if key not in tensors:
-            tensors[key] = preprocess(rgb, b.input)
+            tensors[key] = preprocess(rgb, b.input, depth_m=depth_m, K=K)
         tensor = tensors[key]
         t1 = time.perf_counter()
         tm["preprocess"] = t1 - t0
@@ -248,7 +248,7 @@ class Estimator:
                     seg = h_first.region
             window = zoom.zoom_window(seg, depth_m.shape, b.input, b.zoom)
         if window is not None:
-            zoomed_input = zoom.preprocess_window(rgb, b.input, window)
+            zoomed_input = zoom.preprocess_window(rgb, b.input, window, depth_m=depth_m, K=K)
             t2b = time.perf_counter()
             tm["preprocess"] += t2b - t2
             zoomed = obj.networks.run(zoomed_input)

@@ -143,3 +143,57 @@ def bbox_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:
 def select_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:
     """RCVPose's keypoints for a model: corners KEYPOINT_CORNERS of the x2 bounding box, (3,3)."""
     return bbox_keypoints(points, scale)[list(KEYPOINT_CORNERS)]
+
+
+def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_jump: float = 0.05) -> np.ndarray:
+    """Unit surface normals (H,W,3) float32 in camera axes (OpenCV) from a depth image (H,W) metres.
+
+    Each pixel's point X(u, v) = z K^-1 [u, v, 1]^T (as backproject; skew ignored) and
+    central differences of the points along the image axes,
+
+        X_u = X(u+1, v) - X(u-1, v),   X_v = X(u, v+1) - X(u, v-1),
+        n   = (X_v x X_u) / |X_v x X_u|,
+
+    which faces the camera on any surface seen from the front (n . X < 0, so n_z < 0
+    except at grazing views off the axis); the rare normal of noisy depth that does not
+    is flipped. A fronto-parallel plane gives (0, 0, -1).
+    n = 0 where the pixel or one of its 4 neighbours has no depth (<= 0 or non-finite),
+    on the image border, across a depth jump (a neighbour's depth differs from the
+    pixel's by more than max_jump * z), and where the cross product vanishes.
+    A normal depends only on its pixel and 4 neighbours, so normals of a cut-out (with
+    a 1-pixel margin and K shifted to it) equal those of the whole image there.
+    """
+    d = np.asarray(depth_m)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {d.shape}")
+    K = check_intrinsics(K)
+    h, w = d.shape
+    out = np.zeros((h, w, 3), np.float32)
+    if h < 3 or w < 3:
+        return out
+    z = np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
+    a = ((np.arange(w) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]  # X / z along a row
+    b = ((np.arange(h) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]  # Y / z along a column
+    zc = z[1:-1, 1:-1]
+    zl, zr, zt, zd = z[1:-1, :-2], z[1:-1, 2:], z[:-2, 1:-1], z[2:, 1:-1]
+    ac, bc = a[:, 1:-1], b[1:-1]
+    # X_u = (z_r a_r - z_l a_l, b dz_u, dz_u),  X_v = (a dz_v, z_d b_d - z_t b_t, dz_v)
+    dzu, dzv = zr - zl, zd - zt
+    xu = zr * a[:, 2:] - zl * a[:, :-2]
+    yv = zd * b[2:] - zt * b[:-2]
+    bdzu, adzv = bc * dzu, ac * dzv
+    nx = yv * dzu - dzv * bdzu
+    ny = dzv * xu - adzv * dzu
+    nz = adzv * bdzu - yv * xu
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    lim = np.float32(max_jump) * zc
+    ok = ((zc > 0) & (zl > 0) & (zr > 0) & (zt > 0) & (zd > 0) & (norm > 0)
+          & (np.abs(zl - zc) <= lim) & (np.abs(zr - zc) <= lim)
+          & (np.abs(zt - zc) <= lim) & (np.abs(zd - zc) <= lim))
+    # unit length, facing the camera: n . X = z (a n_x + b n_y + n_z) < 0
+    s = np.where(ok, np.float32(1) / np.where(ok, norm, np.float32(1)), np.float32(0))
+    s = np.where(ac * nx + bc * ny + nz > 0, -s, s)
+    out[1:-1, 1:-1, 0] = nx * s
+    out[1:-1, 1:-1, 1] = ny * s
+    out[1:-1, 1:-1, 2] = nz * s
+    return out

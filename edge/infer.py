@@ -3,8 +3,9 @@
 One InferenceSession per network of a bundle (CPU provider unless told
 otherwise). Preprocessing follows the manifest exactly (docs/interfaces.md):
 bilinear resize to ``input.resize``, /255, minus mean, divided by std,
-zero-padded bottom/right to (``input.height``, ``input.width``), NCHW float32.
-Outputs are cropped back to the resize area, so callers see maps of shape
+zero-padded bottom/right to (``input.height``, ``input.width``), NCHW float32;
+``input.channels`` "rgbn" appends 3 channels, the camera-frame surface normals of
+the depth on the same grid (grid_normals). Outputs are cropped back to the resize area, so callers see maps of shape
 (resize_height, resize_width).
 """
 from __future__ import annotations
@@ -30,31 +31,69 @@ def in_spec_order(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.
     return image if order == spec.channel_order else image[:, :, ::-1]
 
 
-def to_tensor(image: np.ndarray, spec: InputSpec) -> np.ndarray:
-    """(h,w,3) colour in [0,255] on the resize grid -> (1,3,spec.height,spec.width) float32,
-    (x/255 - mean)/std, zero-padded bottom/right."""
+def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = None) -> np.ndarray:
+    """(h,w,3) colour in [0,255] on the resize grid -> (1,C,spec.height,spec.width) float32,
+    (x/255 - mean)/std, zero-padded bottom/right; C = spec.num_channels.
+
+    normals: (h,w,3) on the same grid, channels 3..5 as they are (already in [-1, 1]);
+    required when the spec wants them ("rgbn"), refused otherwise.
+    """
+    if (normals is not None) != spec.needs_depth:
+        raise ValueError(f"bundle input {spec.channels!r} " +
+                         ("needs the depth normals (pass depth_m and K)" if spec.needs_depth else "takes no normals"))
     # (x/255 - mean)/std == x*a + b, one fused pass
     a = (1.0 / (255.0 * np.asarray(spec.std, np.float32))).astype(np.float32)
     b = (-np.asarray(spec.mean, np.float32) / np.asarray(spec.std, np.float32)).astype(np.float32)
     h, w = image.shape[:2]
-    out = np.zeros((1, 3, spec.height, spec.width), np.float32)
+    out = np.zeros((1, spec.num_channels, spec.height, spec.width), np.float32)
     chw = np.ascontiguousarray(image.transpose(2, 0, 1))
-    out[0, :, :h, :w] = chw * a[:, None, None] + b[:, None, None]
+    out[0, :3, :h, :w] = chw * a[:, None, None] + b[:, None, None]
+    if normals is not None:
+        if normals.shape != (h, w, 3):
+            raise ValueError(f"normals {normals.shape} do not match the colour grid {(h, w, 3)}")
+        out[0, 3:6, :h, :w] = normals.transpose(2, 0, 1)
     return out
 
 
-def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.ndarray:
+def grid_normals(depth_m: np.ndarray, K: np.ndarray, spec: InputSpec) -> np.ndarray:
+    """Surface normals (resize_height, resize_width, 3) of a frame's depth on the network grid.
+
+    The depth sample of each grid pixel is the nearest frame pixel (output_to_frame_pixels,
+    as the estimator samples depth for voting) and K is scaled to the grid (scale_intrinsics):
+    geometry.depth_normals(depth_m[rows][:, cols], K'), the same as training computes on
+    frames cached at the resize size.
+    """
+    depth_m = np.asarray(depth_m)
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {depth_m.shape}")
+    hw = (spec.resize_height, spec.resize_width)
+    rows, cols = output_to_frame_pixels(hw, depth_m.shape)
+    return geometry.depth_normals(depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape))
+
+
+def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB", depth_m: np.ndarray | None = None,
+               K: np.ndarray | None = None) -> np.ndarray:
     """Frame -> network input tensor.
 
     image: (H,W,3) uint8 in channel order ``order`` (RGB unless told).
-    Returns (1,3,spec.height,spec.width) float32:
-        x = (resize(image)/255 - mean) / std, zero-padded bottom/right.
+    depth_m (H,W) metres and K (3,3) of the frame: used when the bundle's input is
+    "rgbn" (required then), ignored for "rgb".
+    Returns (1,C,spec.height,spec.width) float32, C = spec.num_channels:
+        x[:3] = (resize(image)/255 - mean) / std, x[3:6] = grid_normals(depth_m, K) ("rgbn"),
+    zero-padded bottom/right.
     """
     image = in_spec_order(image, spec, order)
     h, w = image.shape[:2]
+    normals = None
+    if spec.needs_depth:
+        if depth_m is None or K is None:
+            raise ValueError(f"bundle input {spec.channels!r} needs the frame's depth_m and K")
+        if np.shape(depth_m) != (h, w):
+            raise ValueError(f"depth {np.shape(depth_m)} and colour {(h, w)} differ in size")
+        normals = grid_normals(depth_m, K, spec)
     if (w, h) != (spec.resize_width, spec.resize_height):
         image = cv2.resize(image, (spec.resize_width, spec.resize_height), interpolation=cv2.INTER_LINEAR)
-    return to_tensor(image, spec)
+    return to_tensor(image, spec, normals)
 
 
 def session_options(threads: int = 2, several: bool = False):
@@ -102,7 +141,7 @@ class NetworkSession:
                                             providers=providers or ["CPUExecutionProvider"])
 
     def run(self, tensor: np.ndarray) -> NetworkOutput:
-        """tensor: (1,3,H,W) float32 from preprocess()."""
+        """tensor: (1,C,H,W) float32 from preprocess()."""
         try:
             seg, radius = self.session.run([self.net.seg_output, self.net.radius_output],
                                            {self.net.input_name: tensor})

@@ -94,14 +94,36 @@ def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec,
     return Window(sx, sy, (w - 1) / 2.0 - sx * cx, (h - 1) / 2.0 - sy * cy, h, w, float(z))
 
 
-def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order: str = "RGB") -> np.ndarray:
-    """Frame -> network input tensor of the window (1,3,spec.height,spec.width) float32.
+def window_normals(depth_m: np.ndarray, K: np.ndarray, window: Window) -> np.ndarray:
+    """Surface normals (window.h, window.w, 3) on the window's grid: geometry.depth_normals of the
+    nearest frame depth of each grid pixel (Window.frame_pixels, 0 outside the frame, as the
+    estimator samples the zoomed depth) with the grid's K (Window.intrinsics)."""
+    depth_m = np.asarray(depth_m)
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {depth_m.shape}")
+    rows, cols, inside = window.frame_pixels(depth_m.shape)
+    d = np.where(inside, depth_m[rows][:, cols], np.float32(0))
+    return geometry.depth_normals(d, window.intrinsics(K))
+
+
+def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order: str = "RGB",
+                      depth_m: np.ndarray | None = None, K: np.ndarray | None = None) -> np.ndarray:
+    """Frame -> network input tensor of the window (1,C,spec.height,spec.width) float32.
 
     Bilinear resampling of the frame onto the window's grid; grid pixels outside
     the frame get the mean colour, i.e. 0 after normalisation, like the padding.
+    "rgbn" bundles (depth_m (H,W) metres and K required then, ignored otherwise):
+    channels 3..5 are window_normals, 0 outside the frame.
     """
     image = in_spec_order(image, spec, order)
+    normals = None
+    if spec.needs_depth:
+        if depth_m is None or K is None:
+            raise ValueError(f"bundle input {spec.channels!r} needs the frame's depth_m and K")
+        if np.shape(depth_m) != image.shape[:2]:
+            raise ValueError(f"depth {np.shape(depth_m)} and colour {image.shape[:2]} differ in size")
+        normals = window_normals(depth_m, K, window)
     mean = tuple(float(m) * 255.0 for m in spec.mean)
     img = cv2.warpAffine(image.astype(np.float32), window.affine, (window.w, window.h), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=mean)
-    return to_tensor(img, spec)
+    return to_tensor(img, spec, normals)

@@ -54,9 +54,21 @@ def build_manifest(obj: dict, networks: list[dict], model_points: dict, input_sp
     }
 
 
-def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, resize_height: int = 240) -> dict:
+def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, resize_height: int = 240,
+               channels: str = "rgb") -> dict:
+    """The manifest's input section; channels "rgb" or "rgbn" (rgb + depth normals, computed by the edge)."""
     return {"width": width, "height": height, "resize": {"width": resize_width, "height": resize_height},
-            "pad": "bottom_right", "channel_order": "RGB", "mean": list(MEAN), "std": list(STD)}
+            "pad": "bottom_right", "channel_order": "RGB", "channels": channels,
+            "mean": list(MEAN), "std": list(STD)}
+
+
+def input_channels(summaries: list[dict]) -> str:
+    """The one input kind of a bundle's networks (summary net_config.input; older summaries: rgb)."""
+    kinds = sorted({s["net_config"].get("input", "rgb") for s in summaries})
+    if len(kinds) != 1:
+        raise ValueError(f"the networks of one bundle must take the same input, got {kinds} "
+                         f"({', '.join(s['name'] + ': ' + s['net_config'].get('input', 'rgb') for s in summaries)})")
+    return kinds[0]
 
 
 def auto_zoom_px(work: str | Path) -> float:
@@ -83,6 +95,7 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     summaries = [json.loads(p.read_text()) for p in sorted((work / "nets").glob("*/summary.json"))]
     if not summaries:
         raise FileNotFoundError(f"no trained networks under {work / 'nets'}")
+    channels = input_channels(summaries)
     out.mkdir(parents=True, exist_ok=True)
     networks, training, quant = [], {"networks": {}}, {"networks": {}}
     for s in sorted(summaries, key=lambda s: s["keypoints"]):
@@ -115,7 +128,8 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
         training["data"] = data
     training["layout"] = "shared" if len(networks) == 1 else "per_keypoint"
     training.update(extra or {})
-    m = build_manifest(obj, networks, mp, input_spec(width, height, resize_width, resize_height), training, quant)
+    m = build_manifest(obj, networks, mp, input_spec(width, height, resize_width, resize_height, channels),
+                       training, quant)
     zoom_px = auto_zoom_px(work) if zoom_px is None else float(zoom_px)
     if zoom_px > 0:
         m["zoom"] = {"object_px": zoom_px, "max_zoom": float(max_zoom)}
@@ -137,7 +151,7 @@ def main(argv: list[str]) -> int:
     try:
         m = write_bundle(a.work, a.out, prefer="fp32" if a.fp32 else "int8", zoom_px=a.zoom_px,
                          max_zoom=a.max_zoom)
-    except (BundleError, FileNotFoundError) as e:
+    except (BundleError, FileNotFoundError, ValueError) as e:
         print(f"rcvpose-export bundle: {e}")
         return 1
     print(load_bundle(a.out).summary())

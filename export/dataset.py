@@ -12,6 +12,12 @@ Crops: the network is fully convolutional, so it trains on crops (e.g.
 128x128) and runs on whole frames. A fraction of crops is centred near the
 object (jittered), the rest anywhere, partly outside the frame; outside
 pixels are 0 after normalisation, as the edge's bottom/right padding.
+
+Inputs "rgb" (3 channels) or "rgbn" (6: RGB, then the camera-frame surface
+normals of the cached depth, edge.geometry.depth_normals with the frame's K:
+the cached frame is the network grid the edge computes normals on). Normals
+are cut from the whole frame's normals, never colour-augmented and not
+normalised (already in [-1, 1]); 0 outside the frame, as the edge pads.
 """
 from __future__ import annotations
 
@@ -23,6 +29,8 @@ from typing import Iterable
 
 import numpy as np
 
+from edge.bundle import INPUT_CHANNELS
+from edge.geometry import depth_normals
 from export.targets import radius_targets, resize_sample
 
 DEPTH_UNIT = 1e-4  # metres per cached depth unit (0.1 mm)
@@ -44,6 +52,22 @@ class Cache:
 
     def depth_m(self, i: int) -> np.ndarray:
         return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
+
+    def normals(self, i: int, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
+        """Surface normals (h,w,3) float32 of frame i (edge.geometry.depth_normals with its K), or of
+        the part [rows, cols] (steps of 1): the same values as the whole frame's there, computed
+        on the part and a 1-pixel margin (a normal depends on its 4 neighbours only)."""
+        h, w = self.depth.shape[1:]
+        y0, y1, _ = rows.indices(h)
+        x0, x1, _ = cols.indices(w)
+        if y1 <= y0 or x1 <= x0:
+            return np.zeros((max(y1 - y0, 0), max(x1 - x0, 0), 3), np.float32)
+        gy0, gx0, gy1, gx1 = max(y0 - 1, 0), max(x0 - 1, 0), min(y1 + 1, h), min(x1 + 1, w)
+        K = np.array(self.K[i], np.float64)
+        K[0, 2] -= gx0
+        K[1, 2] -= gy0
+        d = self.depth[i, gy0:gy1, gx0:gx1].astype(np.float32) * np.float32(DEPTH_UNIT)
+        return depth_normals(d, K)[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
 
 
 def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int, n: int,
@@ -136,6 +160,23 @@ def normalize(rgb: np.ndarray) -> np.ndarray:
     return ((x - np.float32(MEAN)) / np.float32(STD)).transpose(2, 0, 1)
 
 
+def check_input(channels: str) -> int:
+    """Channels of the network input of kind `channels` (rgb: 3, rgbn: 6); ValueError for others."""
+    if channels not in INPUT_CHANNELS:
+        raise ValueError(f"input must be one of {', '.join(INPUT_CHANNELS)}, got {channels!r}")
+    return INPUT_CHANNELS[channels]
+
+
+def frame_input(cache: Cache, i: int, channels: str = "rgb") -> np.ndarray:
+    """The network input of whole cached frame i, unpadded: (C,h,w) float32, normalised colour
+    then (rgbn) its normals, what the edge's preprocess gives on that frame before padding."""
+    check_input(channels)
+    x = normalize(cache.rgb[i])
+    if channels == "rgbn":
+        x = np.concatenate([x, cache.normals(i).transpose(2, 0, 1)])
+    return x
+
+
 def augment_colour(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Brightness, contrast, per-channel gain, Gaussian noise, sometimes blur. float32 [0,255]."""
     import cv2
@@ -153,13 +194,15 @@ def augment_colour(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 class CropSampler:
     """Random training crops of a cache, with targets.
 
-    Each item: image (3,c,c) float32 normalised, mask (1,c,c) float32 {0,1},
+    Each item: image (C,c,c) float32 normalised (C = 3, or 6 for channels "rgbn": the
+    normals of the cached frame's depth, cut as the colour), mask (1,c,c) float32 {0,1},
     radius (k,c,c) float32 radius units (0 off the object), valid (1,c,c)
     float32 (object pixel with depth: where the radius loss applies).
     """
 
     def __init__(self, cache: Cache, keypoints: np.ndarray, crop: int = 128, radius_scale: float = 0.1,
-                 object_fraction: float = 0.8, augment: bool = True):
+                 object_fraction: float = 0.8, augment: bool = True, channels: str = "rgb"):
+        self.channels, self.in_channels = channels, check_input(channels)
         self.cache, self.kp = cache, np.asarray(keypoints, np.float64).reshape(-1, 3)
         self.crop, self.radius_scale = int(crop), float(radius_scale)
         self.object_fraction, self.augment = object_fraction, augment
@@ -182,14 +225,16 @@ class CropSampler:
         # intersection of the crop with the frame
         fy0, fx0, fy1, fx1 = max(y0, 0), max(x0, 0), min(y0 + c, h), min(x0 + c, w)
         k = len(self.kp)
-        img = np.zeros((3, c, c), np.float32)
+        img = np.zeros((self.in_channels, c, c), np.float32)
         mask = np.zeros((1, c, c), np.float32)
         radius = np.zeros((k, c, c), np.float32)
         valid = np.zeros((1, c, c), np.float32)
         if fy1 > fy0 and fx1 > fx0:
             sl = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
             rgb = cache.rgb[i, fy0:fy1, fx0:fx1]
-            img[:, sl[0], sl[1]] = normalize(augment_colour(rgb, rng) if self.augment else rgb)
+            img[:3, sl[0], sl[1]] = normalize(augment_colour(rgb, rng) if self.augment else rgb)
+            if self.channels == "rgbn":  # geometry: not augmented, not normalised
+                img[3:, sl[0], sl[1]] = cache.normals(i, slice(fy0, fy1), slice(fx0, fx1)).transpose(2, 0, 1)
             m = cache.mask[i, fy0:fy1, fx0:fx1].astype(bool)
             K = cache.K[i].copy()
             K[0, 2] -= fx0

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from edge.bundle import INPUT_CHANNELS
+
 # blocks per stage and block type of the ResNets of He et al.
 RESNET_LAYERS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)),
                  50: ("bottleneck", (3, 4, 6, 3)), 101: ("bottleneck", (3, 4, 23, 3)),
@@ -33,9 +35,22 @@ class NetworkConfig:
     depth: int = 18
     width: float = 0.5  # channel multiplier of the ResNet (1.0 = the paper's)
     num_radius: int = 1  # radius channels: 1 per-keypoint network, 3 shared backbone
+    # what the network sees (the bundle's input.channels): "rgb", or "rgbn" = RGB + the camera-frame
+    # surface normals of the depth (edge.geometry.depth_normals), 3 more channels of the first conv
+    input: str = "rgb"
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of the input image (first conv): 3 for rgb, 6 for rgbn."""
+        return INPUT_CHANNELS[self.input]
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkConfig":
+        """The config of a checkpoint or summary; fields it predates take their defaults (input rgb)."""
+        return cls(**d)
 
 
 def _conv_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
@@ -86,19 +101,19 @@ class Bottleneck(nn.Module):
 
 
 class RCVPoseNet(nn.Module):
-    """FCN-ResNet with 5 skips: image (N,3,H,W), H and W multiples of 32."""
+    """FCN-ResNet with 5 skips: image (N,C,H,W), C = config.in_channels, H and W multiples of 32."""
 
     def __init__(self, config: NetworkConfig = NetworkConfig()):
         super().__init__()
         if config.depth not in RESNET_LAYERS:
             raise ValueError(f"depth must be one of {sorted(RESNET_LAYERS)}, got {config.depth}")
-        if not 0 < config.width <= 4 or config.num_radius < 1:
+        if not 0 < config.width <= 4 or config.num_radius < 1 or config.input not in INPUT_CHANNELS:
             raise ValueError(f"bad network config {config}")
         self.config = config
         kind, blocks = RESNET_LAYERS[config.depth]
         block = BasicBlock if kind == "basic" else Bottleneck
         c = [max(8, int(round(ch * config.width))) for ch in (64, 128, 256, 512)]
-        self.conv1 = nn.Sequential(nn.Conv2d(3, c[0], 7, 2, 3, bias=False), nn.BatchNorm2d(c[0]),
+        self.conv1 = nn.Sequential(nn.Conv2d(config.in_channels, c[0], 7, 2, 3, bias=False), nn.BatchNorm2d(c[0]),
                                    nn.ReLU(inplace=True))
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         layers, cin = [], c[0]

@@ -68,11 +68,11 @@ def main(argv: list[str]) -> int:
     if a.minutes > 0 and not a.epochs:
         left = a.minutes - (time.time() - t0) / 60 - EXPORT_RESERVE_MIN
         cfg = replace(cfg, minutes=max(1.0, left) / len(network_plan(a.layout)))
-        print(f"[3/6] train {a.layout} networks, {cfg.minutes:.1f} min each (budget {a.minutes:g} min, "
+        print(f"[3/6] train {a.layout} {a.input} networks, {cfg.minutes:.1f} min each (budget {a.minutes:g} min, "
               f"{(time.time() - t0) / 60:.1f} spent, {EXPORT_RESERVE_MIN:g} kept for export)")
     else:
         cfg = replace(cfg, minutes=0.0)
-        print(f"[3/6] train {a.layout} networks, {cfg.epochs} epochs")
+        print(f"[3/6] train {a.layout} {a.input} networks, {cfg.epochs} epochs")
     for s in train_all(work, a.layout, cfg, **net):
         print(f"      {s['name']}: {s['minutes_per_epoch']} min/epoch, final {json.dumps(s['final'])}")
 

@@ -1,7 +1,7 @@
 """torch -> ONNX (opset 17, weights inside the file) with a parity check.
 
-The exported graph takes ``image`` (1,3,H,W) float32 (normalised, as the
-bundle's preprocessing) and returns ``seg`` (1,1,H,W) probability and
+The exported graph takes ``image`` (1,C,H,W) float32 (normalised, as the
+bundle's preprocessing; C = 3 for rgb networks, 6 for rgbn) and returns ``seg`` (1,1,H,W) probability and
 ``radius`` (1,k,H,W). Parity: max |torch - onnxruntime| over both outputs on
 the given inputs; above ``tolerance`` the export fails (ParityError).
 """
@@ -32,7 +32,7 @@ def ort_session(path: str | Path, threads: int = 2):
 
 
 def ort_forward(sess):
-    """Callable x (1,3,H,W) -> (seg, radius) numpy, for the gate and evaluation."""
+    """Callable x (1,C,H,W) -> (seg, radius) numpy, for the gate and evaluation."""
     def f(x: np.ndarray):
         seg, rad = sess.run([SEG, RADIUS], {INPUT: np.ascontiguousarray(x, np.float32)})
         return seg, rad
@@ -40,13 +40,14 @@ def ort_forward(sess):
 
 
 def export_onnx(net, path: str | Path, height: int, width: int, opset: int = OPSET) -> Path:
-    """Export net (eval mode) for a static (1,3,height,width) input; weights inside the .onnx."""
+    """Export net (eval mode) for a static (1,C,height,width) input, C = net.config.in_channels;
+    weights inside the .onnx."""
     import torch
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     net = net.eval().cpu()
-    x = torch.zeros(1, 3, height, width)
+    x = torch.zeros(1, net.config.in_channels, height, width)
     torch.onnx.export(net, (x,), str(path), input_names=[INPUT], output_names=[SEG, RADIUS],
                       opset_version=opset, dynamo=True, external_data=False, optimize=True, verbose=False)
     data = Path(str(path) + ".data")
@@ -56,7 +57,7 @@ def export_onnx(net, path: str | Path, height: int, width: int, opset: int = OPS
 
 
 def parity(net, onnx_path: str | Path, inputs: np.ndarray) -> float:
-    """max |torch - onnxruntime| over seg and radius for inputs (B,3,H,W), one at a time."""
+    """max |torch - onnxruntime| over seg and radius for inputs (B,C,H,W), one at a time."""
     import torch
 
     sess = ort_session(onnx_path)
@@ -72,7 +73,10 @@ def parity(net, onnx_path: str | Path, inputs: np.ndarray) -> float:
 def export_checked(net, path: str | Path, inputs: np.ndarray, tolerance: float = 1e-3) -> dict:
     """Export, then check parity on inputs; raises ParityError above tolerance. Returns a report."""
     t0 = time.time()
-    _, _, h, w = inputs.shape
+    _, c, h, w = inputs.shape
+    if c != net.config.in_channels:
+        raise ValueError(f"parity inputs have {c} channels, the {net.config.input} network takes "
+                         f"{net.config.in_channels}")
     export_onnx(net, path, h, w)
     err = parity(net, path, inputs)
     report = {"file": str(path), "opset": OPSET, "parity_max_abs": err, "tolerance": tolerance,
@@ -82,32 +86,34 @@ def export_checked(net, path: str | Path, inputs: np.ndarray, tolerance: float =
     return report
 
 
-def sample_inputs(work: str | Path, count: int, height: int, width: int, seed: int = 1) -> np.ndarray:
-    """Cached frames as network inputs (count,3,height,width), zero-padded."""
+def sample_inputs(work: str | Path, count: int, height: int, width: int, seed: int = 1, channels: str = "rgb",
+                  cache=None) -> np.ndarray:
+    """Cached frames as network inputs (count,C,height,width), zero-padded (train.cached_frame_tensor)."""
     from export.dataset import load_cache
-    from export.train import frame_tensor
+    from export.train import cached_frame_tensor
 
-    cache = load_cache(Path(work) / "cache")
+    cache = load_cache(Path(work) / "cache") if cache is None else cache
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(cache), size=min(count, len(cache)), replace=False)
-    out = np.zeros((len(pick), 3, height, width), np.float32)
-    for j, i in enumerate(pick):
-        t = frame_tensor(cache.rgb[i])
-        out[j, :, :t.shape[1], :t.shape[2]] = t[:, :height, :width]
-    return out
+    return np.stack([cached_frame_tensor(cache, i, channels, size=(height, width)) for i in pick])
 
 
 def export_all(work: str | Path, height: int = 256, width: int = 320, tolerance: float = 1e-3) -> list[dict]:
-    """WORK/nets/* -> WORK/onnx/NAME.fp32.onnx with parity on held-out frames."""
+    """WORK/nets/* -> WORK/onnx/NAME.fp32.onnx with parity on cached frames (input as each network's)."""
+    from export.dataset import load_cache
     from export.train import load_network
 
     work = Path(work)
-    inputs = sample_inputs(work, 4, height, width)
+    cache = load_cache(work / "cache")
+    inputs: dict[str, np.ndarray] = {}  # per input kind (rgb, rgbn)
     reports = []
     for d in sorted((work / "nets").glob("*/summary.json")):
         net, summary = load_network(d.parent)
-        rep = export_checked(net, work / "onnx" / f"{summary['name']}.fp32.onnx", inputs, tolerance)
-        rep["name"] = summary["name"]
+        kind = net.config.input
+        if kind not in inputs:
+            inputs[kind] = sample_inputs(work, 4, height, width, channels=kind, cache=cache)
+        rep = export_checked(net, work / "onnx" / f"{summary['name']}.fp32.onnx", inputs[kind], tolerance)
+        rep["name"], rep["input"] = summary["name"], kind
         reports.append(rep)
         (work / "onnx" / f"{summary['name']}.export.json").write_text(json.dumps(rep, indent=2) + "\n")
     if not reports:

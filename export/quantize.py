@@ -23,7 +23,7 @@ from export.gate import GateFrame, GateThresholds, compare
 
 
 class _Reader:
-    """onnxruntime CalibrationDataReader over a list of (1,3,H,W) inputs."""
+    """onnxruntime CalibrationDataReader over a list of (1,C,H,W) inputs."""
 
     def __init__(self, input_name: str, inputs: Sequence[np.ndarray]):
         self.name, self.inputs, self.i = input_name, list(inputs), 0
@@ -57,7 +57,7 @@ def head_nodes(model) -> list[str]:
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequence[np.ndarray],
                   input_name: str = "image", keep_head_fp32: bool = True) -> dict:
-    """fp32 ONNX -> U8S8 QDQ ONNX calibrated on inputs (each (1,3,H,W)). Returns a report."""
+    """fp32 ONNX -> U8S8 QDQ ONNX calibrated on inputs (each (1,C,H,W)). Returns a report."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
 
@@ -76,12 +76,16 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequ
             "bytes": out_path.stat().st_size, "seconds": round(time.time() - t0, 1)}
 
 
+def network_input_kind(summary: dict) -> str:
+    """The input ("rgb" or "rgbn") of a trained network from its summary (older summaries: rgb)."""
+    return summary.get("net_config", {}).get("input", "rgb")
+
+
 def gate_frames(work: str | Path, summary: dict, height: int, width: int, count: int = 24,
                 seed: int = 2) -> list[GateFrame]:
-    """The network's held-out cached frames (never trained on) with their ground truth."""
+    """The network's held-out cached frames (never trained on) with their ground truth, as its input."""
     from export.dataset import load_cache
     from export.targets import radius_targets
-    from export.train import frame_tensor
     from export.workdir import read_object
 
     obj = read_object(work)
@@ -93,7 +97,7 @@ def gate_frames(work: str | Path, summary: dict, height: int, width: int, count:
     pick = np.random.default_rng(seed).choice(pool, size=min(count, len(pool)), replace=False)
     frames = []
     for i in pick:
-        x = padded_input(frame_tensor(cache.rgb[i]), height, width)
+        x = cached_input(cache, i, network_input_kind(summary), height, width)
         m = cache.mask[i].astype(bool)
         r, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i],
                               obj["keypoints"][keypoint_ids], obj["radius_scale"])
@@ -103,25 +107,28 @@ def gate_frames(work: str | Path, summary: dict, height: int, width: int, count:
 
 
 def padded_input(t: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(3,h,w) normalised frame -> (1,3,height,width), zero-padded bottom/right as the edge does."""
-    x = np.zeros((1, 3, height, width), np.float32)
+    """(C,h,w) network input of a frame -> (1,C,height,width), zero-padded bottom/right as the edge does."""
+    x = np.zeros((1, t.shape[0], height, width), np.float32)
     x[0, :, :t.shape[1], :t.shape[2]] = t[:, :height, :width]
     return x
 
 
+def cached_input(cache, i: int, channels: str, height: int, width: int) -> np.ndarray:
+    """Cached frame i as a (1,C,height,width) network input (export.train.cached_frame_tensor)."""
+    from export.train import cached_frame_tensor
+
+    return cached_frame_tensor(cache, int(i), channels, size=(height, width))[None]
+
+
 def calibration_inputs(work: str | Path, count: int, height: int, width: int, held_out=(),
-                       seed: int = 3) -> list[np.ndarray]:
+                       seed: int = 3, channels: str = "rgb") -> list[np.ndarray]:
     """Cached frames outside held_out (whole frames, as the edge sees them) for calibration."""
     from export.dataset import load_cache
-    from export.train import frame_tensor
 
     cache = load_cache(Path(work) / "cache")
     train = np.setdiff1d(np.arange(len(cache)), np.asarray(list(held_out), int))
     pick = np.random.default_rng(seed).choice(train, size=min(count, len(train)), replace=False)
-    out = []
-    for i in pick:
-        out.append(padded_input(frame_tensor(cache.rgb[i]), height, width))
-    return out
+    return [cached_input(cache, i, channels, height, width) for i in pick]
 
 
 def quantize_all(work: str | Path, height: int = 256, width: int = 320, calibration: int = 64,
@@ -138,11 +145,14 @@ def quantize_all(work: str | Path, height: int = 256, width: int = 320, calibrat
         name = fp.name[: -len(".fp32.onnx")]
         summary = json.loads((work / "nets" / name / "summary.json").read_text())
         q = fp.with_name(f"{name}.int8.onnx")
-        rep = quantize_int8(fp, q, calibration_inputs(work, calibration, height, width, summary["held_out"]))
+        kind = network_input_kind(summary)
+        rep = quantize_int8(fp, q, calibration_inputs(work, calibration, height, width, summary["held_out"],
+                                                      channels=kind))
         frames = gate_frames(work, summary, height, width)
         g = compare(ort_forward(ort_session(fp)), ort_forward(ort_session(q)), frames, thresholds)
         rep.update(name=name, gate=g, ship="int8" if g["passed"] else "fp32")
         rep["latency_ms"] = {"fp32": latency_ms(fp, height, width), "int8": latency_ms(q, height, width)}
+        rep["input"] = kind
         (work / "onnx" / f"{name}.quant.json").write_text(json.dumps(rep, indent=2) + "\n")
         reports.append(rep)
     if not reports:
@@ -154,8 +164,10 @@ def latency_ms(path: str | Path, height: int, width: int, runs: int = 10) -> flo
     """Median single-frame latency (ms), onnxruntime CPU, 2 threads."""
     from export.onnx_export import ort_forward, ort_session
 
-    f = ort_forward(ort_session(path))
-    x = np.zeros((1, 3, height, width), np.float32)
+    sess = ort_session(path)
+    f = ort_forward(sess)
+    c = sess.get_inputs()[0].shape[1]
+    x = np.zeros((1, c if isinstance(c, int) else 3, height, width), np.float32)
     f(x)
     ts = []
     for _ in range(runs):

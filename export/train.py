@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.dataset import Cache, CropSampler, load_cache, normalize, object_sides
+from export.dataset import Cache, CropSampler, check_input, frame_input, load_cache, normalize, object_sides
 from export.targets import radius_targets
 
 
@@ -124,16 +124,39 @@ def pick_device():
 
 def frame_tensor(rgb: np.ndarray, pad_to: int = 32) -> np.ndarray:
     """Whole frame (h,w,3) uint8 -> (3,H,W) normalised, zero-padded bottom/right to multiples of pad_to."""
-    h, w = rgb.shape[:2]
+    return pad_input(normalize(rgb), pad_to)
+
+
+def pad_input(x: np.ndarray, pad_to: int = 32) -> np.ndarray:
+    """(C,h,w) network input -> (C,H,W), zero-padded bottom/right to multiples of pad_to."""
+    c, h, w = x.shape
     H, W = math.ceil(h / pad_to) * pad_to, math.ceil(w / pad_to) * pad_to
-    out = np.zeros((3, H, W), np.float32)
-    out[:, :h, :w] = normalize(rgb)
+    out = np.zeros((c, H, W), np.float32)
+    out[:, :h, :w] = x
+    return out
+
+
+def cached_frame_tensor(cache: Cache, i: int, channels: str = "rgb", pad_to: int = 32,
+                        size: tuple[int, int] | None = None) -> np.ndarray:
+    """Whole cached frame i as the network sees it on the edge: (C,H,W), C = 3 (rgb) or 6 (rgbn: the
+    normals of the frame's depth after the colour), zero-padded bottom/right to multiples of pad_to,
+    or to size = (H, W) (cut where the frame is larger, as an export at that size sees it).
+    The one builder of network inputs from cached frames (validation, ONNX parity, INT8 calibration
+    and gate)."""
+    x = frame_input(cache, i, channels)
+    if size is None:
+        return pad_input(x, pad_to)
+    H, W = size
+    out = np.zeros((x.shape[0], H, W), np.float32)
+    x = x[:, :H, :W]
+    out[:, :x.shape[1], :x.shape[2]] = x
     return out
 
 
 def evaluate_frames(forward, cache: Cache, indices: np.ndarray, keypoints: np.ndarray, radius_scale: float = 0.1,
-                    seg_threshold: float = 0.5) -> dict[str, float]:
-    """Whole-frame figures on held-out frames for a forward(image (1,3,H,W) np) -> (seg prob, radius) np.
+                    seg_threshold: float = 0.5, channels: str = "rgb") -> dict[str, float]:
+    """Whole-frame figures on held-out frames for a forward(image (1,C,H,W) np) -> (seg prob, radius) np,
+    the input built by cached_frame_tensor (channels rgb or rgbn).
 
     seg_l1, radius_l1 (mean over object pixels with depth, radius units),
     mask_iou (predicted seg > threshold vs visible mask, summed over frames).
@@ -141,7 +164,7 @@ def evaluate_frames(forward, cache: Cache, indices: np.ndarray, keypoints: np.nd
     seg_err, rad_err, rad_n, inter, union = 0.0, 0.0, 0, 0, 0
     for i in indices:
         h, w = cache.mask.shape[1:]
-        seg, rad = forward(frame_tensor(cache.rgb[i])[None])
+        seg, rad = forward(cached_frame_tensor(cache, i, channels)[None])
         seg, rad = seg[0, 0, :h, :w], rad[0, :, :h, :w]
         m = cache.mask[i].astype(bool)
         tr, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i], keypoints, radius_scale)
@@ -215,7 +238,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
 
     from export import distributed
     from export.losses import rcvpose_loss
-    from export.network import RCVPoseNet
+    from export.network import NetworkConfig, RCVPoseNet
 
     w = distributed.world()
     progress = progress and w.lead
@@ -225,6 +248,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     torch.set_num_threads(cfg.threads)
     device = distributed.device_of(w) if w.size > 1 else pick_device()
     kps = np.asarray(keypoints, np.float64)[list(keypoint_ids)]
+    check_input(net_config.input)
     torch.manual_seed(cfg.seed)
     net = RCVPoseNet(net_config)
     if w.size > 1:  # batch statistics over the global batch, as in one process
@@ -241,7 +265,11 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     ck = out / "last.pt"
     if ck.exists():
         state = torch.load(ck, map_location=device, weights_only=True)
-        if state.get("net_config") != net_config.to_dict() or state.get("keypoint_ids") != list(keypoint_ids):
+        saved = NetworkConfig.from_dict(state.get("net_config") or {})
+        if saved.input != net_config.input:
+            raise ValueError(f"{ck} was trained on {saved.input} input, this run asks for {net_config.input} "
+                             f"(--input); remove it or use another work dir")
+        if saved != net_config or state.get("keypoint_ids") != list(keypoint_ids):
             raise ValueError(f"{ck} was trained with another network config; remove it or use another work dir")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optim"])
@@ -272,7 +300,8 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
               f"{f', budget {cfg.minutes:g} min' if cfg.minutes > 0 else ''}")
     if cfg.batch < w.size:
         raise ValueError(f"batch {cfg.batch} is the global batch: at least one crop per process ({w.size})")
-    sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment)
+    sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment,
+                          channels=net_config.input)
     if start == 0:
         init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]), pretrained=bool(cfg.init_from))
     model = distributed.data_parallel(net, device) if w.size > 1 else net.forward_logits
@@ -312,7 +341,8 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         net.eval()
         train_s = time.time() - t0
         # validation on rank 0 (the others wait for its record in broadcast_json)
-        val = evaluate_frames(torch_forward(net, device), cache, val_idx, kps, radius_scale) \
+        val = evaluate_frames(torch_forward(net, device), cache, val_idx, kps, radius_scale,
+                              channels=net_config.input) \
             if len(val_idx) and w.lead else {}
         rec = {"epoch": epoch + 1, "seconds": round(train_s, 1), "steps": steps,
                "lr": float(opt.param_groups[0]["lr"]), **{k: v / steps for k, v in sums.items()},
@@ -374,9 +404,11 @@ def load_weights(net, path: str | Path, net_config, device) -> None:
     """
     import torch
 
+    from export.network import NetworkConfig
+
     state = torch.load(path, map_location=device, weights_only=True)
     if "model" in state:
-        if state.get("net_config") not in (None, net_config.to_dict()):
+        if state.get("net_config") is not None and NetworkConfig.from_dict(state["net_config"]) != net_config:
             raise ValueError(f"{path} is a {state['net_config']} network, not {net_config.to_dict()}")
         state = state["model"]
     net.load_state_dict(state)
@@ -390,7 +422,7 @@ def load_network(net_dir: str | Path):
 
     d = Path(net_dir)
     summary = json.loads((d / "summary.json").read_text())
-    net = RCVPoseNet(NetworkConfig(**summary["net_config"]))
+    net = RCVPoseNet(NetworkConfig.from_dict(summary["net_config"]))
     net.load_state_dict(torch.load(d / "model.pt", map_location="cpu", weights_only=True))
     return net.eval(), summary
 
@@ -441,6 +473,9 @@ def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None
                    "architecture; fresh optimiser and schedule)")
     p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
     p.add_argument("--width", type=float, default=0.5, help="channel multiplier (1.0 = the paper)")
+    p.add_argument("--input", choices=("rgb", "rgbn"), default="rgb",
+                   help="network input: rgb, or rgbn = rgb + camera-frame surface normals from depth "
+                        "(the bundle records it; the edge computes the normals)")
 
 
 def config_from_args(a) -> tuple[TrainConfig, dict]:
@@ -448,12 +483,15 @@ def config_from_args(a) -> tuple[TrainConfig, dict]:
                       crops_per_frame=a.crops_per_frame, seed=a.seed, threads=a.threads, seg_loss=a.seg_loss,
                       init_from=a.init_from, val_fraction=a.val_fraction, minutes=a.minutes,
                       precision=a.precision, channels_last=a.channels_last)
-    return cfg, {"depth": a.depth, "width": a.width}
+    return cfg, {"depth": a.depth, "width": a.width, "input": a.input}
 
 
 def train_all(work: str | Path, layout: str, cfg: TrainConfig, depth: int = 18, width: float = 0.5,
-              progress: bool = True) -> list[dict]:
-    """Train every network of the layout on WORK/cache; returns their summaries."""
+              progress: bool = True, input: str = "rgb") -> list[dict]:
+    """Train every network of the layout on WORK/cache; returns their summaries.
+
+    input: "rgb" or "rgbn" (NetworkConfig.input, recorded in the summaries and the bundle).
+    """
     from export.network import NetworkConfig
     from export.workdir import read_object
 
@@ -462,7 +500,7 @@ def train_all(work: str | Path, layout: str, cfg: TrainConfig, depth: int = 18, 
     cache = load_cache(work / "cache")
     out = []
     for name, ids in network_plan(layout):
-        nc = NetworkConfig(depth=depth, width=width, num_radius=len(ids))
+        nc = NetworkConfig(depth=depth, width=width, num_radius=len(ids), input=input)
         out.append(train_network(cache, obj["keypoints"], ids, nc, cfg, work / "nets" / name,
                                  obj["radius_scale"], progress))
     return out

@@ -179,6 +179,26 @@ def test_input_size_is_bounded(root):
     _refused(root, "manifest.json input sizes must be in 1..4096")
 
 
+def test_input_channels_default_to_rgb_and_unknown_ones_are_refused(root):
+    m = json.loads((SHIPPED / MANIFEST).read_text())
+    assert load_bundle(SHIPPED, check_onnx=False).input.channels == m["input"].get("channels", "rgb") == "rgb"
+    assert "channels" not in json.loads((root / MANIFEST).read_text())["input"]  # absent: rgb
+    assert load_bundle(root).input.num_channels == 3
+    _edit(root, lambda m: m["input"].update(channels="rgbd"))
+    _refused(root, "manifest.json input.channels must be one of rgb, rgbn, got 'rgbd'", check_onnx=False)
+    _edit(root, lambda m: m["input"].update(channels=6))
+    _refused(root, "manifest.json input.channels must be a string, got 6", check_onnx=False)
+
+
+def test_input_channels_must_match_the_networks_input(root, tmp_path):
+    _edit(root, lambda m: m["input"].update(channels="rgbn"))  # a 3-channel network
+    _refused(root, "kp0.onnx: input shape [1, 3, 128, 160] != [1, 6, 128, 160] (manifest.json input.channels 'rgbn'")
+    n = synth.make_normals_bundle(tmp_path / "n")
+    assert load_bundle(n).input.num_channels == 6
+    _edit(n, lambda m: m["input"].pop("channels"))  # a 6-channel network read as rgb
+    _refused(n, "kp0.onnx: input shape [1, 6, 128, 160] != [1, 3, 128, 160] (manifest.json input.channels 'rgb'")
+
+
 # --- files: inside the bundle, regular, read once ---------------------------------------------
 
 def test_symlink_leaving_the_bundle_is_refused(root, tmp_path):

@@ -135,3 +135,26 @@ def test_icp_corrects_a_biased_network(tmp_path, scene):
     e_plain, e_ref = _add(plain, b), _add(refined, b)
     assert e_plain > 0.004
     assert e_ref < 0.3 * e_plain and e_ref < 0.002, (e_plain, e_ref)
+
+
+def test_an_rgbn_bundle_is_fed_the_depth_normals(tmp_path, scene, shared):
+    nb = load_bundle(synth.make_normals_bundle(tmp_path / "n"))
+    est = Estimator([shared, nb], EstimatorConfig(threads=1))
+    est.warm_up()  # a 6-channel blank for the rgbn session
+    rs = est.estimate(*scene, synth.K_DEFAULT)
+    for r, b in zip(rs, (shared, nb)):  # the rgb bundle next to it is unchanged
+        assert r.status == OK, r.reason
+        assert _add(r, b) < 0.02 * b.diameter
+    # its network segments only where the normals face the camera: the box's faces, not its outline
+    assert 0.6 * rs[0].n_points < rs[1].n_points < rs[0].n_points
+    # the zoom pass is fed its window's normals too
+    import json
+
+    from edge.bundle import write_manifest
+
+    m = json.loads((tmp_path / "n" / "manifest.json").read_text())
+    m["zoom"] = {"object_px": 40.0, "max_zoom": 2.0}
+    write_manifest(tmp_path / "n", m)
+    zb = load_bundle(tmp_path / "n")
+    (r,) = Estimator([zb], EstimatorConfig(threads=1, zoom_keep_best=False)).estimate(*scene, synth.K_DEFAULT)
+    assert r.status != ERROR and r.zoom > 1.1, (r.status, r.reason)

@@ -94,3 +94,61 @@ def test_two_single_network_bundles_also_stop_spinning(tmp_path):
         spin.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
     two = Estimator(bs, EstimatorConfig(spinning=True)).objects[1].networks.sessions[0].session
     assert two.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+
+# --- "rgbn" bundles: the colour, then the depth normals on the network grid -----------------
+
+@pytest.fixture(scope="module")
+def rgbn(tmp_path_factory):
+    return load_bundle(synth.make_normals_bundle(tmp_path_factory.mktemp("n") / "box"))
+
+
+def _frame():
+    rgb, depth, _ = synth.render([synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)])
+    return rgb, depth.astype(np.float32) / 1000.0
+
+
+def test_rgbn_input_is_the_colour_then_the_normals_of_the_grid_depth(bundle, rgbn):
+    from edge.geometry import depth_normals
+
+    rgb, depth = _frame()
+    spec = rgbn.input
+    assert spec.channels == "rgbn" and spec.num_channels == 6 and bundle.input.channels == "rgb"
+    x = preprocess(rgb, spec, depth_m=depth, K=synth.K_DEFAULT)
+    assert x.shape == (1, 6, spec.height, spec.width) and x.dtype == np.float32
+    np.testing.assert_array_equal(x[:, :3], preprocess(rgb, bundle.input))  # same colour as rgb
+    hw = (spec.resize_height, spec.resize_width)
+    rows, cols = output_to_frame_pixels(hw, depth.shape)
+    want = depth_normals(depth[rows][:, cols], scale_intrinsics(synth.K_DEFAULT, hw, depth.shape))
+    np.testing.assert_array_equal(x[0, 3:, :hw[0], :hw[1]], want.transpose(2, 0, 1))
+    assert np.all(x[0, :, hw[0]:] == 0) and np.all(x[0, :, :, hw[1]:] == 0)  # padded like the image
+    n = x[0, 3:, :hw[0], :hw[1]]
+    on = np.linalg.norm(n, axis=0) > 0
+    assert on.mean() > 0.9 and np.all(n[2][on] < 0)  # unit normals facing the camera nearly everywhere
+
+
+def test_rgbn_needs_the_depth_and_rgb_ignores_it(bundle, rgbn):
+    rgb, depth = _frame()
+    with pytest.raises(ValueError, match="needs the frame's depth_m and K"):
+        preprocess(rgb, rgbn.input)
+    with pytest.raises(ValueError, match="differ in size"):
+        preprocess(rgb, rgbn.input, depth_m=depth[:100], K=synth.K_DEFAULT)
+    np.testing.assert_array_equal(preprocess(rgb, bundle.input, depth_m=depth, K=synth.K_DEFAULT),
+                                  preprocess(rgb, bundle.input))
+
+
+def test_rgbn_session_takes_six_channels_and_follows_the_normals(rgbn):
+    rgb, depth = _frame()
+    nets = BundleNetworks(rgbn, threads=1)
+    x = preprocess(rgb, rgbn.input, depth_m=depth, K=synth.K_DEFAULT)
+    (out,) = nets.run(x)
+    seg, _ = synth.baked_maps([synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)], 0, synth.K_DEFAULT,
+                              rgbn.keypoints)
+    on = out.seg > 0.5
+    assert not (on & (seg == 0)).any() and on.sum() > 0.8 * seg.sum()  # gated by normals facing the camera
+    x[:, 3:] = 0
+    assert nets.run(x)[0].seg.max() == 0  # no normals, no object
+    from edge.infer import InferenceError
+
+    with pytest.raises(InferenceError):
+        nets.run(x[:, :3].copy())

@@ -140,3 +140,28 @@ def test_bad_zoom_section_is_refused(tmp_path, zoom, why):
     (d / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match=why):
         load_bundle(d)
+
+
+def test_preprocess_window_adds_the_windows_normals_for_rgbn():
+    from dataclasses import replace
+
+    from edge.geometry import depth_normals
+
+    spec = replace(SPEC, channels="rgbn")
+    img = np.zeros((480, 640, 3), np.uint8)
+    v, u = np.mgrid[0:480, 0:640]
+    depth = (0.6 + 0.0004 * u).astype(np.float32)  # a plane tilted about the y axis
+    w = zoom_window(_mask(2, 100, 20), (480, 640), spec, ZOOM)  # reaches past the left border
+    x = preprocess_window(img, spec, w, depth_m=depth, K=K)
+    assert x.shape == (1, 6, 256, 320)
+    np.testing.assert_array_equal(x[:, :3], preprocess_window(img, SPEC, w))
+    rows, cols, inside = w.frame_pixels(depth.shape)
+    want = depth_normals(np.where(inside, depth[rows][:, cols], 0), w.intrinsics(K))
+    np.testing.assert_array_equal(x[0, 3:, :240], want.transpose(2, 0, 1))
+    assert not inside.all() and not x[0, 3:, :240][:, ~inside].any()  # 0 outside the frame, like the padding
+    assert np.all(x[0, 3:, 240:] == 0)
+    inner = np.zeros_like(inside)  # grid pixels whose 4 neighbours are in the frame too
+    inner[1:-1, 1:-1] = inside[1:-1, 1:-1] & inside[:-2, 1:-1] & inside[2:, 1:-1] & inside[1:-1, :-2] & inside[1:-1, 2:]
+    assert inner.sum() > 0.9 * inside.sum() and np.all(x[0, 5, :240][inner] < -0.5)
+    with pytest.raises(ValueError, match="depth_m and K"):
+        preprocess_window(img, spec, w)

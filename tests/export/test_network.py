@@ -29,3 +29,22 @@ def test_width_scales_parameters():
 def test_bad_config_refused():
     with pytest.raises(ValueError, match="depth"):
         RCVPoseNet(NetworkConfig(depth=20))
+
+
+def test_rgbn_input_widens_the_first_conv_only():
+    rgb, rgbn = RCVPoseNet(NetworkConfig(18, 0.125, 3)), RCVPoseNet(NetworkConfig(18, 0.125, 3, input="rgbn")).eval()
+    assert rgbn.conv1[0].in_channels == 6 and rgbn.config.in_channels == 6 and rgb.config.in_channels == 3
+    assert count_parameters(rgbn) - count_parameters(rgb) == 3 * rgb.conv1[0].weight[:, :1].numel()
+    with torch.no_grad():
+        seg, radius = rgbn(torch.randn(1, 6, 64, 96))
+    assert seg.shape == (1, 1, 64, 96) and radius.shape == (1, 3, 64, 96)
+    with pytest.raises(RuntimeError):
+        rgbn(torch.randn(1, 3, 64, 96))
+    with pytest.raises(ValueError, match="bad network config"):
+        RCVPoseNet(NetworkConfig(input="rgbd"))
+
+
+def test_configs_saved_before_the_input_field_read_as_rgb():
+    old = {"depth": 18, "width": 0.125, "num_radius": 1}
+    assert NetworkConfig.from_dict(old) == NetworkConfig(18, 0.125, 1) and NetworkConfig.from_dict(old).input == "rgb"
+    assert NetworkConfig.from_dict(NetworkConfig(input="rgbn").to_dict()).input == "rgbn"

@@ -75,6 +75,7 @@ def test_written_bundle_loads_and_verifies(bundle_dir, capsys):
     assert q["shipped"] == b.networks[0].precision and "radius_increase" in q
     assert m["training"]["networks"]["shared"]["minutes_per_epoch"] is not None
     assert m["training"]["layout"] == "shared"
+    assert m["input"]["channels"] == "rgb" and b.input.num_channels == 3
     assert verify.main([str(bundle_dir)]) == 0
     assert capsys.readouterr().out.startswith("OK")
 
@@ -145,3 +146,42 @@ def test_per_keypoint_layout_bundle(tmp_path, work_factory):
     b = load_bundle(out)
     assert [n.keypoints for n in b.networks] == [(0,), (1,), (2,)]
     assert all(n.precision == "fp32" for n in b.networks)
+
+
+def test_rgbn_work_folder_to_a_bundle_the_edge_feeds_normals(tmp_path, work_factory):
+    from edge.estimator import ERROR, Estimator, EstimatorConfig
+    from export.dataset import load_cache
+    from export.onnx_export import export_all
+    from export.quantize import calibration_inputs
+    from export.train import TrainConfig, train_all
+
+    w = work_factory(tmp_path / "w", n=12)
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, val_fraction=0.25)
+    (s,) = train_all(w, "shared", cfg, width=0.125, progress=False, input="rgbn")
+    (e,) = export_all(w, **SIZE)
+    assert e["input"] == "rgbn" and e["parity_max_abs"] < 1e-3
+    (q,) = quantize_all(w, calibration=4, **SIZE)
+    assert q["input"] == "rgbn" and np.isfinite(q["gate"]["radius_increase"])
+    # calibration and gate see what the edge feeds: colour, then the normals, padded to the export size
+    cal = calibration_inputs(w, 2, 64, 64, s["held_out"], channels="rgbn")
+    frames = gate_frames(w, s, **SIZE)
+    assert cal[0].shape == frames[0].image.shape == (1, 6, 64, 64)
+    assert np.abs(frames[0].image[0, 3:, :48]).max() > 0.9 and not frames[0].image[0, :, 48:].any()
+    out = tmp_path / "bundle"
+    m = write_bundle(w, out, width=64, height=64, resize_width=64, resize_height=48, zoom_px=0)
+    assert m["input"]["channels"] == "rgbn" and m["networks"][0]["architecture"]["input"] == "rgbn"
+    b = load_bundle(out)
+    assert b.input.channels == "rgbn" and b.input.num_channels == 6
+    cache = load_cache(w / "cache")
+    est = Estimator([b], EstimatorConfig(threads=1))
+    est.warm_up()
+    (r,) = est.estimate(cache.rgb[0], cache.depth_m(0), cache.K[0])
+    assert r.status != ERROR, r.reason
+
+
+def test_a_bundle_of_mixed_inputs_is_refused():
+    from export.bundle_writer import input_channels
+
+    assert input_channels([{"name": "a", "net_config": {}}]) == "rgb"  # summaries before the field
+    with pytest.raises(ValueError, match="same input"):
+        input_channels([{"name": "a", "net_config": {"input": "rgb"}}, {"name": "b", "net_config": {"input": "rgbn"}}])

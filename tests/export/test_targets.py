@@ -70,3 +70,28 @@ def test_crop_outside_frame_is_zero_padding(work):
     # a 200 px crop of a 64x48 frame is mostly padding, exactly 0 after normalisation
     assert (np.abs(img).sum(0) == 0).mean() > 0.8
     assert np.allclose(normalize(np.full((1, 1, 3), 255 * 0.485, np.float32))[0], 0, atol=1e-2)
+
+
+def test_rgbn_crops_carry_the_whole_frames_normals(work):
+    from export.dataset import frame_input
+
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.05, 0.0, 0.0]])
+    rgb = CropSampler(cache, kp, crop=32, object_fraction=0.5)
+    rgbn = CropSampler(cache, kp, crop=32, object_fraction=0.5, channels="rgbn")
+    h, w = cache.mask.shape[1:]
+    for i, seed in [(0, 0), (1, 1), (2, 2), (3, 5), (5, 7)]:
+        a = rgb.item(i, np.random.default_rng(seed))
+        b = rgbn.item(i, np.random.default_rng(seed))
+        assert b[0].shape == (6, 32, 32)
+        np.testing.assert_array_equal(a[0], b[0][:3])  # same colour (and augmentation draws) as rgb
+        for x, y in zip(a[1:], b[1:]):
+            np.testing.assert_array_equal(x, y)
+        # the normals channels are the whole frame's (what the edge computes), cut out, 0 outside
+        y0, x0 = rgbn._origin(i, np.random.default_rng(seed))
+        whole = np.zeros((3, h + 64, w + 64), np.float32)
+        whole[:, 32:32 + h, 32:32 + w] = frame_input(cache, i, "rgbn")[3:]
+        np.testing.assert_allclose(b[0][3:], whole[:, y0 + 32:y0 + 64, x0 + 32:x0 + 64], atol=1e-6)
+    n = frame_input(cache, 0, "rgbn")[3:]
+    on = np.linalg.norm(n, axis=0) > 0
+    assert on.mean() > 0.8 and np.allclose(n[:, on].T, [0, 0, -1], atol=1e-5)  # the patch faces the camera

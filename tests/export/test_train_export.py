@@ -141,3 +141,42 @@ def test_init_from_starts_new_keypoints_from_trained_weights(work):
     with pytest.raises(ValueError, match="network"):
         bad = TrainConfig(epochs=0, batch=4, crop=32, init_from=str(work / "nets" / "old" / "last.pt"))
         train_network(cache, new_kp, [0], NetworkConfig(18, 0.25, 1), bad, work / "nets" / "bad", progress=False)
+
+
+def test_rgbn_network_trains_exports_and_refuses_an_rgb_resume(work, tmp_path):
+    from export.onnx_export import sample_inputs
+
+    cache = load_cache(work / "cache")
+    kp = np.array([[0.06, 0.0, 0.0]])
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, lr=1e-3, val_fraction=0.125)
+    nc = NetworkConfig(18, 0.125, 1, input="rgbn")
+    out = work / "nets" / "n"
+    s = train_network(cache, kp, [0], nc, cfg, out, progress=False)
+    assert s["net_config"]["input"] == "rgbn" and np.isfinite(s["final"]["loss"])
+    assert s["final"]["val_radius_l1"] is not None  # validated on 6-channel whole frames
+    net, _ = load_network(out)
+    assert net.config == nc and net.conv1[0].in_channels == 6
+    x = sample_inputs(work, 2, 64, 64, channels="rgbn")
+    assert x.shape == (2, 6, 64, 64) and np.abs(x[:, 3:]).max() <= 1.0 + 1e-6 and np.abs(x[:, 3:]).max() > 0.9
+    rep = export_checked(net, tmp_path / "n.onnx", x, tolerance=1e-3)
+    assert rep["parity_max_abs"] < 1e-3
+    assert ort_session(tmp_path / "n.onnx").get_inputs()[0].shape == [1, 6, 64, 64]
+    with pytest.raises(ValueError, match="the rgbn network takes 6"):
+        export_checked(net, tmp_path / "m.onnx", x[:, :3], tolerance=1e-3)
+    with pytest.raises(ValueError, match="trained on rgbn input, this run asks for rgb"):
+        train_network(cache, kp, [0], NetworkConfig(18, 0.125, 1), TrainConfig(epochs=2, batch=4, crop=32), out,
+                      progress=False)
+
+
+@pytest.mark.parametrize("new_object", [False, True])
+def test_the_input_flag_reaches_the_network_config(new_object):
+    import argparse
+
+    from export.train import add_train_args, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_train_args(p, new_object=new_object)
+    assert config_from_args(p.parse_args([]))[1]["input"] == "rgb"
+    assert config_from_args(p.parse_args(["--input", "rgbn"]))[1]["input"] == "rgbn"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--input", "rgbd"])

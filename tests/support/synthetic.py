@@ -322,3 +322,67 @@ def make_decoder_bundle(out: Path, box: Box, zoom: dict | None = None, resize=(3
         manifest["zoom"] = zoom
     write_manifest(out, manifest)
     return out
+
+
+# "rgbn" bundles: the network also takes the camera-frame surface normals of the depth
+# (channels 3..5, edge.geometry.depth_normals). The baked maps are gated by the normals the
+# edge feeds, so the graph answers only where it is given normals that face the camera.
+NORMALS_GATE_GAIN = 10.0  # seg = baked seg * clip(-gain * n_z, 0, 1): 1 once n_z < -0.1
+
+
+def onnx_normals_gated_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(128, 160)) -> Path:
+    """An ONNX graph image (1,6,H,W) -> (seg, radius): the baked maps, with
+    seg = seg_map * clip(-NORMALS_GATE_GAIN * image[:, 5], 0, 1) (channel 5 = n_z) and
+    radius = radius_map + 0 * mean(image). Without normals (zeros) seg is 0 everywhere."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    H, W = in_hw
+    k = radius.shape[0]
+    seg_p = np.zeros((1, 1, H, W), np.float32)
+    seg_p[0, 0, :seg.shape[0], :seg.shape[1]] = seg
+    rad_p = np.zeros((1, k, H, W), np.float32)
+    rad_p[0, :, :radius.shape[1], :radius.shape[2]] = radius
+    inits = [numpy_helper.from_array(seg_p, "seg_map"), numpy_helper.from_array(rad_p, "radius_map"),
+             numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+             numpy_helper.from_array(np.ones((), np.float32), "one"),
+             numpy_helper.from_array(np.array(-NORMALS_GATE_GAIN, np.float32), "gain"),
+             numpy_helper.from_array(np.array([5], np.int64), "nz_start"),
+             numpy_helper.from_array(np.array([6], np.int64), "nz_end"),
+             numpy_helper.from_array(np.array([1], np.int64), "nz_axis")]
+    nodes = [helper.make_node("Slice", ["image", "nz_start", "nz_end", "nz_axis"], ["nz"]),
+             helper.make_node("Mul", ["nz", "gain"], ["g0"]),
+             helper.make_node("Clip", ["g0", "zero", "one"], ["gate"]),
+             helper.make_node("Mul", ["seg_map", "gate"], ["seg"]),
+             helper.make_node("ReduceMean", ["image"], ["m"], keepdims=1),
+             helper.make_node("Mul", ["m", "zero"], ["m0"]),
+             helper.make_node("Add", ["radius_map", "m0"], ["radius"])]
+    graph = helper.make_graph(
+        nodes, "tiny_rgbn", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 6, H, W])],
+        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
+         helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, k, H, W])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def make_normals_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
+                        name: str = "box") -> Path:
+    """A verified tiny "rgbn" bundle (manifest input.channels rgbn) for boxes[which]: one shared
+    network, onnx_normals_gated_net of the baked maps of make_bundle."""
+    boxes = boxes or [Box(EXTENT, R_DEFAULT, T_DEFAULT)]
+    bx = boxes[which]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pts = box_points(bx.extent)
+    kps = keypoints_of(bx.extent)
+    seg, radius = baked_maps(boxes, which, K, kps)
+    net = _net_entry(onnx_normals_gated_net(out / "kp0.onnx", seg, radius), [0, 1, 2])
+    np.save(out / "model_points.npy", pts)
+    manifest = tiny_manifest(name, bx.obj_id, float(np.linalg.norm(bx.extent)), kps, [net], out, len(pts),
+                             note="test bundle: baked maps gated by the depth normals (rgbn)")
+    manifest["input"]["channels"] = "rgbn"
+    write_manifest(out, manifest)
+    return out
