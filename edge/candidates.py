@@ -51,16 +51,23 @@ def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_po
     n = int(valid.sum())
     if n < max(1, min_points):
         return []
-    h, w = valid.shape
+    # the work on the bounding box of the pixels only (K shifted to it)
+    ys, xs = np.nonzero(valid.any(1))[0], np.nonzero(valid.any(0))[0]
+    y0, y1, x0, x1 = ys[0], ys[-1] + 1, xs[0], xs[-1] + 1
+    box = valid[y0:y1, x0:x1]
+    h, w = box.shape
     index = np.full((h, w), -1, np.int64)
-    index[valid] = np.arange(n)
-    pts = geometry.backproject_image(np.where(valid, depth, 0), K)
+    index[box] = np.arange(n)
+    Kc = np.array(K, np.float64)
+    Kc[0, 2] -= x0
+    Kc[1, 2] -= y0
+    pts = geometry.backproject_image(np.where(box, depth[y0:y1, x0:x1], 0), Kc)
     rows, cols = [], []
     for dy, dx in _NEIGHBOURS:
         # pixel (y, x) and its neighbour (y + dy, x + dx), both inside the grid
         ya, yb = slice(0, h - dy), slice(dy, h)
         xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
-        both = valid[ya, xa] & valid[yb, xb]
+        both = box[ya, xa] & box[yb, xb]
         d2 = np.sum((pts[ya, xa][both] - pts[yb, xb][both]) ** 2, axis=-1)
         near = d2 < gap * gap
         rows.append(index[ya, xa][both][near])
@@ -73,8 +80,8 @@ def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_po
     for lab in np.argsort(-sizes, kind="stable"):
         if sizes[lab] < min_points:
             break
-        m = np.zeros((h, w), bool)
-        m[valid] = labels == lab
+        m = np.zeros(valid.shape, bool)
+        m[y0:y1, x0:x1][box] = labels == lab
         out.append(m)
     return out
 
