@@ -95,7 +95,7 @@ class OracleRadius(Sink):
         hw = (b.input.resize_height, b.input.resize_width)
         rows, cols = output_to_frame_pixels(hw, d.shape)
         ds, Ks = d[rows][:, cols], scale_intrinsics(fr.K, hw, d.shape)
-        outs = self.nets.run(preprocess(fr.rgb, b.input))
+        outs = self.nets.run(preprocess(fr.rgb, b.input, depth_m=d, K=fr.K))
         masks = {"predicted_mask": outs[0].seg > b.seg_threshold, "gt_mask": vis[rows][:, cols]}
         m_p, m_g = masks["predicted_mask"], masks["gt_mask"]
         self.ious.append(float((m_p & m_g).sum() / max((m_p | m_g).sum(), 1)))

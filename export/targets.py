@@ -50,11 +50,16 @@ def resize_sample(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.
                   width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Resize a rendered frame to the network's resize size, as the edge does.
 
-    rgb: bilinear (the edge's preprocessing); depth and mask: nearest, so every
-    low-res pixel keeps a real 3D point; K scaled to match.
+    rgb: bilinear (the edge's preprocessing); depth and mask: the frame pixel the
+    edge samples for each low-res pixel (edge.infer.output_to_frame_pixels, the
+    nearest to its centre), so every low-res pixel keeps a real 3D point and
+    training sees the same samples as the edge; K scaled to match.
     """
+    from edge.infer import output_to_frame_pixels
+
     h, w = depth_m.shape
     rgb2 = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
-    depth2 = cv2.resize(depth_m.astype(np.float32), (width, height), interpolation=cv2.INTER_NEAREST)
-    mask2 = cv2.resize(mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
+    rows, cols = output_to_frame_pixels((height, width), (h, w))
+    depth2 = np.ascontiguousarray(depth_m.astype(np.float32)[rows][:, cols])
+    mask2 = np.ascontiguousarray(np.asarray(mask, bool)[rows][:, cols])
     return rgb2, depth2, mask2, scale_intrinsics(K, width / w, height / h)

@@ -95,3 +95,17 @@ def test_rgbn_crops_carry_the_whole_frames_normals(work):
     n = frame_input(cache, 0, "rgbn")[3:]
     on = np.linalg.norm(n, axis=0) > 0
     assert on.mean() > 0.8 and np.allclose(n[:, on].T, [0, 0, -1], atol=1e-5)  # the patch faces the camera
+
+
+def test_training_frames_sample_depth_where_the_edge_does():
+    from edge.infer import output_to_frame_pixels
+    from export.targets import resize_sample
+
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.4, 1.0, (480, 640)).astype(np.float32)
+    mask = depth > 0.7
+    rgb = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    _, d2, m2, _ = resize_sample(rgb, depth, mask, np.eye(3), 320, 240)
+    rows, cols = output_to_frame_pixels((240, 320), (480, 640))
+    np.testing.assert_array_equal(d2, depth[rows][:, cols])  # the estimator's depth_m[rows][:, cols]
+    np.testing.assert_array_equal(m2, mask[rows][:, cols])
