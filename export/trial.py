@@ -7,7 +7,7 @@
    come from seed 0): 24 unoccluded table-top frames and 24 occluded ones
    (7 distractors, visib 0.3-0.9), the layout of sim_inputs/duck;
 2. runs `rcvpose-export new-object --mesh M --name N --out DIR/bundle` with no
-   other flag (plus --scale, and --minutes when given), timed as a whole;
+   other flag (plus --scale, and --minutes / --input when given), timed as a whole;
 3. evaluates the bundle on both scenes (ADD(-S) < 10% of the diameter, as replay
    scores) and reads the held-out radius L1 from the training summary.
 Prints one JSON line per mesh and writes DIR/trial.json.
@@ -53,7 +53,7 @@ def render_test_scenes(mesh: Path, scale: float, name: str, out: Path) -> list[P
             for sid, (seed, cfg) in enumerate(zip(TEST_SEEDS, configs), start=1)]
 
 
-def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None) -> dict:
+def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None, extra: list[str] = ()) -> dict:
     from export.evaluate import evaluate_scene
 
     root.mkdir(parents=True, exist_ok=True)
@@ -62,6 +62,7 @@ def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None
            "--out", str(root / "bundle"), "--work", str(root / "work"), "--scale", str(scale)]
     if minutes is not None:
         cmd += ["--minutes", str(minutes)]
+    cmd += list(extra)
     t0 = time.time()
     with open(root / "new_object.log", "w") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)).returncode
@@ -89,6 +90,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--draw-seed", type=int, default=2026)
     p.add_argument("--root", type=Path, required=True, help="folder for the test scenes, work folders, bundles")
     p.add_argument("--minutes", type=float, help="pass --minutes to new-object (default: its own)")
+    p.add_argument("--input", choices=("rgb", "rgbn"), help="pass --input to new-object (default: its own)")
     a = p.parse_args(argv)
     if a.ycb_draw:
         runs = [(m, 1.0, m.stem.split("_", 1)[1]) for m in draw_ycb(a.ycb_draw, a.draw_seed)]
@@ -99,7 +101,7 @@ def main(argv: list[str]) -> int:
         p.error("need --mesh and --name, or --ycb-draw K")
     results = []
     for mesh, scale, name in runs:
-        r = trial(mesh, scale, name, a.root / name, a.minutes)
+        r = trial(mesh, scale, name, a.root / name, a.minutes, ["--input", a.input] if a.input else [])
         results.append(r)
         print(json.dumps(r), flush=True)
         (a.root / "trial.json").write_text(json.dumps(results, indent=2) + "\n")
