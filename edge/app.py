@@ -36,6 +36,8 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-radial-fit", dest="radial_fit", action="store_false",
                    help="Horn on the voted keypoints only (skip edge.radial_fit)")
     p.add_argument("--max-points", type=int, default=EstimatorConfig.max_points, help="voters per keypoint")
+    p.add_argument("--candidates", type=int, default=EstimatorConfig.candidates,
+                   help="pose up to this many mask blobs and keep the one the scene supports best (0: one pose)")
     p.add_argument("--max-side", type=int, default=EstimatorConfig.max_side,
                    help="frames wider or taller than this (px) are refused, frame by frame")
 
@@ -44,7 +46,7 @@ def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
     if a.threads < 1 or a.max_points < 3 or a.max_side < 1:
         raise StartupError("--threads must be >= 1, --max-points >= 3 and --max-side >= 1")
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
-                           max_side=a.max_side, **extra)
+                           max_side=a.max_side, candidates=a.candidates, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -207,7 +209,8 @@ def run_main(argv: list[str]) -> int:
     cfg = EstimatorConfig(threads=st["estimator.threads"], icp=st["estimator.icp"],
                           radial_fit=st["estimator.radial_fit"], zoom=st["estimator.zoom"],
                           min_confidence=st["estimator.min_confidence"], max_points=st["estimator.max_points"],
-                          max_side=st["estimator.max_side"], sensor=st["estimator.sensor"])
+                          max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
+                          candidates=st["estimator.candidates"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

@@ -69,6 +69,8 @@ SPEC: dict[str, Setting] = {
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),
     "estimator.radial_fit": Setting("bool", True, None, "fit the rigid model to every vote sphere after Horn"),
     "estimator.max_points": Setting("int", 2000, _range(3, 1_000_000), "voters per keypoint"),
+    "estimator.candidates": Setting("int", 4, _range(0, 16),
+                                    "pose up to this many mask blobs, keep the best supported (0: one pose)"),
     "estimator.sensor": Setting("str", "none", _one_of("none", "oak-d", "kinect"),
                                 "depth noise model for the confidence (edge.sensors): none, oak-d, kinect"),
     "estimator.max_side": Setting("int", 4096, _range(1, 65536), "frames wider or taller than this are refused"),
