@@ -4,8 +4,9 @@ Steps (each also a subcommand, all resumable through the work folder):
   1. object    object.json + model_points.npy from the mesh (keypoints: 3
                corners of the bounding box scaled x0.5 about its centre)
   2. samples   render the training frames into WORK/cache (skipped if there)
-  3. train     one shared backbone (default) or one network per keypoint, for
-               what is left of --minutes (the first epoch sizes the schedule)
+  3. train     one shared backbone (default) or one network per keypoint, on
+               RGB + surface normals from depth (--input rgbn, default) or RGB,
+               for what is left of --minutes (the first epoch sizes the schedule)
   4. onnx      opset 17, parity vs torch
   5. quantize  U8S8 static QDQ + accuracy gate (fp32 kept where it fails)
   6. bundle    manifest + ONNX + model points into --out, verified

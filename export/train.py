@@ -438,7 +438,9 @@ def network_plan(layout: str) -> list[tuple[str, list[int]]]:
 
 # What `new-object` trains by default: the recipe of the demo bundle (shared backbone, Adam at 1e-3,
 # crops sized to the object), measured in sim_inputs/duck/bundle/README.md; `train` keeps the paper's.
-NEW_OBJECT_DEFAULTS = {"layout": "shared", "lr": 1e-3, "minutes": 30.0}
+# rgbn input: measured on the duck with the same 30-minute command, held-out radius L1 0.068 dm and
+# ADD 37.5% / 4.2% (unoccluded / occluded) against 0.112 dm and 0% / 0% for rgb (docs/training.md).
+NEW_OBJECT_DEFAULTS = {"layout": "shared", "lr": 1e-3, "minutes": 30.0, "input": "rgbn"}
 
 
 def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None:
@@ -473,7 +475,7 @@ def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None
                    "architecture; fresh optimiser and schedule)")
     p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
     p.add_argument("--width", type=float, default=0.5, help="channel multiplier (1.0 = the paper)")
-    p.add_argument("--input", choices=("rgb", "rgbn"), default="rgb",
+    p.add_argument("--input", choices=("rgb", "rgbn"), default=NEW_OBJECT_DEFAULTS["input"] if new_object else "rgb",
                    help="network input: rgb, or rgbn = rgb + camera-frame surface normals from depth "
                         "(the bundle records it; the edge computes the normals)")
 
