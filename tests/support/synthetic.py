@@ -138,8 +138,7 @@ def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarra
 
 def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(128, 160)) -> Path:
     """An ONNX graph image -> (seg, radius) returning the baked maps (+ 0 * mean(image))."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     H, W = in_hw
     k = radius.shape[0]
@@ -153,15 +152,7 @@ def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(12
              helper.make_node("Mul", ["m", "zero"], ["m0"]),
              helper.make_node("Add", ["seg_map", "m0"], ["seg"]),
              helper.make_node("Add", ["radius_map", "m0"], ["radius"])]
-    graph = helper.make_graph(
-        nodes, "tiny", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, H, W])],
-        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
-         helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, k, H, W])], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-    return path
+    return _save_net(nodes, inits, "tiny", 3, H, W, k, path)
 
 
 def tiny_manifest(name: str, obj_id: int, diameter: float, keypoints: np.ndarray, networks: list[dict],
@@ -279,8 +270,7 @@ def onnx_radius_decoder_net(path: Path, mean, std, in_hw=(256, 320), radius_scal
     c = image * std + mean (the colour in 0..1); seg = sigmoid(400 (c_0 - 8/255));
     radius_k = (255 c_k - 16) / 239 * RADIUS_CODE_MAX / radius_scale.
     """
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     H, W = in_hw
     gain = 255.0 / (255 - RADIUS_CODE_MIN) * RADIUS_CODE_MAX / radius_scale
@@ -295,15 +285,7 @@ def onnx_radius_decoder_net(path: Path, mean, std, in_hw=(256, 320), radius_scal
              helper.make_node("Conv", ["c", "w_seg", "b_seg"], ["logit"]),
              helper.make_node("Sigmoid", ["logit"], ["seg"]),
              helper.make_node("Conv", ["c", "w_rad", "b_rad"], ["radius"])]
-    graph = helper.make_graph(
-        nodes, "radius_decoder", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, H, W])],
-        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
-         helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, 3, H, W])], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-    return path
+    return _save_net(nodes, inits, "radius_decoder", 3, H, W, 3, path)
 
 
 def make_decoder_bundle(out: Path, box: Box, zoom: dict | None = None, resize=(320, 240)) -> Path:
@@ -334,8 +316,7 @@ def onnx_normals_gated_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_h
     """An ONNX graph image (1,6,H,W) -> (seg, radius): the baked maps, with
     seg = seg_map * clip(-NORMALS_GATE_GAIN * image[:, 5], 0, 1) (channel 5 = n_z) and
     radius = radius_map + 0 * mean(image). Without normals (zeros) seg is 0 everywhere."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     H, W = in_hw
     k = radius.shape[0]
@@ -357,8 +338,15 @@ def onnx_normals_gated_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_h
              helper.make_node("ReduceMean", ["image"], ["m"], keepdims=1),
              helper.make_node("Mul", ["m", "zero"], ["m0"]),
              helper.make_node("Add", ["radius_map", "m0"], ["radius"])]
+    return _save_net(nodes, inits, "tiny_rgbn", 6, H, W, k, path)
+
+
+def _save_net(nodes, inits, name: str, channels: int, H: int, W: int, k: int, path):
+    """A checked opset-17 model: input "image" (1,channels,H,W), outputs "seg" (1,1,H,W), "radius" (1,k,H,W)."""
+    import onnx
+    from onnx import TensorProto, helper
     graph = helper.make_graph(
-        nodes, "tiny_rgbn", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 6, H, W])],
+        nodes, name, [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, channels, H, W])],
         [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
          helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, k, H, W])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
