@@ -10,16 +10,10 @@
 Wire format: PROTOCOL.md (version 2: POSE says its frame, TargetFrame CAMERA or BASE).
 Controller side: c/rcvlink.h, c/pose_decoder.
 """
-import os
-
-# Never let depthai search the network for devices (see ARCHITECTURE.md).
-os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
-os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
-
-from .protocol import (Decoder, Heartbeat, LinkState, ErrorFlag, MsgType, ObjectStatus, Ping, Pong, Pose,  # noqa: E402
+from .protocol import (Decoder, Heartbeat, LinkState, ErrorFlag, MsgType, ObjectStatus, Ping, Pong, Pose,
                        SelectObjects, SetRate, Status, TargetFrame, decode, encode)
-from .streamer import PoseStreamer, monotonic_us  # noqa: E402
-from .transform import CameraToBase, TransformError, pose_from_rt  # noqa: E402
+from .streamer import PoseStreamer, monotonic_us
+from .transform import CameraToBase, TransformError, pose_from_rt
 
 __all__ = ["Decoder", "Heartbeat", "LinkState", "ErrorFlag", "MsgType", "ObjectStatus", "Ping", "Pong", "Pose",
            "SelectObjects", "SetRate", "Status", "TargetFrame", "decode", "encode", "PoseStreamer", "monotonic_us",

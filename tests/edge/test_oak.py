@@ -164,9 +164,11 @@ def test_record_without_a_camera_fails_clearly(tmp_path):
 # --- runtime environment ----------------------------------------------------------------------
 
 def test_the_runtime_does_not_force_the_protocol():
-    """Importing the source keeps telemetry off by default but never forces USB (PoE cameras)."""
+    """Importing the source keeps telemetry off by default but never forces USB (PoE cameras); nor does
+    anything else `run` imports (the serial link, the app, the config)."""
     env = {k: v for k, v in os.environ.items() if k not in ("DEPTHAI_PROTOCOL", "DEPTHAI_TELEMETRY")}
-    code = ("import os, edge.sources.oak; "
+    code = ("import os, firmware_bridge, firmware_bridge.streamer, edge.app, edge.config, edge.service, "
+            "edge.sinks, edge.startup, edge.sources.oak; "
             "print(os.environ.get('DEPTHAI_PROTOCOL'), os.environ.get('DEPTHAI_TELEMETRY'))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert p.returncode == 0, p.stderr
