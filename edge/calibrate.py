@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 
 from edge import files
+from edge.geometry import is_pinhole
 from edge.exitcodes import ExitCode
 from edge.outputs import OutputError, check_output_file
 from edge.sources.bop_scene import read_image  # header size-checked before decoding, regular files only
@@ -190,7 +191,7 @@ def _reals(value: Any, n: int, where: str) -> np.ndarray:
 
 def _pinhole(K: np.ndarray, where: str) -> np.ndarray:
     K = K.reshape(3, 3)
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and tuple(K[2]) == (0.0, 0.0, 1.0)):
+    if not is_pinhole(K):
         raise Refused(f"{where}: not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
     return K
 

@@ -39,6 +39,11 @@ def depth_to_metres(depth: np.ndarray, depth_scale: float | None) -> np.ndarray:
     return depth.astype(np.float32) * np.float32(depth_scale * 1e-3)
 
 
+def is_pinhole(K: np.ndarray) -> bool:
+    """K (3,3) is [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, exactly (a file's K)."""
+    return bool(K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and tuple(K[2]) == (0.0, 0.0, 1.0))
+
+
 def check_intrinsics(K: np.ndarray) -> np.ndarray:
     """Validate a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]; returns it as float64 (3,3)."""
     K = np.asarray(K, dtype=np.float64)

@@ -55,6 +55,18 @@ def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = N
     return out
 
 
+def depth_for_input(spec: InputSpec, image: np.ndarray, depth_m: np.ndarray | None, K: np.ndarray | None) -> bool:
+    """Whether the bundle's input needs the frame's depth ("rgbn"); ValueError when it does and the
+    depth (H,W) metres or K is missing, or the depth is not the colour's size."""
+    if not spec.needs_depth:
+        return False
+    if depth_m is None or K is None:
+        raise ValueError(f"bundle input {spec.channels!r} needs the frame's depth_m and K")
+    if np.shape(depth_m) != image.shape[:2]:
+        raise ValueError(f"depth {np.shape(depth_m)} and colour {image.shape[:2]} differ in size")
+    return True
+
+
 def grid_normals(depth_m: np.ndarray, K: np.ndarray, spec: InputSpec) -> np.ndarray:
     """Surface normals (resize_height, resize_width, 3) of a frame's depth on the network grid.
 
@@ -84,13 +96,7 @@ def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB", depth_m: 
     """
     image = in_spec_order(image, spec, order)
     h, w = image.shape[:2]
-    normals = None
-    if spec.needs_depth:
-        if depth_m is None or K is None:
-            raise ValueError(f"bundle input {spec.channels!r} needs the frame's depth_m and K")
-        if np.shape(depth_m) != (h, w):
-            raise ValueError(f"depth {np.shape(depth_m)} and colour {(h, w)} differ in size")
-        normals = grid_normals(depth_m, K, spec)
+    normals = grid_normals(depth_m, K, spec) if depth_for_input(spec, image, depth_m, K) else None
     if (w, h) != (spec.resize_width, spec.resize_height):
         image = cv2.resize(image, (spec.resize_width, spec.resize_height), interpolation=cv2.INTER_LINEAR)
     return to_tensor(image, spec, normals)

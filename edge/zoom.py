@@ -26,7 +26,7 @@ import numpy as np
 
 from edge import geometry
 from edge.bundle import InputSpec, ZoomSpec
-from edge.infer import in_spec_order, to_tensor
+from edge.infer import depth_for_input, in_spec_order, to_tensor
 
 
 @dataclass(frozen=True)
@@ -116,13 +116,7 @@ def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order:
     channels 3..5 are window_normals, 0 outside the frame.
     """
     image = in_spec_order(image, spec, order)
-    normals = None
-    if spec.needs_depth:
-        if depth_m is None or K is None:
-            raise ValueError(f"bundle input {spec.channels!r} needs the frame's depth_m and K")
-        if np.shape(depth_m) != image.shape[:2]:
-            raise ValueError(f"depth {np.shape(depth_m)} and colour {image.shape[:2]} differ in size")
-        normals = window_normals(depth_m, K, window)
+    normals = window_normals(depth_m, K, window) if depth_for_input(spec, image, depth_m, K) else None
     mean = tuple(float(m) * 255.0 for m in spec.mean)
     img = cv2.warpAffine(image.astype(np.float32), window.affine, (window.w, window.h), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=mean)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_bundle, write_manifest
-from export.dataset import MEAN, STD, cache_info, cached_object_sides
+from export.dataset import MEAN, STD, cache_info, cached_object_sides, network_input_kind
 
 ZOOM_MARGIN = 1.0  # zoom target: the q95 training object size x this (the network knows that size)
 
@@ -64,10 +64,10 @@ def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, res
 
 def input_channels(summaries: list[dict]) -> str:
     """The one input kind of a bundle's networks (summary net_config.input; older summaries: rgb)."""
-    kinds = sorted({s["net_config"].get("input", "rgb") for s in summaries})
+    kinds = sorted({network_input_kind(s) for s in summaries})
     if len(kinds) != 1:
         raise ValueError(f"the networks of one bundle must take the same input, got {kinds} "
-                         f"({', '.join(s['name'] + ': ' + s['net_config'].get('input', 'rgb') for s in summaries)})")
+                         f"({', '.join(s['name'] + ': ' + network_input_kind(s) for s in summaries)})")
     return kinds[0]
 
 

@@ -167,6 +167,11 @@ def check_input(channels: str) -> int:
     return INPUT_CHANNELS[channels]
 
 
+def network_input_kind(summary: dict) -> str:
+    """The input ("rgb" or "rgbn") of a trained network from its summary (older summaries: rgb)."""
+    return summary.get("net_config", {}).get("input", "rgb")
+
+
 def frame_input(cache: Cache, i: int, channels: str = "rgb") -> np.ndarray:
     """The network input of whole cached frame i, unpadded: (C,h,w) float32, normalised colour
     then (rgbn) its normals, what the edge's preprocess gives on that frame before padding."""

@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from export.dataset import network_input_kind
 from export.gate import GateFrame, GateThresholds, compare
 
 
@@ -76,11 +77,6 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequ
             "bytes": out_path.stat().st_size, "seconds": round(time.time() - t0, 1)}
 
 
-def network_input_kind(summary: dict) -> str:
-    """The input ("rgb" or "rgbn") of a trained network from its summary (older summaries: rgb)."""
-    return summary.get("net_config", {}).get("input", "rgb")
-
-
 def gate_frames(work: str | Path, summary: dict, height: int, width: int, count: int = 24,
                 seed: int = 2) -> list[GateFrame]:
     """The network's held-out cached frames (never trained on) with their ground truth, as its input."""
@@ -104,13 +100,6 @@ def gate_frames(work: str | Path, summary: dict, height: int, width: int, count:
         frames.append(GateFrame(x, m, r, v))
     return frames
 
-
-
-def padded_input(t: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(C,h,w) network input of a frame -> (1,C,height,width), zero-padded bottom/right as the edge does."""
-    x = np.zeros((1, t.shape[0], height, width), np.float32)
-    x[0, :, :t.shape[1], :t.shape[2]] = t[:, :height, :width]
-    return x
 
 
 def cached_input(cache, i: int, channels: str, height: int, width: int) -> np.ndarray:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.dataset import Cache, CropSampler, check_input, frame_input, load_cache, normalize, object_sides
+from export.dataset import Cache, CropSampler, check_input, frame_input, load_cache, object_sides
 from export.targets import radius_targets
 
 
@@ -120,11 +120,6 @@ def pick_device():
     import torch
 
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def frame_tensor(rgb: np.ndarray, pad_to: int = 32) -> np.ndarray:
-    """Whole frame (h,w,3) uint8 -> (3,H,W) normalised, zero-padded bottom/right to multiples of pad_to."""
-    return pad_input(normalize(rgb), pad_to)
 
 
 def pad_input(x: np.ndarray, pad_to: int = 32) -> np.ndarray:

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from edge import files
-from edge.geometry import depth_to_metres
+from edge.geometry import depth_to_metres, is_pinhole
 
 RGB_EXTS = (".png", ".jpg", ".jpeg")
 MAX_SIDE = 4096  # default cap on an image's width and on its height (px)
@@ -336,7 +336,7 @@ def _parse_camera(entry: Any, at: str) -> tuple[np.ndarray, float]:
     """scene_camera.json entry -> K (3,3) float64, depth_scale (mm per unit)."""
     _object(entry, at)
     K = _reals(entry, "cam_K", 9, at).reshape(3, 3)
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and tuple(K[2]) == (0.0, 0.0, 1.0)):
+    if not is_pinhole(K):
         raise _Refused(f"{at} cam_K must be a pinhole matrix [fx, s, cx, 0, fy, cy, 0, 0, 1] with fx, fy > 0, "
                        f"got {_short(entry['cam_K'])}")
     scale = entry.get("depth_scale", 1.0)  # BOP test scenes give it; absent means mm
