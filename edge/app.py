@@ -22,7 +22,7 @@ from edge.loop import LoopOutcome, Sink
 from edge.outputs import OutputError, check_output_dir, check_output_file, check_serial_port
 from edge import logs
 from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSink, StatusSink, Summary
-from edge.startup import load_startup
+from edge.startup import load_startup, open_oak
 from edge.stop import StopFlag
 
 
@@ -134,20 +134,6 @@ def finish(prog: str, outputs: Outputs, outcome: LoopOutcome, max_failed: float)
     outputs.summary.exit_code = code
     outputs.summary.print()
     return code
-
-
-def open_oak(prog: str, width: int, height: int, fps: float, device: str | None = None, reconnect: bool = False,
-             ir_dots: float | None = None):
-    """The live OAK source (a ReconnectingSource with reconnect), or None after printing why (no camera,
-    bad settings). device: MXID, name or IP; None = the first found, over USB or PoE."""
-    from edge.sources import oak
-
-    kw = {} if ir_dots is None else {"ir_dots": ir_dots}
-    try:
-        return oak.OakSource.open(size=(width, height), fps=fps, device=device or None, reconnect=reconnect, **kw)
-    except oak.OakError as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return None
 
 
 class CameraHealth(Sink):

@@ -32,18 +32,6 @@ def record(frames: Iterable, writer, limit: int = 0, every: int = 1) -> int:
     return n
 
 
-def open_camera(prog: str, a: argparse.Namespace):
-    """The live OAK source for the parsed options, or None after printing why (one line)."""
-    from edge.sources import oak
-
-    kwargs = {} if a.ir_dots is None else {"ir_dots": a.ir_dots}
-    try:
-        return oak.OakSource.open(size=(a.width, a.height), fps=a.fps, device=a.device, **kwargs)
-    except oak.OakError as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return None
-
-
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="rcvpose-edge record", description=__doc__.split("\n\n")[0])
     p.add_argument("out", help="scene folder to create (BOP layout: rgb/, depth/, scene_camera.json)")
@@ -65,10 +53,11 @@ def main(argv: list[str]) -> int:
         return 2
     from edge.sources import oak
     from edge.sources.bop_scene import SceneWriter
+    from edge.startup import open_oak
     from edge.stop import StopFlag
 
     stop = StopFlag().install()
-    source = open_camera("rcvpose-edge record", a)
+    source = open_oak("rcvpose-edge record", a.width, a.height, a.fps, a.device, ir_dots=a.ir_dots)
     if source is None:
         return 3
     writer = SceneWriter(out, a.scene_id)

@@ -1,4 +1,4 @@
-"""What is loaded and checked before the first frame of any command: bundles and the extrinsic.
+"""What is loaded and checked before the first frame of any command: bundles, the extrinsic, the camera.
 
 Each refusal is one line naming the file and the field (edge.bundle, firmware_bridge.transform).
 """
@@ -44,5 +44,19 @@ def load_startup(prog: str, bundle_dirs: list[str], extrinsic: str | None
     try:
         return load_bundles(bundle_dirs), load_extrinsic(extrinsic)
     except (BundleError, ValueError, OSError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+
+
+def open_oak(prog: str, width: int, height: int, fps: float, device: str | None = None, reconnect: bool = False,
+             ir_dots: float | None = None):
+    """The live OAK source (a ReconnectingSource with reconnect), or None after printing why (no camera,
+    bad settings). device: MXID, name or IP; None = the first found, over USB or PoE."""
+    from edge.sources import oak
+
+    kw = {} if ir_dots is None else {"ir_dots": ir_dots}
+    try:
+        return oak.OakSource.open(size=(width, height), fps=fps, device=device or None, reconnect=reconnect, **kw)
+    except oak.OakError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
