@@ -36,7 +36,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rcvpose-export: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module, func, _ = COMMANDS[name]
-    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    try:
+        return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    except (ValueError, FileNotFoundError) as e:  # a refused input or setting: one line, not a traceback
+        print(f"rcvpose-export {name}: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"rcvpose-export {name}: interrupted (checkpoints are resumable)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
