@@ -187,6 +187,7 @@ class Estimator:
     def warm_up(self) -> None:
         """Load the numba kernels and run each session once, so the first frame is not slow."""
         voting.warm_up()
+        radial_fit.warm_up()
         for obj in self.objects:
             s = obj.bundle.input
             obj.networks.run(np.zeros((1, s.num_channels, s.height, s.width), np.float32))

@@ -12,6 +12,8 @@ to the wrong radii a network predicts near edges and occluders). Gauss-Newton
 on (w, delta): R <- exp([w]x) R, rotating about the keypoints' centroid
 c = R kbar + t, c <- c + delta (better conditioned than about the camera).
 The refined pose is kept only if it lowers E at the starting scale.
+The loop is a numba kernel (cache=True; `warm_up()` compiles or loads it)
+that accumulates the 6x6 normal equations vote by vote.
 
 Measured on sim_inputs/duck with a partly trained demo network: ADD < 10% of
 the diameter went from 17% to 33% (unoccluded) and 4% to 13% (occluded)
@@ -19,8 +21,10 @@ over voting + Horn alone.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 TUKEY_C = 4.685
@@ -35,19 +39,6 @@ class FitResult:
     iterations: int
     cost_before: float
     cost_after: float
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: exp([w]x), (3,) -> (3,3)."""
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3) + _skew(w)
-    k = _skew(w / th)
-    return np.eye(3) + np.sin(th) * k + (1.0 - np.cos(th)) * (k @ k)
 
 
 def residuals(R: np.ndarray, t: np.ndarray, keypoints: np.ndarray, points: np.ndarray, radii: np.ndarray,
@@ -97,33 +88,8 @@ def refine_pose(R: np.ndarray, t: np.ndarray, keypoints: np.ndarray, points: np.
 
     kbar = kps.mean(0)
     arm = kps - kbar  # keypoints about their centroid, model frame
-    Rc, c = R0.copy(), R0 @ kbar + t0
-    it = 0
-    for it in range(1, iterations + 1):
-        ra = arm @ Rc.T  # (K,3) rotated arms
-        d = p - (ra + c)[j]  # point minus its keypoint
-        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        e = n - r
-        s = robust_scale(e)
-        u = e / (TUKEY_C * s)
-        w = np.where(np.abs(u) < 1.0, (1.0 - u ** 2) ** 2, 0.0)
-        if w.sum() < 6:
-            break
-        g = -d / n[:, None]  # de/d(keypoint position)
-        J = np.empty((len(p), 6))
-        J[:, 3:] = g
-        # d(keypoint)/dw = -[R arm]x  ->  de/dw = g . (-[ra]x) = (ra x g)... written out per row
-        J[:, :3] = np.cross(ra[j], g)
-        Jw = J * w[:, None]
-        H = Jw.T @ J + 1e-12 * np.eye(6)
-        step = -np.linalg.solve(H, Jw.T @ e)
-        move = np.linalg.norm(step[3:]) + np.linalg.norm(step[:3]) * float(np.linalg.norm(arm, axis=1).max())
-        if move > max_step:
-            step *= max_step / move
-        Rc = _exp_so3(step[:3]) @ Rc
-        c = c + step[3:]
-        if move < 1e-7:
-            break
+    max_arm = float(np.linalg.norm(arm, axis=1).max())
+    Rc, c, it = _gauss_newton(R0.copy(), R0 @ kbar + t0, arm, p, r, j, int(iterations), float(max_step), max_arm)
     # re-orthonormalise (the exponential keeps R a rotation up to rounding)
     U, _, Vt = np.linalg.svd(Rc)
     Rc = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
@@ -132,3 +98,139 @@ def refine_pose(R: np.ndarray, t: np.ndarray, keypoints: np.ndarray, points: np.
     if not np.isfinite(cost1) or cost1 >= cost0:
         return FitResult(R0, t0, False, it, cost0, cost0)
     return FitResult(Rc, t1, True, it, cost0, cost1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _gauss_newton(Rc: np.ndarray, c: np.ndarray, arm: np.ndarray, p: np.ndarray, r: np.ndarray, j: np.ndarray,
+                  iterations: int, max_step: float, max_arm: float):
+    """The IRLS Gauss-Newton loop of refine_pose, one pass over the votes per iteration.
+
+    Rc (3,3) and c (3,): start rotation and keypoint centroid; arm (K,3) keypoints
+    about their centroid (model frame). Each vote's Jacobian row is
+    [ (R arm_j) x g , g ] with g = -(p - k_j) / ||p - k_j||; the normal equations
+    are accumulated row by row instead of building the (N,6) matrix.
+    Returns (Rc, c, iterations run).
+    """
+    n_votes = p.shape[0]
+    n_kp = arm.shape[0]
+    ae = np.empty(n_votes)
+    kc = np.empty((n_kp, 3))
+    ra = np.empty((n_kp, 3))
+    H = np.empty((6, 6))
+    rhs = np.empty(6)
+    row = np.empty(6)
+    it = 0
+    for it in range(1, iterations + 1):
+        for k in range(n_kp):
+            for a in range(3):
+                ra[k, a] = Rc[a, 0] * arm[k, 0] + Rc[a, 1] * arm[k, 1] + Rc[a, 2] * arm[k, 2]
+                kc[k, a] = ra[k, a] + c[a]
+        for i in range(n_votes):
+            k = j[i]
+            dx, dy, dz = p[i, 0] - kc[k, 0], p[i, 1] - kc[k, 1], p[i, 2] - kc[k, 2]
+            ae[i] = abs(max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9) - r[i])
+        s = max(1.4826 * np.median(ae), 1e-4)
+        H[:] = 0.0
+        rhs[:] = 0.0
+        wsum = 0.0
+        for i in range(n_votes):
+            k = j[i]
+            dx, dy, dz = p[i, 0] - kc[k, 0], p[i, 1] - kc[k, 1], p[i, 2] - kc[k, 2]
+            n = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
+            e = n - r[i]
+            u = e / (TUKEY_C * s)
+            if abs(u) >= 1.0:
+                continue
+            w = (1.0 - u * u) ** 2
+            wsum += w
+            gx, gy, gz = -dx / n, -dy / n, -dz / n
+            row[0] = ra[k, 1] * gz - ra[k, 2] * gy
+            row[1] = ra[k, 2] * gx - ra[k, 0] * gz
+            row[2] = ra[k, 0] * gy - ra[k, 1] * gx
+            row[3], row[4], row[5] = gx, gy, gz
+            for a in range(6):
+                wa = w * row[a]
+                rhs[a] += wa * e
+                for b in range(a, 6):
+                    H[a, b] += wa * row[b]
+        if wsum < 6:
+            break
+        for a in range(6):
+            H[a, a] += 1e-12
+            for b in range(a):
+                H[a, b] = H[b, a]
+        step = -_solve6(H, rhs)
+        move = math.sqrt(step[3] ** 2 + step[4] ** 2 + step[5] ** 2) \
+            + math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) * max_arm
+        if move > max_step:
+            step *= max_step / move
+        Rc = _rotate_by_exp(step[0], step[1], step[2], Rc)
+        c = c + step[3:]
+        if move < 1e-7:
+            break
+    return Rc, c, it
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve6(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b by Gaussian elimination with partial pivoting (A small and dense)."""
+    n = b.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for col in range(n):
+        piv = col
+        for rr in range(col + 1, n):
+            if abs(M[rr, col]) > abs(M[piv, col]):
+                piv = rr
+        if piv != col:
+            for cc in range(n):
+                M[col, cc], M[piv, cc] = M[piv, cc], M[col, cc]
+            x[col], x[piv] = x[piv], x[col]
+        d = M[col, col]
+        for rr in range(col + 1, n):
+            f = M[rr, col] / d
+            for cc in range(col, n):
+                M[rr, cc] -= f * M[col, cc]
+            x[rr] -= f * x[col]
+    for rr in range(n - 1, -1, -1):
+        acc = x[rr]
+        for cc in range(rr + 1, n):
+            acc -= M[rr, cc] * x[cc]
+        x[rr] = acc / M[rr, rr]
+    return x
+
+
+@nb.njit(cache=True, nogil=True)
+def _rotate_by_exp(wx: float, wy: float, wz: float, R: np.ndarray) -> np.ndarray:
+    """exp([w]x) R (Rodrigues: I + sin(th) [k]x + (1 - cos(th)) [k]x^2, k = w / th; th = |w|)."""
+    th = math.sqrt(wx * wx + wy * wy + wz * wz)
+    E = np.eye(3)
+    if th < 1e-12:  # first order
+        E[0, 1], E[0, 2], E[1, 2] = -wz, wy, -wx
+        E[1, 0], E[2, 0], E[2, 1] = wz, -wy, wx
+    else:
+        kx, ky, kz = wx / th, wy / th, wz / th
+        s, v = math.sin(th), 1.0 - math.cos(th)
+        E[0, 0] += v * (-kz * kz - ky * ky)
+        E[1, 1] += v * (-kz * kz - kx * kx)
+        E[2, 2] += v * (-ky * ky - kx * kx)
+        E[0, 1] += -s * kz + v * kx * ky
+        E[1, 0] += s * kz + v * kx * ky
+        E[0, 2] += s * ky + v * kx * kz
+        E[2, 0] += -s * ky + v * kx * kz
+        E[1, 2] += -s * kx + v * ky * kz
+        E[2, 1] += s * kx + v * ky * kz
+    out = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = E[a, 0] * R[0, b] + E[a, 1] * R[1, b] + E[a, 2] * R[2, b]
+    return out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernel, so the first frame is not slow."""
+    kps = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.05, 0.0]])
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(12, 3)) * 0.05
+    j = np.arange(12) % 3
+    refine_pose(np.eye(3), np.zeros(3), kps, p, np.linalg.norm(p - kps[j], axis=1), j, iterations=2)

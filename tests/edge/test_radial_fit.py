@@ -2,7 +2,42 @@ import numpy as np
 import pytest
 
 from edge.horn import absolute_orientation
-from edge.radial_fit import _exp_so3, refine_pose, residuals, robust_scale, tukey_cost
+from scipy.spatial.transform import Rotation
+
+from edge.radial_fit import TUKEY_C, _gauss_newton, _rotate_by_exp, refine_pose, residuals, robust_scale, tukey_cost
+
+
+
+def _exp_so3(w):
+    return Rotation.from_rotvec(np.asarray(w, float)).as_matrix()
+
+
+def _reference_gauss_newton(Rc, c, arm, p, r, j, iterations, max_step):
+    """The kernel's loop written with whole-array numpy (the (N,6) Jacobian built explicitly)."""
+    it = 0
+    for it in range(1, iterations + 1):
+        ra = arm @ Rc.T
+        d = p - (ra + c)[j]
+        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        e = n - r
+        s = robust_scale(e)
+        u = e / (TUKEY_C * s)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u ** 2) ** 2, 0.0)
+        if w.sum() < 6:
+            break
+        g = -d / n[:, None]
+        J = np.concatenate([np.cross(ra[j], g), g], axis=1)
+        Jw = J * w[:, None]
+        step = -np.linalg.solve(Jw.T @ J + 1e-12 * np.eye(6), Jw.T @ e)
+        move = np.linalg.norm(step[3:]) + np.linalg.norm(step[:3]) * float(np.linalg.norm(arm, axis=1).max())
+        if move > max_step:
+            step *= max_step / move
+        Rc = _exp_so3(step[:3]) @ Rc
+        c = c + step[3:]
+        if move < 1e-7:
+            break
+    return Rc, c, it
+
 
 KPS = np.array([[-0.03, 0.02, -0.01], [0.015, 0.06, -0.01], [0.015, 0.02, 0.016]])
 
@@ -91,3 +126,25 @@ def test_horn_then_fit_beats_horn_alone_on_noisy_keypoints():
     Rh, th = absolute_orientation(KPS, noisy)
     f = refine_pose(Rh, th, KPS, p, r, idx, iterations=30)
     assert _rot_err_deg(f.R, R) < _rot_err_deg(Rh, R)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_kernel_matches_the_whole_array_loop(seed):
+    R, t, p, r, idx = _scene(seed=seed, noise=0.002, outliers=0.2)
+    R0, t0 = _perturb(R, t, seed=seed + 7)
+    kbar = KPS.mean(0)
+    arm = KPS - kbar
+    for iters in (1, 3, 15):
+        Rk, ck, itk = _gauss_newton(R0.copy(), R0 @ kbar + t0, arm, p, r, idx.astype(np.int64), iters, 0.02,
+                                    float(np.linalg.norm(arm, axis=1).max()))
+        Rr, cr, itr = _reference_gauss_newton(R0.copy(), R0 @ kbar + t0, arm, p, r, idx, iters, 0.02)
+        assert itk == itr
+        np.testing.assert_allclose(Rk, Rr, atol=1e-9)
+        np.testing.assert_allclose(ck, cr, atol=1e-9)
+
+
+def test_rotate_by_exp_is_rodrigues():
+    rng = np.random.default_rng(5)
+    R = _exp_so3(rng.normal(size=3))
+    for w in (np.array([0.3, -1.2, 0.5]), np.array([1e-14, 0.0, -2e-14]), np.array([0.0, 0.0, np.pi])):
+        np.testing.assert_allclose(_rotate_by_exp(*w, R), _exp_so3(w) @ R, atol=1e-12)
