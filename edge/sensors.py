@@ -17,6 +17,7 @@ import numpy as np
 
 SENSORS = ("none", "oak-d", "kinect")
 OAK_F_PX, OAK_BASELINE_M, OAK_SIGMA_D_PX = 441.25, 0.075, 0.25
+KINECT_AXIAL_A_M, KINECT_AXIAL_B_PER_M = 0.0012, 0.0019  # sigma_z = a + b (z - 0.4)^2
 
 
 def depth_sigma(sensor: str, z: np.ndarray) -> np.ndarray:
@@ -27,7 +28,7 @@ def depth_sigma(sensor: str, z: np.ndarray) -> np.ndarray:
     if sensor == "oak-d":
         return z * z * OAK_SIGMA_D_PX / (OAK_F_PX * OAK_BASELINE_M)
     if sensor == "kinect":
-        return 0.0012 + 0.0019 * (z - 0.4) ** 2
+        return KINECT_AXIAL_A_M + KINECT_AXIAL_B_PER_M * (z - 0.4) ** 2
     raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {sensor!r}")
 
 

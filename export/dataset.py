@@ -3,7 +3,9 @@
 Cache (no pickle): ``DIR/shard_PPPPPP_XXXX.npz`` with, for N frames already resized
 to the network's resize size (e.g. 320x240, as the edge resizes frames):
     rgb   (N,h,w,3) uint8 RGB (bilinear resize of the render)
-    depth (N,h,w) uint16, noise-free depth in 0.1 mm (nearest resize)
+    depth (N,h,w) uint16, noise-free depth in 0.1 mm (nearest resize): the radius targets
+    depth_sensor (N,h,w) uint16, the sensor model's depth, same unit and sampling: what the
+          edge sees, so the normals input comes from it (caches written before it: none)
     mask  (N,h,w) uint8, visible mask of the object (nearest resize)
     R (N,3,3), t (N,3) metres, K (N,3,3) of the resized frame
 plus ``DIR/cache_PPPPPP.json`` per writer (count, sizes, seed, render speed).
@@ -14,7 +16,7 @@ object (jittered), the rest anywhere, partly outside the frame; outside
 pixels are 0 after normalisation, as the edge's bottom/right padding.
 
 Inputs "rgb" (3 channels) or "rgbn" (6: RGB, then the camera-frame surface
-normals of the cached depth, edge.geometry.depth_normals with the frame's K:
+normals of the cached sensor depth, edge.geometry.depth_normals with the frame's K:
 the cached frame is the network grid the edge computes normals on). Normals
 are cut from the whole frame's normals, never colour-augmented and not
 normalised (already in [-1, 1]); 0 outside the frame, as the edge pads.
@@ -31,7 +33,7 @@ import numpy as np
 
 from edge.bundle import INPUT_CHANNELS
 from edge.geometry import depth_normals
-from export.targets import radius_targets, resize_sample
+from export.targets import radius_targets, resize_sample, sample_like_edge
 
 DEPTH_UNIT = 1e-4  # metres per cached depth unit (0.1 mm)
 MEAN = (0.485, 0.456, 0.406)
@@ -46,6 +48,7 @@ class Cache:
     R: np.ndarray
     t: np.ndarray
     K: np.ndarray
+    depth_sensor: np.ndarray | None = None  # (N,h,w) uint16; None in caches written before it
 
     def __len__(self) -> int:
         return len(self.rgb)
@@ -54,10 +57,12 @@ class Cache:
         return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
 
     def normals(self, i: int, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
-        """Surface normals (h,w,3) float32 of frame i (edge.geometry.depth_normals with its K), or of
-        the part [rows, cols] (steps of 1): the same values as the whole frame's there, computed
-        on the part and a 1-pixel margin (a normal depends on its 4 neighbours only)."""
-        h, w = self.depth.shape[1:]
+        """Surface normals (h,w,3) float32 of frame i's sensor depth (the noise-free depth in caches
+        without one; edge.geometry.depth_normals with its K), or of the part [rows, cols] (steps
+        of 1): the same values as the whole frame's there, computed on the part and a 1-pixel
+        margin (a normal depends on its 4 neighbours only)."""
+        depth = self.depth if self.depth_sensor is None else self.depth_sensor
+        h, w = depth.shape[1:]
         y0, y1, _ = rows.indices(h)
         x0, x1, _ = cols.indices(w)
         if y1 <= y0 or x1 <= x0:
@@ -66,13 +71,13 @@ class Cache:
         K = np.array(self.K[i], np.float64)
         K[0, 2] -= gx0
         K[1, 2] -= gy0
-        d = self.depth[i, gy0:gy1, gx0:gx1].astype(np.float32) * np.float32(DEPTH_UNIT)
+        d = depth[i, gy0:gy1, gx0:gx1].astype(np.float32) * np.float32(DEPTH_UNIT)
         return depth_normals(d, K)[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
 
 
 def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int, n: int,
                 shard_size: int = 250, meta: dict | None = None, progress: bool = True, part: int = 0) -> dict:
-    """Resize and store rendered samples (attributes rgb, depth, mask_visib, R, t, K).
+    """Resize and store rendered samples (attributes rgb, depth, depth_noisy, mask_visib, R, t, K).
 
     part: several writers may fill one cache (shard_PPPPPP_XXXX.npz, cache_PPPPPP.json).
     Returns the part's info (with the render speed measured).
@@ -81,7 +86,7 @@ def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int,
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    buf: dict[str, list] = {k: [] for k in ("rgb", "depth", "mask", "R", "t", "K")}
+    buf: dict[str, list] = {k: [] for k in ("rgb", "depth", "depth_sensor", "mask", "R", "t", "K")}
     shard, count, t0 = 0, 0, time.time()
 
     def flush():
@@ -97,7 +102,9 @@ def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int,
         rgb, depth, mask, K = resize_sample(np.asarray(s.rgb), np.asarray(s.depth, np.float32),
                                             np.asarray(s.mask_visib).astype(bool), np.asarray(s.K), width, height)
         buf["rgb"].append(rgb.astype(np.uint8))
-        buf["depth"].append(np.clip(np.round(depth / DEPTH_UNIT), 0, 65535).astype(np.uint16))
+        buf["depth"].append(_depth_units(depth))
+        noisy = np.asarray(s.depth_noisy, np.float32)
+        buf["depth_sensor"].append(_depth_units(sample_like_edge(noisy, (height, width))))
         buf["mask"].append(mask.astype(np.uint8))
         buf["R"].append(np.asarray(s.R, np.float64))
         buf["t"].append(np.asarray(s.t, np.float64).reshape(3))
@@ -113,6 +120,10 @@ def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int,
     info.update(meta or {})
     (out / f"cache_{part:06d}.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
+
+
+def _depth_units(depth_m: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(depth_m / DEPTH_UNIT), 0, 65535).astype(np.uint16)
 
 
 def cache_info(cache_dir: str | Path) -> dict:
@@ -133,7 +144,10 @@ def load_cache(cache_dir: str | Path) -> Cache:
     if not files:
         raise FileNotFoundError(f"no training cache in {d} (render it first)")
     parts = [np.load(f, allow_pickle=False) for f in files]
-    return Cache(*(np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth", "mask", "R", "t", "K")))
+    cache = Cache(*(np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth", "mask", "R", "t", "K")))
+    if all("depth_sensor" in p.files for p in parts):
+        cache.depth_sensor = np.concatenate([p["depth_sensor"] for p in parts])
+    return cache
 
 
 def object_sides(mask: np.ndarray, max_frames: int = 500) -> np.ndarray:

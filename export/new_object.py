@@ -36,6 +36,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--render-seed", type=int, default=0)
     p.add_argument("--poses", choices=("uniform", "resting"), default="resting",
                    help="training orientations: uniform, or resting on a table seen from above")
+    p.add_argument("--sensor", choices=("oak-d", "kinect"), default="oak-d",
+                   help="the depth camera the bundle is for: training depth goes through its model "
+                        "(OAK-D stereo, or Kinect-class structured light), and the bundle records it")
     p.add_argument("--keypoints", choices=("corners", "mirror-plane"), default="corners",
                    help="x2 bbox corners, or those corners moved onto the mesh's mirror plane if it has one")
     p.add_argument("--keypoint-scale", type=float, default=0.5,
@@ -56,12 +59,16 @@ def main(argv: list[str]) -> int:
 
     from export.dataset import cache_info
 
-    have = cache_info(work / "cache").get("count", 0)
-    print(f"[2/6] training frames: {have} cached, {a.frames} wanted")
+    info = cache_info(work / "cache")
+    have = info.get("count", 0)
+    if have and info.get("sensor", "oak-d") != a.sensor:
+        raise ValueError(f"{work / 'cache'}: frames rendered for sensor {info.get('sensor', 'oak-d')!r}, not "
+                         f"{a.sensor!r}; use another --work folder")
+    print(f"[2/6] training frames ({a.sensor} depth): {have} cached, {a.frames} wanted")
     if have < a.frames:
         from export.samples import render_cache
 
-        render_cache(work, a.frames - have, seed=a.render_seed, start=have, poses=a.poses)
+        render_cache(work, a.frames - have, seed=a.render_seed, start=have, poses=a.poses, sensor=a.sensor)
 
     from export.train import network_plan, train_all
 

@@ -61,7 +61,7 @@ def resting_rotation(rng: np.random.Generator, rests: np.ndarray, probs: np.ndar
 
 
 def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.ndarray, start: int = 0,
-                         clutter: bool = True, **prior):
+                         clutter: bool = True, noise=None, **prior):
     """export.sim's training scenes with the object's orientation from resting_rotation."""
     from export.sim.training import SceneConfig, TrainingScene
 
@@ -73,7 +73,8 @@ def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.
             R = resting_rotation(np.random.default_rng([seed, 77, int(rng.integers(2**62))]), rests, probs, **prior)
             return R, c - R @ self.obj.bbox_center, c
 
-    scene = _Resting(obj, width, height, K, seed, SceneConfig(clutter=clutter))
+    scene = _Resting(obj, width, height, K, seed, SceneConfig(clutter=clutter),
+                     **({} if noise is None else {"noise": noise}))
     try:
         for i in range(start, start + n):
             yield scene.sample(i)
@@ -83,22 +84,27 @@ def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.
 
 def render_cache(work: str | Path, count: int, seed: int = 0, width: int = 640, height: int = 480,
                  resize_width: int = 320, resize_height: int = 240, clutter: bool = True, start: int = 0,
-                 progress: bool = True, poses: str = "uniform", **sim_options) -> dict:
-    """Render count training frames of WORK's object into WORK/cache; returns cache.json's content."""
+                 progress: bool = True, poses: str = "uniform", sensor: str = "oak-d", **sim_options) -> dict:
+    """Render count training frames of WORK's object into WORK/cache; returns cache.json's content.
+
+    sensor: the depth model the frames go through (export.sim.depth_noise.SENSOR_NOISE: oak-d, kinect).
+    """
     from export.sim.camera import default_K
+    from export.sim.depth_noise import sensor_noise
     from export.sim.training import iter_training_samples
     from export.workdir import load_object_mesh, read_object
 
     work = Path(work)
     obj = load_object_mesh(read_object(work))
     K = default_K(width, height)
+    noise = sensor_noise(sensor)
     if poses == "resting":
-        samples = iter_resting_samples(obj, count, seed, width, height, K, start=start, clutter=clutter)
+        samples = iter_resting_samples(obj, count, seed, width, height, K, start=start, clutter=clutter, noise=noise)
     else:
         samples = iter_training_samples(obj, count, seed=seed, width=width, height=height, K=K, clutter=clutter,
-                                        start=start, progress=False, **sim_options)
+                                        start=start, progress=False, noise=noise, **sim_options)
     meta = {"seed": seed, "poses": poses, "render_width": width, "render_height": height, "clutter": clutter,
-            "sim_options": {k: repr(v) for k, v in sim_options.items()}}
+            "sensor": sensor, "sim_options": {k: repr(v) for k, v in sim_options.items()}}
     return write_cache(samples, work / "cache", resize_width, resize_height, count, meta=meta, progress=progress,
                        part=start)
 
@@ -113,7 +119,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--poses", choices=("uniform", "resting"), default="uniform",
                    help="object orientations: uniform over SO(3), or resting on a table seen from above "
                         "(stable poses of the mesh, camera elevation 10-85 deg; 20%% uniform)")
+    p.add_argument("--sensor", choices=("oak-d", "kinect"), default="oak-d",
+                   help="depth model of the frames: OAK-D stereo or Kinect-class structured light")
     a = p.parse_args(argv)
-    info = render_cache(a.work, a.count, a.seed, clutter=not a.no_clutter, start=a.start, poses=a.poses)
+    info = render_cache(a.work, a.count, a.seed, clutter=not a.no_clutter, start=a.start, poses=a.poses,
+                        sensor=a.sensor)
     print(json.dumps(info))
     return 0

@@ -55,11 +55,17 @@ def resize_sample(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.
     nearest to its centre), so every low-res pixel keeps a real 3D point and
     training sees the same samples as the edge; K scaled to match.
     """
-    from edge.infer import output_to_frame_pixels
-
     h, w = depth_m.shape
     rgb2 = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
-    rows, cols = output_to_frame_pixels((height, width), (h, w))
-    depth2 = np.ascontiguousarray(depth_m.astype(np.float32)[rows][:, cols])
-    mask2 = np.ascontiguousarray(np.asarray(mask, bool)[rows][:, cols])
+    depth2 = sample_like_edge(np.asarray(depth_m, np.float32), (height, width))
+    mask2 = sample_like_edge(np.asarray(mask, bool), (height, width))
     return rgb2, depth2, mask2, scale_intrinsics(K, width / w, height / h)
+
+
+def sample_like_edge(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The frame pixel the edge samples for each pixel of a (height, width) grid
+    (edge.infer.output_to_frame_pixels): (H,W,...) -> (height,width,...)."""
+    from edge.infer import output_to_frame_pixels
+
+    rows, cols = output_to_frame_pixels(size, image.shape[:2])
+    return np.ascontiguousarray(image[rows][:, cols])

@@ -93,6 +93,8 @@ def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0
     """Camera-like variation: gain, offset, gamma, white balance, slight blur, sensor noise.
 
     strength scales every term (0 = identity). (H,W,3) uint8 -> (H,W,3) uint8.
+    The recorded sim_inputs scenes are made with this one (their bytes are fixed);
+    training frames go through camera_effects, which follows the physical order.
     """
     if strength <= 0:
         return rgb
@@ -108,3 +110,59 @@ def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0
     if sensor_noise:
         img = img + rng.standard_normal(img.shape, dtype=np.float32) * sigma
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] -> linear light (IEC 61966-2-1)."""
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """Linear light in [0, 1] -> sRGB-encoded values."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def camera_effects(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
+    """A camera's image formation, in physical order, on a rendered frame (H,W,3) uint8 RGB -> uint8 RGB.
+
+    The render is taken as scene radiance (sRGB-encoded); then, with every range scaled by strength
+    (0 = identity):
+      1. exposure      linear radiance x 2^EV, EV in [-1.0, 0.7]
+      2. white balance per-channel gains of an imperfectly corrected illuminant (+-10%)
+      3. optics        Gaussian blur (defocus, sigma 0.3-1.2 px) in 40% of frames, a short
+                       motion-blur line (3-7 px, any direction) in 15%
+      4. sensor        photo-electrons e = x full_well (full well 1500-12000 e-): shot noise
+                       N(e, e), read noise N(0, 2-8 e-), clipped at the full well (saturation)
+      5. ISP           back to sRGB with a tone-curve gamma 0.85-1.15, 8-bit quantisation
+      6. compression   JPEG at quality 60-95 in half of the frames (MJPEG / encoded streams)
+    """
+    if strength <= 0:
+        return rgb
+    s = float(strength)
+    x = srgb_to_linear(np.asarray(rgb, np.float32) / 255.0)
+    x *= np.float32(2.0 ** (rng.uniform(-1.0, 0.7) * s))
+    x *= (1.0 + rng.uniform(-0.1, 0.1, 3) * s).astype(np.float32)
+    if rng.random() < 0.4 * s:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.2)))
+    if rng.random() < 0.15 * s:
+        n = int(rng.integers(3, 8))
+        k = np.zeros((n, n), np.float32)
+        a = rng.uniform(0, np.pi)
+        c = (n - 1) / 2
+        cv2.line(k, (int(round(c - c * np.cos(a))), int(round(c - c * np.sin(a)))),
+                 (int(round(c + c * np.cos(a))), int(round(c + c * np.sin(a)))), 1.0, 1)
+        x = cv2.filter2D(x, -1, k / k.sum())
+    full_well = float(np.exp(rng.uniform(np.log(1500.0), np.log(12000.0))))
+    e = np.clip(x, 0.0, None) * np.float32(full_well)
+    read = float(rng.uniform(2.0, 8.0))
+    e = e + rng.standard_normal(e.shape, dtype=np.float32) * np.sqrt(e + np.float32(read * read)) * np.float32(s)
+    x = np.clip(e / np.float32(full_well), 0.0, 1.0)
+    gamma = np.float32(np.exp(rng.uniform(np.log(0.85), np.log(1.15)) * s))
+    out = np.clip(linear_to_srgb(x) ** gamma * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if rng.random() < 0.5 * s:
+        q = int(rng.integers(60, 96))
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, q])
+        if ok:
+            out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return out

@@ -1,4 +1,6 @@
-"""OAK-D-like stereo depth noise, applied in the disparity domain.
+"""Depth-sensor models: OAK-D-like active stereo and Kinect-class structured light.
+
+The stereo model (StereoNoise, apply_stereo_noise) works in the disparity domain.
 
 A rectified stereo pair with baseline B and focal f (pixels) measures the
 disparity d = f B / Z. The matcher's error is roughly constant in disparity,
@@ -15,13 +17,30 @@ Steps (all parameters in `StereoNoise`):
   7. Z = f B / d, rounded to depth_step_m (OAK-D gives uint16 mm)
 With the defaults at 640 px width: step of the 1/8 px quantisation 0.9 mm at
 0.5 m, 3.8 mm at 1 m; nearest valid depth 0.348 m.
+
+The structured-light model (StructuredLightNoise, apply_structured_light_noise),
+Kinect v1 class: an IR projector beside the IR camera (baseline B, focal f).
+  1. axial noise sigma_z = a + b (Z - 0.4)^2 (Nguyen, Izadi, Lovell 2012), as edge.sensors
+  2. disparity quantised to 1/8 px, so the depth step grows as Z^2 / (8 f B)
+     (2.9 mm at 1 m, 11.5 mm at 2 m with f = 580 px, B = 75 mm)
+  3. invalid outside [min_range, max_range]
+  4. projector shadows (the camera sees surface the projector does not light) and
+     holes at depth discontinuities (the correlation window straddles two depths)
+  5. holes where too little of the pattern comes back: dark surfaces (the rendered
+     colour's luminance stands in for the IR albedo, falling off as 1/Z^2), grazing
+     surfaces (the normal nearly perpendicular to the ray) and specular highlights
+  6. random dropouts, rounded to whole mm as the sensor reports
+Sensors by name (SENSOR_NOISE): "oak-d" the stereo model, "kinect" structured light.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Union
 
 import cv2
 import numpy as np
+
+from edge.sensors import KINECT_AXIAL_A_M, KINECT_AXIAL_B_PER_M
 
 
 @dataclass(frozen=True)
@@ -149,3 +168,113 @@ def to_uint16_mm(depth_m: np.ndarray, depth_scale: float = 1.0) -> np.ndarray:
     """Depth (m) -> uint16 raw with raw * depth_scale = mm (BOP); clipped to 65535, 0 stays 0."""
     raw = np.round(np.asarray(depth_m, dtype=np.float64) * 1000.0 / depth_scale)
     return np.clip(raw, 0, 65535).astype(np.uint16)
+
+
+@dataclass(frozen=True)
+class StructuredLightNoise:
+    """Parameters of the structured-light model (lengths in m, disparities in px at camera_width)."""
+
+    baseline_m: float = 0.075          # projector to IR camera
+    focal_px: float = 580.0            # IR camera at 640x480
+    camera_width: int = 640
+    subpixel_levels: int = 8           # disparity reported in 1/8 px
+    axial_a_m: float = KINECT_AXIAL_A_M  # sigma_z = a + b (Z - 0.4)^2, the edge's kinect model
+    axial_b_per_m: float = KINECT_AXIAL_B_PER_M
+    min_range_m: float = 0.4
+    max_range_m: float = 4.0
+    shadow: bool = True
+    shadow_side: int = 1               # +1: projector at +x of the camera
+    edge_band_px: int = 2
+    edge_rel_jump: float = 0.03
+    edge_drop_prob: float = 0.6
+    dark_luminance: float = 0.06       # linear luminance x (1 m / Z)^2 below this: no return
+    grazing_cos: float = 0.2           # |n . ray| below this: the pattern is smeared away
+    specular_luminance: float = 0.97   # saturated highlights wash the pattern out
+    hole_prob: float = 0.9             # chance that a dark / grazing / specular pixel is a hole
+    dropout_prob: float = 0.002
+    depth_step_m: float = 0.001
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def focal_at(self, width: int) -> float:
+        return self.focal_px * width / self.camera_width
+
+    def sigma_z(self, z: np.ndarray | float, width: int = 640) -> np.ndarray | float:
+        """Axial depth std (m) at depth z (m)."""
+        return self.axial_a_m + self.axial_b_per_m * (np.asarray(z) - 0.4) ** 2
+
+
+SensorNoise = Union[StereoNoise, StructuredLightNoise]
+SENSOR_NOISE: dict[str, SensorNoise] = {"oak-d": StereoNoise(), "kinect": StructuredLightNoise()}
+
+
+def sensor_noise(name: str) -> SensorNoise:
+    """The depth model of a sensor by name (oak-d, kinect); ValueError naming the choices."""
+    if name not in SENSOR_NOISE:
+        raise ValueError(f"sensor must be one of {', '.join(SENSOR_NOISE)}, got {name!r}")
+    return SENSOR_NOISE[name]
+
+
+def _linear_luminance(rgb: np.ndarray) -> np.ndarray:
+    """(H,W,3) uint8 sRGB -> (H,W) linear luminance in [0, 1] (Rec. 709 weights)."""
+    x = np.asarray(rgb, np.float32) / 255.0
+    lin = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    return lin @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def apply_structured_light_noise(depth: np.ndarray, rng: np.random.Generator,
+                                 params: StructuredLightNoise = StructuredLightNoise(), fx: float | None = None,
+                                 rgb: np.ndarray | None = None, K: np.ndarray | None = None) -> np.ndarray:
+    """Noise-free depth (H,W) float32 m -> Kinect-class depth (H,W) float32 m, 0 = invalid.
+
+    fx: colour focal (px) for the shadow geometry (default the IR focal). rgb (H,W,3) uint8,
+    the rendered colour: dark and specular holes (skipped without it). K (3,3): grazing
+    holes from the clean depth's normals (skipped without it).
+    """
+    from edge.geometry import depth_normals
+
+    z = np.asarray(depth, dtype=np.float64)
+    h, w = z.shape
+    f = params.focal_at(w)
+    B = params.baseline_m
+    valid = (z >= params.min_range_m) & (z <= params.max_range_m)
+    noisy_z = z + rng.normal(0.0, 1.0, size=z.shape) * params.sigma_z(z)
+    d = disparity(np.where(valid, noisy_z, 0), f, B)
+    if params.subpixel_levels > 0:
+        d = np.round(d * params.subpixel_levels) / params.subpixel_levels
+    valid &= d > 0
+    if params.shadow:
+        valid &= ~occlusion_shadow(disparity(z, f if fx is None else fx, B), params.shadow_side)
+    if params.edge_drop_prob > 0:
+        band = discontinuities(z, params.edge_rel_jump)
+        if params.edge_band_px > 1:
+            k = 2 * (params.edge_band_px - 1) + 1
+            band = cv2.dilate(band.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        valid &= ~(band & (rng.random(z.shape) < params.edge_drop_prob))
+    weak = np.zeros(z.shape, bool)
+    if rgb is not None:
+        lum = _linear_luminance(rgb)
+        weak |= (lum / np.maximum(z, 1e-3) ** 2 < params.dark_luminance) | (lum > params.specular_luminance)
+    if K is not None:
+        n = depth_normals(z.astype(np.float32), K, max_jump=0.5)  # grazing surfaces jump from pixel to pixel
+        ray = np.stack(np.meshgrid((np.arange(w) - K[0, 2]) / K[0, 0], (np.arange(h) - K[1, 2]) / K[1, 1]), -1)
+        ray = np.concatenate([ray, np.ones((h, w, 1))], -1)
+        cos = np.abs((n * ray).sum(-1)) / np.linalg.norm(ray, axis=-1)
+        weak |= (np.abs(n).sum(-1) > 0) & (cos < params.grazing_cos)
+    valid &= ~(weak & (rng.random(z.shape) < params.hole_prob))
+    if params.dropout_prob > 0:
+        valid &= rng.random(z.shape) >= params.dropout_prob
+    out = np.zeros_like(z)
+    out[valid] = f * B / d[valid]
+    if params.depth_step_m > 0:
+        out = np.round(out / params.depth_step_m) * params.depth_step_m
+    return out.astype(np.float32)
+
+
+def apply_sensor_noise(depth: np.ndarray, rng: np.random.Generator, params: SensorNoise, fx: float | None = None,
+                       rgb: np.ndarray | None = None, K: np.ndarray | None = None) -> np.ndarray:
+    """Noise-free depth -> the named model's depth (dispatch on the parameter type)."""
+    if isinstance(params, StructuredLightNoise):
+        return apply_structured_light_noise(depth, rng, params, fx=fx, rgb=rgb, K=K)
+    return apply_stereo_noise(depth, rng, params, fx=fx)

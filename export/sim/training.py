@@ -11,7 +11,8 @@ in the image with the object inside the frame; a textured backdrop plane at a
 random tilt behind it (or a procedural image background with no depth);
 YCB / pybullet_data distractors in random colours/textures, some of them
 between the camera and the object so that it is partly occluded (visible
-fraction >= min_visib); random light and camera photometrics. Sample i
+fraction >= min_visib); random light; the sensor's depth model
+(export.sim.depth_noise) and the camera's image formation (appearance.camera_effects). Sample i
 depends only on (seed, i) and the arguments, never on n or start, so shards
 (start, n) and caches agree.
 
@@ -34,13 +35,13 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from .appearance import photometric, random_light, texture_pool
+from .appearance import camera_effects, random_light, texture_pool
 from .camera import default_K
-from .depth_noise import StereoNoise, apply_stereo_noise
+from .depth_noise import SensorNoise, StereoNoise, apply_sensor_noise
 from .objects import MeshObject, distractor_catalogue, load_distractor, render_mesh
 from .render import Renderer
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 _PARK = np.array([0.0, 0.0, -100.0])  # behind the camera: never rendered
 
 
@@ -49,7 +50,7 @@ class Sample:
     """One rendered training sample; camera frame = OpenCV, pose model-to-camera.
 
     rgb (H,W,3) uint8 RGB; depth (H,W) float32 m noise-free (0 = nothing);
-    depth_noisy (H,W) float32 m through the stereo model (0 = invalid);
+    depth_noisy (H,W) float32 m through the sensor's depth model (0 = invalid);
     mask_visib / mask (H,W) bool visible / full silhouette; R (3,3), t (3,) m; K (3,3).
     """
 
@@ -139,7 +140,7 @@ class TrainingScene:
     """Renderer state shared by the samples of one stream (textures, distractor meshes, bodies)."""
 
     def __init__(self, obj: MeshObject, width: int, height: int, K: np.ndarray, seed: int,
-                 config: SceneConfig = SceneConfig(), noise: StereoNoise = StereoNoise()):
+                 config: SceneConfig = SceneConfig(), noise: SensorNoise = StereoNoise()):
         self.obj, self.W, self.H = obj, int(width), int(height)
         self.K = np.asarray(K, dtype=np.float64)
         self.seed, self.cfg, self.noise = int(seed), config, noise
@@ -279,8 +280,9 @@ class TrainingScene:
             self.scene.remove(b)
             self._live.remove(b)
         rgb = np.where((res.seg < 0)[..., None], bg, res.rgb)
-        rgb = photometric(rgb, np.random.default_rng(photo_seed), self.cfg.photometric_strength)
-        noisy = apply_stereo_noise(res.depth, np.random.default_rng(noise_seed), self.noise, fx=self.K[0, 0])
+        noisy = apply_sensor_noise(res.depth, np.random.default_rng(noise_seed), self.noise, fx=self.K[0, 0],
+                                   rgb=rgb, K=self.K)
+        rgb = camera_effects(rgb, np.random.default_rng(photo_seed), self.cfg.photometric_strength)
         return Sample(int(index), rgb, res.depth, noisy, vis, mask, R, t, self.K.copy(), self.obj.obj_id)
 
 
@@ -291,17 +293,17 @@ def random_rotation_z(rng: np.random.Generator) -> np.ndarray:
 
 
 def cache_key(obj: MeshObject, seed: int, width: int, height: int, K: np.ndarray,
-              config: SceneConfig, noise: StereoNoise) -> str:
+              config: SceneConfig, noise: SensorNoise) -> str:
     """Folder name for cached samples: everything that changes a sample is hashed."""
     blob = json.dumps({"v": CACHE_VERSION, "obj": obj.key, "seed": seed, "w": width, "h": height,
                        "K": np.round(np.asarray(K, float), 9).tolist(), "cfg": asdict(config),
-                       "noise": noise.to_dict()}, sort_keys=True, default=str)
+                       "noise": noise.to_dict(), "sensor": type(noise).__name__}, sort_keys=True, default=str)
     return f"{obj.name}-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
 
 
 def iter_training_samples(obj: MeshObject, n: int, seed: int, width: int = 640, height: int = 480,
                           K: np.ndarray | None = None, clutter: bool = True, start: int = 0,
-                          distance: tuple[float, float] = (0.35, 1.2), noise: StereoNoise = StereoNoise(),
+                          distance: tuple[float, float] = (0.35, 1.2), noise: SensorNoise = StereoNoise(),
                           config: SceneConfig | None = None, cache_dir: str | os.PathLike | None = None,
                           progress: bool = True) -> Iterator[Sample]:
     """Yield samples start .. start+n-1 of the stream (obj, seed, ...); see the module docstring.

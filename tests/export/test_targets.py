@@ -109,3 +109,33 @@ def test_training_frames_sample_depth_where_the_edge_does():
     rows, cols = output_to_frame_pixels((240, 320), (480, 640))
     np.testing.assert_array_equal(d2, depth[rows][:, cols])  # the estimator's depth_m[rows][:, cols]
     np.testing.assert_array_equal(m2, mask[rows][:, cols])
+
+
+def test_the_cache_keeps_the_sensor_depth_and_the_normals_come_from_it(tmp_path):
+    from types import SimpleNamespace
+
+    from edge.geometry import depth_normals
+    from export.dataset import DEPTH_UNIT, write_cache
+
+    K = np.array([[120.0, 0, 63.5], [0, 120.0, 47.5], [0, 0, 1]])
+    clean = np.full((96, 128), 0.6, np.float32)
+    rng = np.random.default_rng(0)
+    noisy = clean + rng.normal(0, 0.004, clean.shape).astype(np.float32)
+    noisy[:10] = 0  # a hole the sensor left
+    s = SimpleNamespace(rgb=np.full((96, 128, 3), 90, np.uint8), depth=clean, depth_noisy=noisy,
+                        mask_visib=np.ones((96, 128), bool), R=np.eye(3), t=np.array([0, 0, 0.6]), K=K)
+    write_cache([s], tmp_path / "c", 64, 48, 1, progress=False)
+    cache = load_cache(tmp_path / "c")
+    assert cache.depth_sensor is not None and cache.depth_sensor.shape == cache.depth.shape
+    np.testing.assert_allclose(cache.depth_m(0), 0.6, atol=DEPTH_UNIT)  # targets stay noise-free
+    assert (cache.depth_sensor[0, :5] == 0).all() and cache.depth_sensor[0, 10:].std() > 0
+    expect = depth_normals(cache.depth_sensor[0].astype(np.float32) * np.float32(DEPTH_UNIT), cache.K[0])
+    np.testing.assert_allclose(cache.normals(0), expect, atol=1e-6)
+    assert not np.allclose(cache.normals(0)[10:], [0, 0, -1], atol=0.05)  # noisy, not the clean plane's
+    # caches written before the sensor depth: normals from the clean depth, as then
+    with np.load(next((tmp_path / "c").glob("shard_*.npz"))) as z:
+        np.savez(tmp_path / "old.npz", **{k: z[k] for k in z.files if k != "depth_sensor"})
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old.npz").rename(tmp_path / "old" / "shard_000000_0000.npz")
+    old = load_cache(tmp_path / "old")
+    assert old.depth_sensor is None and np.allclose(old.normals(0)[2:-2, 2:-2], [0, 0, -1], atol=1e-4)

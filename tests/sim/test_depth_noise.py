@@ -101,3 +101,73 @@ def test_no_noise_is_identity_and_uint16():
     np.testing.assert_array_equal(apply_stereo_noise(z, np.random.default_rng(0), NO_NOISE), z)
     np.testing.assert_array_equal(to_uint16_mm(z), [[0, 300, 1234, 65535]])
     np.testing.assert_array_equal(to_uint16_mm(z, 0.1), [[0, 3000, 12340, 65535]])
+
+
+# -- structured light (Kinect class) ----------------------------------------------------------
+from export.sim.depth_noise import (SENSOR_NOISE, StructuredLightNoise, apply_sensor_noise,  # noqa: E402
+                                    apply_structured_light_noise, sensor_noise)
+from edge.sensors import depth_sigma  # noqa: E402
+
+SL_QUIET = StructuredLightNoise(shadow=False, edge_drop_prob=0.0, dropout_prob=0.0, depth_step_m=0.0)
+
+
+def test_structured_light_axial_noise_is_the_edge_kinect_model():
+    for z in (0.6, 1.0, 2.0):
+        depth = np.full((100, 640), z, np.float32)
+        out = apply_structured_light_noise(depth, np.random.default_rng(0), SL_QUIET)
+        p = SL_QUIET
+        step = z * z / (p.subpixel_levels * p.focal_at(640) * p.baseline_m)
+        pred = np.sqrt(depth_sigma("kinect", z) ** 2 + step ** 2 / 12)
+        assert float((out[out > 0] - z).std()) == pytest.approx(pred, rel=0.12)
+
+
+def test_structured_light_quantisation_grows_with_distance():
+    p = StructuredLightNoise(axial_a_m=0.0, axial_b_per_m=0.0, shadow=False, edge_drop_prob=0.0, dropout_prob=0.0,
+                             depth_step_m=0.0)
+    steps = []
+    for z in (1.0, 2.0):
+        ramp = np.linspace(z, z + 0.05, 640, dtype=np.float32)[None, :].repeat(4, 0)
+        levels = np.unique(np.round(apply_structured_light_noise(ramp, np.random.default_rng(0), p), 6))
+        steps.append(float(np.median(np.diff(levels))))
+    # step = Z^2 / (8 f B): 2.9 mm at 1 m, four times that at 2 m
+    assert steps[0] == pytest.approx(1.0 / (8 * 580 * 0.075), rel=0.1)
+    assert steps[1] / steps[0] == pytest.approx(4.0, rel=0.15)
+
+
+def test_structured_light_range_and_dark_specular_grazing_holes():
+    z = np.full((60, 80), 1.0, np.float32)
+    z[:, :10] = 0.3   # closer than the minimum range
+    z[:, 70:] = 4.5   # beyond the maximum
+    rgb = np.full((60, 80, 3), 128, np.uint8)
+    rgb[:20, 20:40] = 5     # dark surface
+    rgb[40:, 20:40] = 255   # specular highlight
+    p = StructuredLightNoise(shadow=False, edge_drop_prob=0.0, dropout_prob=0.0, hole_prob=1.0)
+    out = apply_structured_light_noise(z, np.random.default_rng(1), p, rgb=rgb)
+    assert (out[:, :10] == 0).all() and (out[:, 70:] == 0).all()
+    assert (out[:20, 20:40] == 0).all() and (out[40:, 20:40] == 0).all()
+    assert (out[20:40, 45:65] > 0).all()  # mid-grey, in range, facing the camera: measured
+    # a plane seen at 85 degrees: grazing, no pattern comes back
+    K = np.array([[80.0, 0, 40], [0, 80.0, 30], [0, 0, 1]])
+    u = (np.arange(80) - 40) / 80.0
+    tilt = np.tan(np.radians(85))
+    plane = (1.0 / (1.0 - tilt * u))[None, :].repeat(60, 0).astype(np.float32)  # z = 1 + tilt x
+    plane[plane <= 0] = 0
+    plane[plane > 3.5] = 0
+    grazing = apply_structured_light_noise(plane, np.random.default_rng(2), p, K=K)
+    n = np.array([-tilt, 0.0, 1.0]) / np.hypot(tilt, 1.0)
+    cos = np.abs(n[0] * u + n[2]) / np.sqrt(u * u + 1)  # |n . ray| per column
+    in_range = (plane[30] >= 0.4) & (plane[30] <= 3.5)
+    cols = np.flatnonzero(in_range & (cos < 0.15))[1:-1]
+    assert len(cols) >= 5 and (grazing[2:-2, cols] == 0).all()
+
+
+def test_sensor_noise_by_name_and_dispatch():
+    assert set(SENSOR_NOISE) == {"oak-d", "kinect"}
+    assert isinstance(sensor_noise("kinect"), StructuredLightNoise)
+    with pytest.raises(ValueError, match="oak-d, kinect"):
+        sensor_noise("realsense")
+    z = np.full((30, 40), 0.8, np.float32)
+    a = apply_sensor_noise(z, np.random.default_rng(3), sensor_noise("oak-d"))
+    np.testing.assert_array_equal(a, apply_stereo_noise(z, np.random.default_rng(3), StereoNoise()))
+    b = apply_sensor_noise(z, np.random.default_rng(3), sensor_noise("kinect"))
+    np.testing.assert_array_equal(b, apply_structured_light_noise(z, np.random.default_rng(3)))
