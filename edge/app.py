@@ -194,7 +194,8 @@ def run_main(argv: list[str]) -> int:
         log.info("%s", b.summary())
     cfg = EstimatorConfig(threads=st["estimator.threads"], icp=st["estimator.icp"],
                           radial_fit=st["estimator.radial_fit"], zoom=st["estimator.zoom"],
-                          min_confidence=st["estimator.min_confidence"], max_points=st["estimator.max_points"],
+                          min_confidence=None if st["estimator.min_confidence"] == "bundle"
+                          else st["estimator.min_confidence"], max_points=st["estimator.max_points"],
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
                           candidates=st["estimator.candidates"])
     try:

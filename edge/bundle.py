@@ -123,6 +123,9 @@ class Bundle:
     networks: list[NetworkSpec]
     model_points: np.ndarray = field(repr=False)  # (M,3) float32, metres
     zoom: ZoomSpec | None = None
+    # manifest confidence.min_confidence: the ok threshold chosen on held-out frames
+    # (export.confidence); None when the bundle has none (the estimator's default applies)
+    min_confidence: float | None = None
 
     def summary(self) -> str:
         nets = ", ".join(f"{n.file.name}[{n.precision}] kp{list(n.keypoints)}" for n in self.networks)
@@ -132,6 +135,7 @@ class Bundle:
                 f"{'' if self.input.channels == 'rgb' else ' ' + self.input.channels} "
                 f"(resize {self.input.resize_width}x{self.input.resize_height}), "
                 f"radius unit {self.radius_scale} m, seg threshold {self.seg_threshold}, "
+                f"{'' if self.min_confidence is None else f'ok threshold {self.min_confidence:.3f}, '}"
                 f"{len(self.model_points)} model points, networks: {nets}")
 
 
@@ -441,6 +445,15 @@ def _parse_seg_threshold(m: dict) -> float:
     return thr
 
 
+def _parse_confidence(d: Any) -> float:
+    if not isinstance(d, dict):
+        raise _bad("confidence", f"must be an object {{min_confidence, ...}}, got {_show(d)}")
+    thr = _get(d, "min_confidence", float, "confidence.")
+    if not 0.0 <= thr <= 1.0:
+        raise _bad("confidence.min_confidence", f"must be in [0, 1], got {thr}")
+    return thr
+
+
 def _parse_network(n: Any, i: int, root: Path, real_root: Path) -> NetworkSpec:
     where = f"networks[{i}]."
     if not isinstance(n, dict):
@@ -531,10 +544,12 @@ def _load(root: Path, check_onnx: bool) -> Bundle:
     seg_thr = _parse_seg_threshold(m)
     inp = _parse_input(_get(m, "input", dict, ""))
     zoom = _parse_zoom(m["zoom"]) if m.get("zoom") is not None else None
+    min_conf = _parse_confidence(m["confidence"]) if m.get("confidence") is not None else None
     networks = _parse_networks(m, root, real_root)
     pts = _parse_model_points(_get(m, "model_points", dict, ""), diameter, real_root)
     _check_keypoints(kps, pts, diameter)
-    b = Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts, zoom)
+    b = Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts, zoom,
+               min_conf)
     if check_onnx:
         for i, net in enumerate(networks):
             _check_network(net, i, inp)

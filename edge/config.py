@@ -34,7 +34,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Setting:
-    kind: str  # "int" | "float" | "bool" | "str" | "path" | "paths"
+    kind: str  # "int" | "float" | "bool" | "str" | "path" | "paths" | "threshold" (a float or "bundle")
     default: Any
     check: Callable[[Any], str | None] | None = None  # returns what is wrong, or None
     help: str = ""
@@ -64,7 +64,9 @@ SPEC: dict[str, Setting] = {
     "serial.rate_hz": Setting("float", 0.0, _range(0, 10000), "max POSE/STATUS messages per second (0 = no cap)"),
     "serial.extrinsic": Setting("path", "", None, "camera_to_base JSON (metres); '' = poses in the camera frame"),
     "estimator.threads": Setting("int", 2, _range(1, 64), "onnxruntime intra-op threads per session"),
-    "estimator.min_confidence": Setting("float", 0.98, _range(0, 1), "below this a pose is low_confidence"),
+    "estimator.min_confidence": Setting("threshold", "bundle", lambda v: None if v == "bundle" else _range(0, 1)(v),
+                                        "below this a pose is low_confidence; \"bundle\": each bundle's threshold "
+                                        "chosen on held-out frames (0.98 for bundles without one)"),
     "estimator.zoom": Setting("bool", True, None, "the bundle's magnified second pass for small objects"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),
     "estimator.radial_fit": Setting("bool", True, None, "fit the rigid model to every vote sphere after Horn"),
@@ -100,8 +102,20 @@ def add_flags(p) -> None:
         elif s.kind == "paths":
             kw["action"] = "append"
         else:
-            kw["type"] = {"int": int, "float": float}.get(s.kind, str)
+            kw["type"] = {"int": int, "float": float, "threshold": _threshold_flag}.get(s.kind, str)
         p.add_argument(flag_name(key), **kw)
+
+
+def _threshold_flag(text: str) -> float | str:
+    """A threshold flag's text: "bundle", or a number (checked later, as the file's values are)."""
+    if text == "bundle":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1] or \"bundle\", got {text!r}") from None
 
 
 def overrides(a) -> dict[str, Any]:
@@ -127,6 +141,12 @@ def _typed(where: str, kind: str, v: Any, base: Path | None) -> Any:
     if kind == "float":
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise bad
+        return float(v)
+    if kind == "threshold":
+        if v == "bundle":
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{where} must be a float or \"bundle\", got {v!r}")
         return float(v)
     if kind in ("str", "path"):
         if not isinstance(v, str):

@@ -71,6 +71,11 @@ class PoseResult:
         return float(np.mean(self.vote_scores)) if self.vote_scores is not None else 0.0
 
 
+# for bundles without a threshold of their own: demo bundle on sim_inputs/duck, right poses
+# (ADD < 10% d) scored 0.969-1.0 (1 of 38 below 0.98), wrong ones 0.67-0.999 (8 of 10 below)
+DEFAULT_MIN_CONFIDENCE = 0.98
+
+
 @dataclass
 class EstimatorConfig:
     threads: int = 2  # onnxruntime intra-op threads per session
@@ -97,9 +102,9 @@ class EstimatorConfig:
     # (agreement x coverage); the zoom pass centres on the blob kept. 0 or 1: all pixels only.
     candidates: int = 4
     candidate_gap: float = 0.25
-    # demo bundle on sim_inputs/duck: right poses (ADD < 10% d) scored 0.969-1.0 (1 of 38 below
-    # 0.98), wrong ones 0.67-0.999 (8 of 10 below 0.98)
-    min_confidence: float = 0.98
+    # below this a pose is low_confidence; None: each bundle's own threshold (manifest
+    # confidence.min_confidence, chosen on held-out frames), DEFAULT_MIN_CONFIDENCE without one
+    min_confidence: float | None = None
     inlier_distance: float = 0.01  # metres, for the confidence
     sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005
@@ -139,6 +144,13 @@ class FrameInputError(ValueError):
     """A frame the estimator cannot use (shape, dtype, NaN, no depth)."""
 
 
+def ok_threshold(bundle: Bundle, cfg: EstimatorConfig) -> float:
+    """The min_confidence that makes a pose ok: the config's when set, else the bundle's, else the default."""
+    if cfg.min_confidence is not None:
+        return float(cfg.min_confidence)
+    return DEFAULT_MIN_CONFIDENCE if bundle.min_confidence is None else bundle.min_confidence
+
+
 def check_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_side: int | None = None) -> np.ndarray:
     """Validate one frame; returns K as float64. Raises FrameInputError with the reason."""
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -169,6 +181,7 @@ class ObjectModel:
 
     def __init__(self, bundle: Bundle, cfg: EstimatorConfig, several: bool = False):
         self.bundle = bundle
+        self.min_confidence = ok_threshold(bundle, cfg)
         self.networks = BundleNetworks(bundle, threads=cfg.threads, several=several, providers=cfg.providers)
         self.surface = icp.model_surface(bundle.model_points)
 
@@ -288,9 +301,9 @@ class Estimator:
             tm["icp"] = time.perf_counter() - t4
 
         res.R, res.t = R, t
-        if res.confidence < cfg.min_confidence:
+        if res.confidence < obj.min_confidence:
             res.status = LOW_CONFIDENCE
-            res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {cfg.min_confidence:.0%})"
+            res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {obj.min_confidence:.1%})"
         else:
             res.status = OK
         return res

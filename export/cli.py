@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "onnx": ("export.onnx_export", "main", "export trained networks to ONNX (opset 17) with parity check"),
     "quantize": ("export.quantize", "main", "static INT8 (U8S8 QDQ) quantization + accuracy gate vs fp32"),
     "bundle": ("export.bundle_writer", "main", "write the verified object bundle (manifest + ONNX + points)"),
+    "confidence": ("export.confidence", "main", "choose a bundle's ok threshold on held-out rendered frames"),
     "verify": ("export.verify", "main", "verify a bundle folder (exit 0 when sound)"),
     "new-object": ("export.new_object", "main", "mesh -> verified INT8 bundle, end to end"),
     "evaluate": ("export.evaluate", "main", "ADD accuracy of a bundle on recorded BOP scenes"),

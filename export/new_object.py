@@ -10,6 +10,8 @@ Steps (each also a subcommand, all resumable through the work folder):
   4. onnx      opset 17, parity vs torch
   5. quantize  U8S8 static QDQ + accuracy gate (fp32 kept where it fails)
   6. bundle    manifest + ONNX + model points into --out, verified
+  7. confidence the ok threshold, chosen on validation scenes rendered with
+               seeds used nowhere else (export.confidence), into the manifest
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-EXPORT_RESERVE_MIN = 2.0  # ONNX export, INT8 calibration + gate, bundle check
+EXPORT_RESERVE_MIN = 3.0  # ONNX export, INT8 calibration + gate, bundle check, validation scenes
 
 
 def main(argv: list[str]) -> int:
@@ -39,6 +41,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--sensor", choices=("oak-d", "kinect"), default="oak-d",
                    help="the depth camera the bundle is for: training depth goes through its model "
                         "(OAK-D stereo, or Kinect-class structured light), and the bundle records it")
+    p.add_argument("--validation-frames", type=int, default=24,
+                   help="frames per validation scene the ok threshold is chosen on (export.confidence)")
     p.add_argument("--keypoints", choices=("corners", "mirror-plane"), default="corners",
                    help="x2 bbox corners, or those corners moved onto the mesh's mirror plane if it has one")
     p.add_argument("--keypoint-scale", type=float, default=0.5,
@@ -52,7 +56,7 @@ def main(argv: list[str]) -> int:
     from export.sim.objects import load_mesh_object
     from export.workdir import define_object
 
-    print(f"[1/6] object {a.name!r} from {a.mesh} (scale {a.scale}) -> {work}")
+    print(f"[1/7] object {a.name!r} from {a.mesh} (scale {a.scale}) -> {work}")
     obj = define_object(work, load_mesh_object(a.mesh, scale=a.scale, name=a.name, obj_id=a.obj_id),
                         keypoints=a.keypoints, keypoint_scale=a.keypoint_scale)
     print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
@@ -64,7 +68,7 @@ def main(argv: list[str]) -> int:
     if have and info.get("sensor", "oak-d") != a.sensor:
         raise ValueError(f"{work / 'cache'}: frames rendered for sensor {info.get('sensor', 'oak-d')!r}, not "
                          f"{a.sensor!r}; use another --work folder")
-    print(f"[2/6] training frames ({a.sensor} depth): {have} cached, {a.frames} wanted")
+    print(f"[2/7] training frames ({a.sensor} depth): {have} cached, {a.frames} wanted")
     if have < a.frames:
         from export.samples import render_cache
 
@@ -76,23 +80,23 @@ def main(argv: list[str]) -> int:
     if a.minutes > 0 and not a.epochs:
         left = a.minutes - (time.time() - t0) / 60 - EXPORT_RESERVE_MIN
         cfg = replace(cfg, minutes=max(1.0, left) / len(network_plan(a.layout)))
-        print(f"[3/6] train {a.layout} {a.input} networks, {cfg.minutes:.1f} min each (budget {a.minutes:g} min, "
+        print(f"[3/7] train {a.layout} {a.input} networks, {cfg.minutes:.1f} min each (budget {a.minutes:g} min, "
               f"{(time.time() - t0) / 60:.1f} spent, {EXPORT_RESERVE_MIN:g} kept for export)")
     else:
         cfg = replace(cfg, minutes=0.0)
-        print(f"[3/6] train {a.layout} {a.input} networks, {cfg.epochs} epochs")
+        print(f"[3/7] train {a.layout} {a.input} networks, {cfg.epochs} epochs")
     for s in train_all(work, a.layout, cfg, **net):
         print(f"      {s['name']}: {s['minutes_per_epoch']} min/epoch, final {json.dumps(s['final'])}")
 
     from export.onnx_export import export_all
 
-    print("[4/6] ONNX export")
+    print("[4/7] ONNX export")
     for r in export_all(work):
         print(f"      {r['name']}: parity max abs {r['parity_max_abs']:.2e}")
 
     from export.quantize import quantize_all
 
-    print("[5/6] INT8 quantization + gate")
+    print("[5/7] INT8 quantization + gate")
     for r in quantize_all(work):
         g = r["gate"]
         print(f"      {r['name']}: {'int8' if g['passed'] else 'fp32 kept: ' + '; '.join(g['reasons'])} "
@@ -102,8 +106,16 @@ def main(argv: list[str]) -> int:
     from edge.bundle import load_bundle
     from export.bundle_writer import write_bundle
 
-    print(f"[6/6] bundle -> {a.out}")
+    print(f"[6/7] bundle -> {a.out}")
     write_bundle(work, a.out)
+
+    from export.confidence import calibrate
+
+    print("[7/7] ok threshold on validation scenes")
+    c = calibrate(a.out, work, frames=a.validation_frames)
+    print(f"      min_confidence {c['min_confidence']:.3f} ({'' if c['reached'] else 'NOT '}reaching "
+          f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['poses']} poses: "
+          f"{c['ok_at_threshold']['right']} right, {c['ok_at_threshold']['wrong']} wrong above it)")
     print(load_bundle(a.out).summary())
     print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))
     return 0

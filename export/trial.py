@@ -9,7 +9,9 @@
 2. runs `rcvpose-export new-object --mesh M --name N --out DIR/bundle` with no
    other flag (plus --scale, and --minutes / --input when given), timed as a whole;
 3. evaluates the bundle on both scenes (ADD(-S) < 10% of the diameter, as replay
-   scores) and reads the held-out radius L1 from the training summary.
+   scores; ok poses that are wrong, with the ok threshold new-object chose on its
+   own validation scenes, export.confidence) and reads the held-out radius L1 from
+   the training summary.
 Prints one JSON line per mesh and writes DIR/trial.json.
 """
 from __future__ import annotations
@@ -41,16 +43,11 @@ def draw_ycb(k: int, seed: int) -> list[Path]:
 
 
 def render_test_scenes(mesh: Path, scale: float, name: str, out: Path) -> list[Path]:
-    from export.sim.generate import camera_K, write_table_scene
+    from export.confidence import VALIDATION_SEEDS, render_scene_pair
     from export.sim.objects import load_mesh_object
-    from export.sim.scenes import TableSceneConfig
 
-    obj = load_mesh_object(mesh, scale, name, 1)
-    K = camera_K("oak", 640, 480)
-    configs = (TableSceneConfig(), TableSceneConfig(n_distractors=7, distractor_ring=(0.05, 0.14),
-                                                    visib_range=(0.3, 0.9)))
-    return [write_table_scene(out, sid, obj, 24, seed, cfg, K, 640, 480, progress=False)
-            for sid, (seed, cfg) in enumerate(zip(TEST_SEEDS, configs), start=1)]
+    assert not set(TEST_SEEDS) & set(VALIDATION_SEEDS), "test scenes must not be the threshold's frames"
+    return render_scene_pair(load_mesh_object(mesh, scale, name, 1), out, TEST_SEEDS, 24)
 
 
 def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None, extra: list[str] = ()) -> dict:
@@ -78,6 +75,7 @@ def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None
         r = evaluate_scene(root / "bundle", scene)
         out[key] = {"add_accuracy": r["add_accuracy"], "add_median_mm": r["add_median_mm"],
                     "ok_wrong": r["ok_wrong"], "statuses": r["statuses"]}
+    out["ok_threshold"] = json.loads((root / "bundle" / "manifest.json").read_text()).get("confidence")
     return out
 
 

@@ -348,3 +348,21 @@ def test_verify_command_reports_the_refusal(root, capsys):
     out = capsys.readouterr().out
     assert out == (f"INVALID: bundle {root}: manifest.json object.obj_id must be an integer in 1..65535, "
                    f"got 70000\n")
+
+
+@pytest.mark.parametrize("section, why", [({"min_confidence": 1.5}, "confidence.min_confidence must be in [0, 1]"),
+                                          ({"min_confidence": "high"}, "confidence.min_confidence"),
+                                          (0.9, "confidence must be an object")])
+def test_the_ok_threshold_must_be_sensible(root, section, why):
+    _refused(_edit(root, lambda m: m.__setitem__("confidence", section)), why, check_onnx=False)
+
+
+def test_the_bundle_threshold_applies_unless_the_config_sets_one(root):
+    from edge.estimator import DEFAULT_MIN_CONFIDENCE, EstimatorConfig, ok_threshold
+
+    assert load_bundle(root, check_onnx=False).min_confidence is None
+    assert ok_threshold(load_bundle(root, check_onnx=False), EstimatorConfig()) == DEFAULT_MIN_CONFIDENCE
+    b = load_bundle(_edit(root, lambda m: m.__setitem__("confidence", {"min_confidence": 0.93})), check_onnx=False)
+    assert b.min_confidence == 0.93 and "ok threshold 0.930" in b.summary()
+    assert ok_threshold(b, EstimatorConfig()) == 0.93
+    assert ok_threshold(b, EstimatorConfig(min_confidence=0.5)) == 0.5

@@ -45,7 +45,7 @@ def test_flags_override_the_file(tmp_path):
      "unknown key estimator.min_confidnce (did you mean estimator.min_confidence?)"),
     ('[run]\nbundles = ["a"]\n[camra]\nfps = 5\n', "unknown section [camra] (did you mean camera?)"),
     ('[run]\nbundles = ["a"]\n[estimator]\nmin_confidence = "high"\n',
-     "estimator.min_confidence must be a float, got 'high'"),
+     "estimator.min_confidence must be a float or \"bundle\", got 'high'"),
     ('[run]\nbundles = ["a"]\n[estimator]\nmin_confidence = 1.5\n',
      "estimator.min_confidence must be in [0, 1], got 1.5"),
     ('[run]\nbundles = ["a"]\n[estimator]\nicp = "false"\n', "estimator.icp must be a bool, got 'false'"),

@@ -18,11 +18,17 @@ def test_new_object_end_to_end(tmp_path, capsys):
     out = tmp_path / "bundle"
     rc = new_object.main(["--mesh", str(mesh), "--name", "box", "--obj-id", "5", "--out", str(out),
                           "--work", str(tmp_path / "work"), "--frames", "10", "--epochs", "1", "--batch", "4",
-                          "--crop", "64", "--width", "0.125", "--shared"])
+                          "--crop", "64", "--width", "0.125", "--shared", "--sensor", "kinect",
+                          "--validation-frames", "2"])
     assert rc == 0
     b = load_bundle(out)
     assert b.name == "box" and b.obj_id == 5 and abs(b.diameter - 0.0781) < 1e-3
     m = json.loads((out / "manifest.json").read_text())
     assert m["training"]["data"]["count"] == 10 and m["input"]["resize"] == {"width": 320, "height": 240}
+    assert m["training"]["data"]["sensor"] == "kinect"
+    c = m["confidence"]  # the ok threshold, chosen on 2 + 2 validation frames of seeds used nowhere else
+    assert c["chosen_on"]["frames"] == 4 and c["chosen_on"]["seeds"] == [201, 202]
+    assert b.min_confidence == c["min_confidence"] and 0.9 <= b.min_confidence <= 1.0
+    assert not (tmp_path / "work" / "validation").exists()
     assert verify.main([str(out)]) == 0
     assert "OK" in capsys.readouterr().out

@@ -1,0 +1,120 @@
+"""The ok threshold of a bundle, chosen on held-out frames (`rcvpose-export confidence`).
+
+A controller acts on `ok` poses, so the threshold is chosen for their precision.
+On validation scenes rendered with seeds that neither the training frames
+(seed 0 and up) nor the trial's test scenes (export.trial.TEST_SEEDS) use, every
+pose the estimator returns has a confidence c_i and is right or wrong (ADD(-S) <
+10% of the diameter, edge.scoring). The threshold is
+
+    tau* = max(floor, min { tau in {c_i} : #right(c >= tau) / #(c >= tau) >= precision })
+
+(precision 0.99: with fewer than 100 poses above tau, none of them may be wrong).
+When no tau reaches the precision (a wrong pose scores as high as any right
+one), tau* = 1 and the manifest says the target was not reached. The figures
+go into the manifest's `confidence` section, which the edge reads
+(edge.bundle, edge.estimator.ok_threshold).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+VALIDATION_SEEDS = (201, 202)  # unoccluded, occluded
+VALIDATION_FRAMES = 24
+PRECISION = 0.99
+FLOOR = 0.9  # a pose with fewer of its points on the model is never trusted, whatever the frames say
+
+
+def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float = PRECISION,
+                     floor: float = FLOOR) -> tuple[float, bool]:
+    """(tau*, reached) for poses with confidences (N,) and right/wrong (N,) bool (see the module docstring)."""
+    c = np.asarray(confidence, np.float64).reshape(-1)
+    r = np.asarray(right, bool).reshape(-1)
+    if c.shape != r.shape:
+        raise ValueError(f"confidence {c.shape} and right {r.shape} must have the same length")
+    if not len(c):
+        return 1.0, False
+    levels = np.unique(c)  # ascending
+    n_above = np.array([np.count_nonzero(c >= t) for t in levels])
+    right_above = np.array([np.count_nonzero(r & (c >= t)) for t in levels])
+    ok = right_above >= precision * n_above
+    if not ok.any():
+        return 1.0, False
+    return float(max(floor, levels[np.flatnonzero(ok)[0]])), True
+
+
+def render_scene_pair(obj, out: Path, seeds: tuple[int, int], frames: int) -> list[Path]:
+    """Two BOP table-top scenes of a MeshObject under out/ (000001 unoccluded, 000002 among 7
+    distractors, visib 0.3-0.9; the layout of sim_inputs/duck), from the two seeds."""
+    from export.sim.generate import camera_K, write_table_scene
+    from export.sim.scenes import TableSceneConfig
+
+    K = camera_K("oak", 640, 480)
+    configs = (TableSceneConfig(), TableSceneConfig(n_distractors=7, distractor_ring=(0.05, 0.14),
+                                                    visib_range=(0.3, 0.9)))
+    return [write_table_scene(out, sid, obj, frames, seed, cfg, K, 640, 480, progress=False)
+            for sid, (seed, cfg) in enumerate(zip(seeds, configs), start=1)]
+
+
+def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) -> list[Path]:
+    """The validation scenes of a work folder's object (VALIDATION_SEEDS)."""
+    from export.workdir import load_object_mesh, read_object
+
+    return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames)
+
+
+def pose_outcomes(bundle_dir: Path, scenes: list[Path]) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence (N,) and right (N,) of every pose the estimator returns on the scenes (edge.loop +
+    edge.scoring, as replay scores; every pose counted, whatever its status)."""
+    from edge.bundle import load_bundle
+    from edge.estimator import Estimator, EstimatorConfig
+    from edge.replay import replay
+
+    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(min_confidence=0.0))
+    ts = [t for t in replay(scenes, est, []).targets if t.confidence is not None]
+    return np.array([t.confidence for t in ts], np.float64), np.array([t.correct for t in ts], bool)
+
+
+def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION_FRAMES,
+              precision: float = PRECISION, keep_scenes: bool = False) -> dict:
+    """Render the validation scenes, choose tau*, write the manifest's confidence section; returns it."""
+    from edge.bundle import MANIFEST, load_bundle, write_manifest
+
+    bundle_dir, work = Path(bundle_dir), Path(work)
+    load_bundle(bundle_dir)  # refuse a bad bundle before rendering anything
+    folder = work / "validation"
+    if folder.exists():
+        shutil.rmtree(folder)
+    scenes = render_validation(work, folder, frames)
+    c, right = pose_outcomes(bundle_dir, scenes)
+    tau, reached = choose_threshold(c, right, precision)
+    above = c >= tau
+    section = {"min_confidence": tau, "precision_target": precision, "reached": reached, "floor": FLOOR,
+               "chosen_on": {"scenes": ["unoccluded", "occluded"], "seeds": list(VALIDATION_SEEDS),
+                             "frames": 2 * frames, "poses": int(len(c)), "right": int(right.sum())},
+               "ok_at_threshold": {"right": int((right & above).sum()), "wrong": int((~right & above).sum())}}
+    manifest = json.loads((bundle_dir / MANIFEST).read_text())
+    manifest["confidence"] = section
+    write_manifest(bundle_dir, manifest)
+    load_bundle(bundle_dir)
+    if not keep_scenes:
+        shutil.rmtree(folder)
+    return section
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="rcvpose-export confidence", description=__doc__.splitlines()[0])
+    p.add_argument("--bundle", required=True, help="bundle folder (its manifest gets the confidence section)")
+    p.add_argument("--work", required=True, help="the bundle's work folder (its object and mesh)")
+    p.add_argument("--frames", type=int, default=VALIDATION_FRAMES, help="frames per validation scene")
+    p.add_argument("--precision", type=float, default=PRECISION, help="share of ok poses that must be right")
+    p.add_argument("--keep-scenes", action="store_true", help="keep WORK/validation (BOP) for a look")
+    a = p.parse_args(argv)
+    if not 0.5 <= a.precision <= 1.0:
+        raise ValueError(f"--precision must be in [0.5, 1], got {a.precision}")
+    print(json.dumps(calibrate(a.bundle, a.work, a.frames, a.precision, a.keep_scenes)))
+    return 0
