@@ -1,13 +1,15 @@
-"""The serial pose protocol, version 2: messages, encoder, streaming decoder.
+"""The serial pose protocol, version 3: messages, encoder, streaming decoder.
 
 See PROTOCOL.md beside this file for the byte layouts. A frame on the wire is
 
     0x00 | COBS(header(8) | payload | CRC-32C(header | payload), 4 bytes LE) | 0x00
 
-with every multi-byte field little-endian. A POSE frame is exactly 65 bytes
+with every multi-byte field little-endian. A POSE frame is exactly 66 bytes
 (the longest frame). Version 2 added POSE.frame (TargetFrame: the frame t and q
-are in); this decoder speaks version 2 only and counts any other version as
-``bad_version`` (PROTOCOL.md section 6 says what a version 1 receiver does).
+are in), version 3 POSE.instance and STATUS.instance (which of several poses of
+one object in one camera frame); this decoder speaks version 3 only and counts
+any other version as ``bad_version`` (PROTOCOL.md section 6 says what version 1
+and 2 receivers do).
 Every message dataclass carries the header fields ``seq`` (u16) and
 ``timestamp_us`` (u32, the sender's microsecond clock modulo 2**32) last.
 """
@@ -24,13 +26,14 @@ import numpy as np
 from .cobs import CobsError, cobs_decode, cobs_encode
 from .crc import crc32c
 
-VERSION = 2  # header byte 0; v1 (no POSE.frame) is refused as bad_version
+VERSION = 3  # header byte 0; v1 (no POSE.frame) and v2 (no instance) are refused as bad_version
 HEADER_SIZE = 8
 CRC_SIZE = 4
-MAX_BODY = 62            # header + payload + CRC (POSE: 8 + 50 + 4)
+MAX_BODY = 63            # header + payload + CRC (POSE: 8 + 51 + 4)
 MAX_ENCODED = MAX_BODY + 1   # COBS adds one byte below 254
-MAX_FRAME = MAX_ENCODED + 2  # with both 0x00 delimiters: 65 bytes
+MAX_FRAME = MAX_ENCODED + 2  # with both 0x00 delimiters: 66 bytes
 MAX_SELECTED_OBJECTS = 24
+MAX_INSTANCE = 254  # POSE/STATUS.instance 0..254; 255 is reserved, refused by senders and receivers
 MIN_SENT_OBJ_ID = 1  # BOP object ids start at 1; the host never sends obj_id 0 (receivers accept any u16)
 # Receivers reject | |q|^2 - 1 | above this; 0.002 rounded to binary32 (0x3B03126F), as the C side has it.
 QUAT_NORM2_TOLERANCE = np.float32(2e-3)
@@ -139,6 +142,7 @@ class Pose:
     t: translation (x, y, z) in metres, float32.
     q: rotation as a unit quaternion (w, x, y, z), float32.
     frame: TargetFrame of t and q (u8): CAMERA, or BASE once camera_to_base was applied.
+    instance: which pose of obj_id in camera frame frame_seq this is (u8, 0..MAX_INSTANCE).
     x_target = R(q) x_model + t.
     """
 
@@ -151,11 +155,12 @@ class Pose:
     t: tuple[float, float, float] = (0.0, 0.0, 0.0)
     q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     frame: TargetFrame = TargetFrame.CAMERA
+    instance: int = 0
     seq: int = 0
     timestamp_us: int = 0
 
     TYPE: ClassVar[MsgType] = MsgType.POSE
-    FORMAT: ClassVar[str] = "<HBHIQI3f4fB"
+    FORMAT: ClassVar[str] = "<HBHIQI3f4fBB"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t", _floats(self.t, 3, "t"))
@@ -164,18 +169,19 @@ class Pose:
 
 @dataclass(frozen=True)
 class ObjectStatus:
-    """STATUS: an object's status without a pose (e.g. NOT_FOUND)."""
+    """STATUS: an object's status without a pose (e.g. NOT_FOUND); instance as in Pose."""
 
     obj_id: int
     status: Status = Status.NOT_FOUND
     confidence: float = 0.0
     frame_seq: int = 0
     capture_ts_us: int = 0
+    instance: int = 0
     seq: int = 0
     timestamp_us: int = 0
 
     TYPE: ClassVar[MsgType] = MsgType.STATUS
-    FORMAT: ClassVar[str] = "<HBHIQ"
+    FORMAT: ClassVar[str] = "<HBHIQB"
 
 
 @dataclass(frozen=True)
@@ -239,7 +245,7 @@ PAYLOAD_SIZES: dict[MsgType, int] = {
 
 
 def frame_size(mtype: MsgType) -> int:
-    """Wire bytes of a fixed-size message: 2 delimiters + 1 COBS byte + header + payload + CRC (POSE: 65)."""
+    """Wire bytes of a fixed-size message: 2 delimiters + 1 COBS byte + header + payload + CRC (POSE: 66)."""
     return 3 + HEADER_SIZE + PAYLOAD_SIZES[MsgType(mtype)] + CRC_SIZE
 
 
@@ -309,6 +315,7 @@ def validate(msg: Message, sender: bool = True) -> None:
             raise ValueError(f"confidence={msg.confidence} is outside [0, 1]")
         _check_uint("frame_seq", msg.frame_seq, 32)
         _check_uint("capture_ts_us", msg.capture_ts_us, 64)
+        _check_int("instance", msg.instance, 0, MAX_INSTANCE, "the instance numbers ")
     if isinstance(msg, Pose):
         _check_uint("latency_us", msg.latency_us, 32)
         if isinstance(msg.frame, bool) or int(msg.frame) not in TargetFrame._value2member_map_:
@@ -349,10 +356,11 @@ def validate(msg: Message, sender: bool = True) -> None:
 def _payload(msg: Message) -> bytes:
     if isinstance(msg, Pose):
         return struct.pack(Pose.FORMAT, msg.obj_id, int(msg.status), confidence_to_wire(msg.confidence),
-                           msg.frame_seq, msg.capture_ts_us, msg.latency_us, *msg.t, *msg.q, int(msg.frame))
+                           msg.frame_seq, msg.capture_ts_us, msg.latency_us, *msg.t, *msg.q, int(msg.frame),
+                           msg.instance)
     if isinstance(msg, ObjectStatus):
         return struct.pack(ObjectStatus.FORMAT, msg.obj_id, int(msg.status),
-                           confidence_to_wire(msg.confidence), msg.frame_seq, msg.capture_ts_us)
+                           confidence_to_wire(msg.confidence), msg.frame_seq, msg.capture_ts_us, msg.instance)
     if isinstance(msg, Heartbeat):
         return struct.pack(Heartbeat.FORMAT, int(msg.state), int(msg.error_flags), msg.rate_limit_hz,
                            msg.pose_rate_hz, msg.poses_dropped)
@@ -438,9 +446,10 @@ def decode_body(body: bytes) -> Message:
 def _build(mtype: MsgType, v: tuple, seq: int, ts: int) -> Message:
     if mtype == MsgType.POSE:
         return Pose(v[0], Status(v[1]), confidence_from_wire(v[2]), v[3], v[4], v[5], v[6:9], v[9:13],
-                    TargetFrame(v[13]), seq=seq, timestamp_us=ts)
+                    TargetFrame(v[13]), v[14], seq=seq, timestamp_us=ts)
     if mtype == MsgType.STATUS:
-        return ObjectStatus(v[0], Status(v[1]), confidence_from_wire(v[2]), v[3], v[4], seq=seq, timestamp_us=ts)
+        return ObjectStatus(v[0], Status(v[1]), confidence_from_wire(v[2]), v[3], v[4], v[5], seq=seq,
+                            timestamp_us=ts)
     if mtype == MsgType.HEARTBEAT:
         return Heartbeat(LinkState(v[0]), v[1], v[2], v[3], v[4], seq=seq, timestamp_us=ts)
     cls = MESSAGE_CLASSES[mtype]

@@ -17,7 +17,8 @@ with bursts of PONG_BURST; the other PINGs are counted (``pings_unanswered``).
 
 Every POSE carries its frame (protocol v2, POSE.frame): BASE when the
 streamer has camera_to_base (it moves the camera-frame poses it is given),
-else the pose's own frame (CAMERA from pose_from_rt).
+else the pose's own frame (CAMERA from pose_from_rt). POSE and STATUS carry
+the instance they were given (protocol v3), camera_to_base or not.
 
 Capture-to-serial latency: for every POSE/STATUS written, the host monotonic
 time just after the port took its bytes minus its ``capture_ts_us``, kept in
@@ -130,7 +131,7 @@ class PoseStreamer:
 
     Args:
         port: serial device path or pyserial URL (e.g. /dev/ttyACM0, a pty path).
-        baudrate: line rate; a POSE frame is 65 bytes, 177 frames/s at 115200 8N1.
+        baudrate: line rate; a POSE frame is 66 bytes, 174 frames/s at 115200 8N1.
         rate_hz: max POSE+STATUS messages per second (None or 0: unlimited).
             The controller may change it with SET_RATE (0 there pauses).
         heartbeat_hz: HEARTBEAT rate (0 disables heartbeats).

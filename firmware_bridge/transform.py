@@ -5,9 +5,11 @@ maps model points into the camera: x_cam = R x_model + t. With the hand-eye
 transform T_base_cam (4x4), the pose in the robot base frame is
 R_base = R_bc R, t_base = R_bc t + t_bc. A Pose says which one it is in
 (Pose.frame: TargetFrame.CAMERA from pose_from_rt, BASE after CameraToBase.apply).
+message_from_result turns an estimator result into the POSE or STATUS the link sends.
 """
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -18,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .protocol import Pose, Status, TargetFrame
+from .protocol import ObjectStatus, Pose, Status, TargetFrame
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| entry and |det R - 1| accepted
 # |t_bc| above this is not a camera on or beside a robot: most likely millimetres
@@ -100,13 +102,14 @@ def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
 
 def pose_from_rt(obj_id: int, R: np.ndarray, t: Sequence[float], status: Status = Status.OK,
                  confidence: float = 1.0, frame_seq: int = 0, capture_ts_us: int = 0,
-                 latency_us: int = 0, frame: TargetFrame = TargetFrame.CAMERA) -> Pose:
+                 latency_us: int = 0, frame: TargetFrame = TargetFrame.CAMERA, instance: int = 0) -> Pose:
     """Build a Pose from a model-to-camera R (3,3) and t (3,) metres.
 
     R is checked (orthonormal, det +1, within ROTATION_TOLERANCE) and turned
     into a unit quaternion with quat_from_matrix; raises TransformError.
     frame: the frame R, t are in (default CAMERA; a PoseStreamer with
     camera_to_base moves CAMERA poses to BASE itself).
+    instance: which pose of obj_id in this camera frame (0..254, protocol v3).
     """
     R = check_rotation(R)
     t = np.asarray(t, dtype=np.float64).reshape(-1)
@@ -114,7 +117,27 @@ def pose_from_rt(obj_id: int, R: np.ndarray, t: Sequence[float], status: Status 
         raise TransformError(f"t must be 3 finite values, got {t}")
     return Pose(obj_id=int(obj_id), status=Status(status), confidence=float(confidence),
                 frame_seq=int(frame_seq), capture_ts_us=int(capture_ts_us), latency_us=int(latency_us),
-                t=tuple(t), q=tuple(quat_from_matrix(R)), frame=TargetFrame(frame))
+                t=tuple(t), q=tuple(quat_from_matrix(R)), frame=TargetFrame(frame), instance=int(instance))
+
+
+def message_from_result(result, frame_seq: int = 0, capture_ts_us: int = 0,
+                        latency_us: int = 0) -> Pose | ObjectStatus:
+    """One estimator result (edge.estimator.PoseResult or alike) -> the POSE or STATUS to send.
+
+    result needs obj_id, status (a Status or its name in any case, "low_confidence"),
+    confidence, R, t and has_pose; a result with a pose becomes a Pose (confidence
+    clipped to [0, 1]), one without a STATUS. instance is getattr(result, "instance", 0),
+    so results from before multi-instance estimation go out as instance 0.
+    Raises TransformError / ValueError as pose_from_rt and the codec do (KeyError for an
+    unknown status name).
+    """
+    status = result.status if isinstance(result.status, Status) else Status[str(result.status).upper()]
+    instance = int(getattr(result, "instance", 0))
+    if result.has_pose:
+        return pose_from_rt(result.obj_id, result.R, result.t, status, min(max(float(result.confidence), 0.0), 1.0),
+                            frame_seq, capture_ts_us, latency_us, instance=instance)
+    return ObjectStatus(obj_id=int(result.obj_id), status=status, confidence=0.0, frame_seq=int(frame_seq),
+                        capture_ts_us=int(capture_ts_us), instance=instance)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -219,5 +242,4 @@ class CameraToBase:
         q /= np.linalg.norm(q)
         if q[0] < 0:
             q = -q
-        return Pose(pose.obj_id, pose.status, pose.confidence, pose.frame_seq, pose.capture_ts_us,
-                    pose.latency_us, tuple(t), tuple(q), TargetFrame.BASE, seq=pose.seq, timestamp_us=pose.timestamp_us)
+        return dataclasses.replace(pose, t=tuple(t), q=tuple(q), frame=TargetFrame.BASE)  # instance etc. kept

@@ -2,18 +2,20 @@
 
 messages.json  valid messages: fields (PROTOCOL.md names) and the exact frame (hex)
 rejected.json  single frames every receiver must refuse, with the counter they go to
-streams.json   byte streams (frames, garbage, damage) with the seqs and counters expected
+streams.json   byte streams (frames, garbage, damage) with the messages (fields; and
+               their seqs) and counters expected
 quat_edge.json POSE frames whose |q|^2 - 1 sits at the tolerance edge, accepted or not
                by the binary32 rule of PROTOCOL.md section 4 (where a double or
                reordered computation would decide otherwise)
-v1_messages.json  the version 1 messages.json, frozen (never rebuilt): real v1 frames,
-               which every version 2 receiver refuses as bad_version
+v1_messages.json, v2_messages.json  the version 1 and version 2 messages.json, frozen
+               (never rebuilt): real v1 / v2 frames, which every version 3 receiver
+               refuses as bad_version
 
 The JSON files are the reference; `python -m firmware_bridge.vector_set --write`
 rebuilds the first four from the definitions below (only on a deliberate protocol
-change). Each messages.json vector also records ``v1_decoder``: the counter a
-version 1 receiver puts it in (PROTOCOL.md section 6; checked against the frozen
-v1 parser in tests/firmware_bridge/v1).
+change). Each messages.json vector also records ``v1_decoder`` and ``v2_decoder``:
+the counter a version 1 / version 2 receiver puts it in (PROTOCOL.md section 6;
+checked against the frozen parsers in tests/firmware_bridge/v1 and v2).
 """
 from __future__ import annotations
 
@@ -29,9 +31,12 @@ from .crc import CRC32C_CHECK, crc32c
 
 VECTOR_DIR = Path(__file__).resolve().parent / "vectors"
 V = P.VERSION
-V1_MESSAGES = "v1_messages.json"  # frozen: protocol version 1's messages.json
-V1_MAX_ENCODED = 62  # version 1 receivers refuse a longer COBS block (bad_too_long) before its CRC
+FROZEN_MESSAGES = {1: "v1_messages.json", 2: "v2_messages.json"}  # older versions' messages.json, frozen
+# Older receivers refuse a longer COBS block (bad_too_long) before its CRC.
+OLD_MAX_ENCODED = {1: 62, 2: 63}
 V1_POSE_FORMAT = "<HBHIQI3f4f"  # version 1 POSE payload (49 bytes): no frame byte
+V2_POSE_FORMAT = "<HBHIQI3f4fB"  # version 2 POSE payload (50 bytes): no instance byte
+V2_STATUS_FORMAT = "<HBHIQ"  # version 2 STATUS payload (17 bytes): no instance byte
 
 
 def f32(x: float) -> float:
@@ -100,6 +105,12 @@ def valid_messages() -> list[tuple[str, P.Message]]:
                                        timestamp_us=1_034_000)),
         ("status_not_found", P.ObjectStatus(3, S.NOT_FOUND, c(1234), 78, 1_033_333, seq=3, timestamp_us=1_034_000)),
         ("status_error", P.ObjectStatus(65535, S.ERROR, 0.0, 0, 0, seq=4, timestamp_us=5)),
+        *instances_of_one_object(),
+        ("pose_instance_max", P.Pose(7, S.OK, c(40000), 9, 900_000, 20000, (f32(0.25), 0.0, f32(0.75)),
+                                     _quat((0.0, 0.0, 1.0), -90.0), F.CAMERA, P.MAX_INSTANCE,
+                                     seq=24, timestamp_us=920_000)),
+        ("status_instance_max", P.ObjectStatus(7, S.NOT_FOUND, 0.0, 9, 900_000, P.MAX_INSTANCE,
+                                               seq=25, timestamp_us=920_001)),
         ("heartbeat_running", P.Heartbeat(L.RUNNING, 0, 30.0, f32(29.5), 0, seq=10, timestamp_us=2_000_000)),
         ("heartbeat_degraded", P.Heartbeat(L.DEGRADED, int(P.ErrorFlag.QUEUE_OVERFLOW | P.ErrorFlag.CAMERA | 0x8000),
                                            0.0, f32(151.25), 123456, seq=11, timestamp_us=3_000_000)),
@@ -115,13 +126,36 @@ def valid_messages() -> list[tuple[str, P.Message]]:
     ]
 
 
-def _pose_payload(obj_id=5, status=0, conf=65535, t=(0.0, 0.0, 0.5), q=(1.0, 0.0, 0.0, 0.0), frame=0) -> bytes:
-    return struct.pack(P.Pose.FORMAT, obj_id, status, conf, 1, 2, 3, *t, *q, frame)
+def instances_of_one_object() -> list[tuple[str, P.Message]]:
+    """Three poses of obj_id 5 in one camera frame (instances 0, 1, 2) and a STATUS for a fourth (3, ERROR)."""
+    c = lambda q16: q16 / 65535.0  # noqa: E731
+    S, F = P.Status, P.TargetFrame
+    common = dict(frame_seq=2000, capture_ts_us=66_700_000)
+    poses = [(f"pose_obj5_instance_{i}", P.Pose(5, st, c(conf), latency_us=38000 + 500 * i,
+                                                 t=tuple(f32(v) for v in t), q=_quat(axis, angle), frame=F.BASE,
+                                                 instance=i, seq=20 + i, timestamp_us=66_740_000 + 10 * i, **common))
+             for i, (st, conf, t, axis, angle) in enumerate([
+                 (S.OK, 61000, (0.412, -0.105, 0.031), (0.0, 0.0, 1.0), 30.0),
+                 (S.OK, 59000, (0.455, 0.082, 0.031), (0.0, 0.0, 1.0), 95.0),
+                 (S.LOW_CONFIDENCE, 21000, (0.398, 0.201, 0.064), (1.0, 0.2, 0.0), 170.0)])]
+    status = ("status_obj5_instance_3", P.ObjectStatus(5, S.ERROR, 0.0, instance=3, seq=23, timestamp_us=66_740_030,
+                                                       **common))
+    return [*poses, status]
+
+
+def _pose_payload(obj_id=5, status=0, conf=65535, t=(0.0, 0.0, 0.5), q=(1.0, 0.0, 0.0, 0.0), frame=0,
+                  instance=0) -> bytes:
+    return struct.pack(P.Pose.FORMAT, obj_id, status, conf, 1, 2, 3, *t, *q, frame, instance)
 
 
 def _v1_pose_payload() -> bytes:
     """A valid version 1 POSE payload (49 bytes, no frame)."""
     return struct.pack(V1_POSE_FORMAT, 5, 0, 65535, 1, 2, 3, 0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0)
+
+
+def _v2_pose_payload(frame=0) -> bytes:
+    """A valid version 2 POSE payload (50 bytes, no instance)."""
+    return struct.pack(V2_POSE_FORMAT, 5, 0, 65535, 1, 2, 3, 0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, frame)
 
 
 def rejected_frames() -> list[tuple[str, bytes, str]]:
@@ -139,11 +173,18 @@ def rejected_frames() -> list[tuple[str, bytes, str]]:
         ("crc_off_by_one_bit", _raw_frame(V, 0x10, 1, 2, struct.pack("<I", 7), crc_ok=False), "bad_crc"),
         ("version_1_pose", _raw_frame(1, 0x02, 1, 2, _v1_pose_payload()), "bad_version"),
         ("version_1_ping", _raw_frame(1, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
-        ("version_1_with_v2_pose_layout", _raw_frame(1, 0x02, 1, 2, _pose_payload()), "bad_version"),
-        ("version_3", _raw_frame(3, 0x02, 1, 2, _pose_payload()), "bad_version"),
+        ("version_1_with_v2_pose_layout", _raw_frame(1, 0x02, 1, 2, _v2_pose_payload()), "bad_version"),
+        ("version_2_pose", _raw_frame(2, 0x02, 1, 2, _v2_pose_payload()), "bad_version"),
+        ("version_2_status", _raw_frame(2, 0x03, 1, 2, struct.pack(V2_STATUS_FORMAT, 5, 1, 0, 1, 2)), "bad_version"),
+        ("version_2_ping", _raw_frame(2, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
+        ("version_2_with_v3_pose_layout", _raw_frame(2, 0x02, 1, 2, _pose_payload()), "bad_version"),
+        ("version_4", _raw_frame(4, 0x02, 1, 2, _pose_payload()), "bad_version"),
         ("version_255", _raw_frame(255, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
         ("version_0", _raw_frame(0, 0x10, 1, 2, struct.pack("<I", 7)), "bad_version"),
-        ("version_2_with_v1_pose_layout", _raw_frame(V, 0x02, 1, 2, _v1_pose_payload()), "bad_length"),
+        ("version_3_with_v1_pose_layout", _raw_frame(V, 0x02, 1, 2, _v1_pose_payload()), "bad_length"),
+        ("version_3_with_v2_pose_layout", _raw_frame(V, 0x02, 1, 2, _v2_pose_payload(frame=1)), "bad_length"),
+        ("version_3_with_v2_status_layout", _raw_frame(V, 0x03, 1, 2, struct.pack(V2_STATUS_FORMAT, 5, 1, 0, 1, 2)),
+         "bad_length"),
         ("unknown_type", _raw_frame(V, 0x7F, 1, 2, b"\x01\x02"), "bad_type"),
         ("pose_short_payload", _raw_frame(V, 0x02, 1, 2, _pose_payload()[:-1]), "bad_length"),
         ("ping_long_payload", _raw_frame(V, 0x10, 1, 2, struct.pack("<IB", 7, 0)), "bad_length"),
@@ -151,7 +192,7 @@ def rejected_frames() -> list[tuple[str, bytes, str]]:
         ("select_empty_payload", _raw_frame(V, 0x12, 1, 2, b""), "bad_length"),
         ("body_11_bytes", _frame_from_body(bytes([V]) + b"\x10\x00\x00\x00\x00\x00\x00\x01\x02\x03"), "bad_too_short"),
         ("single_byte", b"\x00\x05\x00", "bad_cobs"),
-        ("64_encoded_bytes", b"\x00" + b"\xff" * 64 + b"\x00", "bad_too_long"),
+        (f"{P.MAX_ENCODED + 1}_encoded_bytes", b"\x00" + b"\xff" * (P.MAX_ENCODED + 1) + b"\x00", "bad_too_long"),
         ("truncated_pose", good[:-5] + b"\x00", "bad_cobs"),
         ("pose_nan_t", _raw_frame(V, 0x02, 1, 2, _pose_payload(t=(nan, 0.0, 0.5))), "bad_value"),
         ("pose_inf_q", _raw_frame(V, 0x02, 1, 2, _pose_payload(q=(float("inf"), 0.0, 0.0, 0.0))), "bad_value"),
@@ -160,7 +201,11 @@ def rejected_frames() -> list[tuple[str, bytes, str]]:
         ("pose_status_9", _raw_frame(V, 0x02, 1, 2, _pose_payload(status=9)), "bad_value"),
         ("pose_frame_2", _raw_frame(V, 0x02, 1, 2, _pose_payload(frame=2)), "bad_value"),
         ("pose_frame_255", _raw_frame(V, 0x02, 1, 2, _pose_payload(frame=255)), "bad_value"),
-        ("status_status_4", _raw_frame(V, 0x03, 1, 2, struct.pack(P.ObjectStatus.FORMAT, 1, 4, 0, 0, 0)), "bad_value"),
+        ("pose_instance_255", _raw_frame(V, 0x02, 1, 2, _pose_payload(instance=255)), "bad_value"),
+        ("status_status_4", _raw_frame(V, 0x03, 1, 2, struct.pack(P.ObjectStatus.FORMAT, 1, 4, 0, 0, 0, 0)),
+         "bad_value"),
+        ("status_instance_255", _raw_frame(V, 0x03, 1, 2, struct.pack(P.ObjectStatus.FORMAT, 1, 1, 0, 0, 0, 255)),
+         "bad_value"),
         ("heartbeat_state_6", _raw_frame(V, 0x01, 1, 2, struct.pack(P.Heartbeat.FORMAT, 6, 0, 1.0, 1.0, 0)), "bad_value"),
         ("heartbeat_negative_rate", _raw_frame(V, 0x01, 1, 2, struct.pack(P.Heartbeat.FORMAT, 1, 0, -1.0, 1.0, 0)), "bad_value"),
         ("set_rate_negative", _raw_frame(V, 0x11, 1, 2, struct.pack("<f", -5.0)), "bad_value"),
@@ -243,48 +288,60 @@ def quat_edge_frames() -> list[dict]:
     out, count = [], {}
     for i, (kind, q, ok) in enumerate(quat_edge_cases()):
         n = count[kind] = count.get(kind, -1) + 1
-        frame = _raw_frame(V, 0x02, i, 0, struct.pack(P.Pose.FORMAT, 7, 0, 65535, i, 0, 0, 0.0, 0.0, 0.5, *q, 0))
+        frame = _raw_frame(V, 0x02, i, 0, struct.pack(P.Pose.FORMAT, 7, 0, 65535, i, 0, 0, 0.0, 0.0, 0.5, *q, 0, 0))
         out.append({"name": f"{kind}_{n}", "q": list(q), "norm2_error_f32": norm2_error_f32(q), "accepted": ok,
                     "reason": None if ok else "bad_value", "hex": frame.hex()})
     return out
 
 
 def streams() -> list[dict]:
-    """Byte streams with the messages (by seq) and counters a receiver must report."""
-    m = [P.encode(P.Ping(i, seq=i, timestamp_us=1000 * i)) for i in range(6)]
-    pose = P.encode(P.Pose(2, seq=100, timestamp_us=5))
+    """Byte streams with the messages (fields, and by seq) and counters a receiver must report."""
+    pings = [P.Ping(i, seq=i, timestamp_us=1000 * i) for i in range(6)]
+    m = [P.encode(p) for p in pings]
+    pose_msg = P.Pose(2, seq=100, timestamp_us=5)
+    pose = P.encode(pose_msg)
     out = []
 
-    def add(name, data, seqs, **bad):
-        counters = {"frames_ok": len(seqs), "frames_bad": sum(bad.values())}
+    def add(name, data, msgs, **bad):
+        counters = {"frames_ok": len(msgs), "frames_bad": sum(bad.values())}
         counters.update({r: bad.get(r, 0) for r in P.BAD_REASONS})
-        out.append({"name": name, "hex": data.hex(), "seqs": seqs, "counters": counters})
+        out.append({"name": name, "hex": data.hex(), "seqs": [x.seq for x in msgs],
+                    "messages": [P.message_fields(P.decode(P.encode(x))) for x in msgs], "counters": counters})
 
-    add("back_to_back", b"".join(m), [0, 1, 2, 3, 4, 5])
-    add("single_delimiters", b"\x00" + b"".join(f[1:] for f in m), [0, 1, 2, 3, 4, 5])
-    add("garbage_between", m[0] + b"\x13\x37\xff\x42" + m[1] + b"\x00\x00\x00" + m[2], [0, 1, 2], bad_cobs=1)
+    add("back_to_back", b"".join(m), pings)
+    add("single_delimiters", b"\x00" + b"".join(f[1:] for f in m), pings)
+    add("garbage_between", m[0] + b"\x13\x37\xff\x42" + m[1] + b"\x00\x00\x00" + m[2], pings[:3], bad_cobs=1)
     add("leading_garbage_no_delimiter", b"\x99\x98\x97" + m[0][1:], [], bad_cobs=1)
-    add("dropped_byte", m[0] + m[1][:5] + m[1][6:] + m[2], [0, 2], bad_cobs=1)
-    add("inserted_byte", m[0] + m[1][:5] + b"\x55" + m[1][5:] + m[2], [0, 2], bad_cobs=1)
-    add("lost_delimiter_between", m[0][:-1] + m[1][1:] + m[2], [2], bad_crc=1)
-    add("long_garbage", m[3] + b"\x01" * 200 + m[4], [3, 4], bad_too_long=1)
-    add("pose_then_truncated_then_pose", pose + pose[:40] + pose, [100, 100], bad_crc=1)
+    add("dropped_byte", m[0] + m[1][:5] + m[1][6:] + m[2], [pings[0], pings[2]], bad_cobs=1)
+    add("inserted_byte", m[0] + m[1][:5] + b"\x55" + m[1][5:] + m[2], [pings[0], pings[2]], bad_cobs=1)
+    add("lost_delimiter_between", m[0][:-1] + m[1][1:] + m[2], [pings[2]], bad_crc=1)
+    add("long_garbage", m[3] + b"\x01" * 200 + m[4], [pings[3], pings[4]], bad_too_long=1)
+    add("pose_then_truncated_then_pose", pose + pose[:40] + pose, [pose_msg, pose_msg], bad_crc=1)
     add("empty_frames_only", b"\x00" * 10, [])
-    add("other_versions_between", m[0] + _raw_frame(1, 0x10, 1, 1000, struct.pack("<I", 1)) + m[2]
-        + _raw_frame(3, 0x10, 3, 3000, struct.pack("<I", 3)) + m[4], [0, 2, 4], bad_version=2)
+    other = [_raw_frame(v, 0x10, i, 1000 * i, struct.pack("<I", i)) for v, i in ((1, 1), (2, 3), (4, 5))]
+    add("other_versions_between", m[0] + other[0] + m[2] + other[1] + m[4] + other[2],
+        [pings[0], pings[2], pings[4]], bad_version=3)
+    # several poses of one object in one camera frame, told apart by instance; a version 2 POSE of the
+    # same object (no instance) and a damaged copy of instance 1 between them are refused
+    inst = [msg for _, msg in instances_of_one_object()]
+    f = [P.encode(x) for x in inst]
+    v2_pose = _raw_frame(2, 0x02, 30, 0, _v2_pose_payload())
+    damaged = f[1][:20] + bytes([f[1][20] ^ 0x10]) + f[1][21:]
+    add("instances_of_one_object", f[0] + v2_pose + f[1] + damaged + f[2] + f[3], inst, bad_version=1, bad_crc=1)
     return out
 
 
-def v1_decoder_verdict(frame: bytes) -> str:
-    """The counter a version 1 receiver puts a version 2 frame in (PROTOCOL.md section 6):
-    bad_too_long when its COBS block is longer than v1's 62 bytes (a v2 POSE: 63), checked
-    before the CRC; otherwise the CRC passes and the version byte (2) is refused."""
-    return "bad_too_long" if len(frame.strip(b"\x00")) > V1_MAX_ENCODED else "bad_version"
+def old_decoder_verdict(frame: bytes, version: int) -> str:
+    """The counter a receiver of an older version (1 or 2) puts a current frame in (PROTOCOL.md section 6):
+    bad_too_long when its COBS block is longer than that version's limit (OLD_MAX_ENCODED; a v3 POSE: 64),
+    checked before the CRC; otherwise the CRC passes and the version byte (3) is refused."""
+    return "bad_too_long" if len(frame.strip(b"\x00")) > OLD_MAX_ENCODED[version] else "bad_version"
 
 
 def build() -> dict[str, dict]:
     messages = [{"name": n, "message": P.message_fields(msg), "hex": P.encode(msg).hex(),
-                 "v1_decoder": v1_decoder_verdict(P.encode(msg))} for n, msg in valid_messages()]
+                 **{f"v{k}_decoder": old_decoder_verdict(P.encode(msg), k) for k in sorted(OLD_MAX_ENCODED)}}
+                for n, msg in valid_messages()]
     rejected = [{"name": n, "hex": data.hex(), "reason": reason} for n, data, reason in rejected_frames()]
     header = {"protocol_version": P.VERSION,
               "crc": {"name": "CRC-32C", "check_input": "123456789", "check": f"0x{CRC32C_CHECK:08X}"}}

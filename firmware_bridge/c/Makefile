@@ -25,7 +25,7 @@ quat_check: quat_check.c rcvlink.h
 	$(CC) $(CFLAGS) $(WARN) $(FP) -o $@ quat_check.c
 
 VECTORS := ../vectors/messages.json ../vectors/rejected.json ../vectors/streams.json ../vectors/quat_edge.json \
-	../vectors/v1_messages.json
+	../vectors/v1_messages.json ../vectors/v2_messages.json
 
 $(BUILD)/rcvlink_vectors.h: gen_vectors.py $(VECTORS)
 	@mkdir -p $(BUILD)

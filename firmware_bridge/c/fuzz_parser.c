@@ -7,11 +7,14 @@
  * bytes) that get a correct CRC and COBS framing, so the fuzzer reaches the
  * checks behind the CRC (version, type, length, values); with bit 1 set too,
  * each chunk's first byte is forced to RCVL_VERSION, so it gets past the
- * version check to the type, length and value checks (POSE.frame included).
+ * version check to the type, length and value checks (POSE.frame and
+ * POSE/STATUS.instance included). gen_vectors.py --corpus seeds both modes:
+ * every vector as raw bytes (mode 0) and its frames' bodies as chunks (mode 1).
  * Either way every message the parser accepts must be of RCVL_VERSION, pass
- * the field rules (a POSE's frame a known enum rcvl_frame), re-encode to at
- * most RCVL_MAX_FRAME bytes and decode again to the same bytes, and the
- * counters must add up.
+ * the field rules (a POSE's frame a known enum rcvl_frame, an instance of a
+ * POSE or STATUS at most RCVL_INSTANCE_MAX), re-encode to at most
+ * RCVL_MAX_FRAME bytes and decode again to the same bytes, and the counters
+ * must add up.
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -62,6 +65,8 @@ static void check_stream(const uint8_t *data, size_t size) {
         if (m.version != RCVL_VERSION) abort(); /* another version is never delivered */
         if (rcvl_check_values(&m) != RCVL_OK) abort();
         if (m.type == RCVL_POSE && m.u.pose.frame > RCVL_FRAME_LAST) abort();
+        if (m.type == RCVL_POSE && m.u.pose.instance > RCVL_INSTANCE_MAX) abort();
+        if (m.type == RCVL_STATUS && m.u.status.instance > RCVL_INSTANCE_MAX) abort();
         len = rcvl_encode(&m, frame);
         if (len == 0 || len > RCVL_MAX_FRAME) abort();
         rcvl_parser_init(&p2);

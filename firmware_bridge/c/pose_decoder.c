@@ -6,7 +6,7 @@
  * Reads stdin, or PATH (a tty is set raw at --baud, default 115200), and
  * prints one JSON line per decoded message, with the field names of
  * PROTOCOL.md plus "type", "seq" and "timestamp_us" (a POSE's "frame": 0
- * camera, 1 robot base). It stops at end of
+ * camera, 1 robot base; POSE and STATUS "instance"). It stops at end of
  * input (EOF, or EIO when the other end of a pty closes), on SIGINT/SIGTERM,
  * after N decoded messages, or after SECONDS without a byte, and then prints
  * {"type":"COUNTERS",...} and exits 0 (1 on a read error, 2 on bad usage).
@@ -85,15 +85,15 @@ static void print_message(const rcvl_message_t *m) {
         print_floats(p->t, 3);
         fputs(",\"q\":", stdout);
         print_floats(p->q, 4);
-        printf(",\"frame\":%u", (unsigned)p->frame);
+        printf(",\"frame\":%u,\"instance\":%u", (unsigned)p->frame, (unsigned)p->instance);
         break;
     }
     case RCVL_STATUS: {
         const rcvl_status_t *s = &m->u.status;
         printf("{\"type\":\"STATUS\",\"obj_id\":%u,\"status\":%u,\"confidence\":%.17g,\"frame_seq\":%" PRIu32
-               ",\"capture_ts_us\":%" PRIu64,
+               ",\"capture_ts_us\":%" PRIu64 ",\"instance\":%u",
                (unsigned)s->obj_id, (unsigned)s->status, s->confidence_q16 / 65535.0, s->frame_seq,
-               s->capture_ts_us);
+               s->capture_ts_us, (unsigned)s->instance);
         break;
     }
     case RCVL_HEARTBEAT: {

@@ -1,5 +1,5 @@
 /*
- * rcvlink.h - the rcvpose-edge serial pose protocol, version 2 (PROTOCOL.md).
+ * rcvlink.h - the rcvpose-edge serial pose protocol, version 3 (PROTOCOL.md).
  *
  * Header-only C99, no malloc, no libc beyond <stdint.h>/<stddef.h>/<string.h>.
  * Receive: feed bytes one at a time to rcvl_parse_byte(); it returns 1 when a
@@ -9,9 +9,10 @@
  * host messages (PING, SET_RATE, SELECT_OBJECTS).
  *
  * Wire frame: 0x00 | COBS(header(8) | payload | CRC-32C LE(4)) | 0x00,
- * all fields little-endian, floats IEEE-754 binary32; at most 65 bytes (POSE).
- * Version 2 added POSE.frame (enum rcvl_frame: camera or robot base frame);
- * frames of any other version are refused (RCVL_BAD_VERSION).
+ * all fields little-endian, floats IEEE-754 binary32; at most 66 bytes (POSE).
+ * Version 2 added POSE.frame (enum rcvl_frame: camera or robot base frame),
+ * version 3 POSE.instance and STATUS.instance (several poses of one object in
+ * one camera frame); frames of any other version are refused (RCVL_BAD_VERSION).
  */
 #ifndef RCVLINK_H
 #define RCVLINK_H
@@ -20,13 +21,14 @@
 #include <stdint.h>
 #include <string.h>
 
-#define RCVL_VERSION 2u
+#define RCVL_VERSION 3u
 #define RCVL_HEADER_SIZE 8u
 #define RCVL_CRC_SIZE 4u
-#define RCVL_MAX_BODY 62u     /* header + payload + CRC (POSE: 8 + 50 + 4) */
-#define RCVL_MAX_ENCODED 63u  /* COBS-encoded body */
-#define RCVL_MAX_FRAME 65u    /* with both 0x00 delimiters (a POSE frame) */
+#define RCVL_MAX_BODY 63u     /* header + payload + CRC (POSE: 8 + 51 + 4) */
+#define RCVL_MAX_ENCODED 64u  /* COBS-encoded body */
+#define RCVL_MAX_FRAME 66u    /* with both 0x00 delimiters (a POSE frame) */
 #define RCVL_MAX_SELECTED 24u
+#define RCVL_INSTANCE_MAX 254u /* POSE/STATUS.instance; 255 is reserved and refused (RCVL_BAD_VALUE) */
 #define RCVL_QUAT_NORM2_TOL 2e-3f /* binary32 0x3B03126F; PROTOCOL.md section 4 */
 #define RCVL_CRC32C_CHECK 0xE3069283u /* CRC-32C of "123456789" */
 
@@ -92,9 +94,10 @@ typedef struct {
     uint32_t frame_seq;
     uint64_t capture_ts_us;
     uint32_t latency_us;
-    float t[3];    /* metres, in `frame` */
-    float q[4];    /* unit quaternion w, x, y, z, in `frame` */
-    uint8_t frame; /* enum rcvl_frame */
+    float t[3];       /* metres, in `frame` */
+    float q[4];       /* unit quaternion w, x, y, z, in `frame` */
+    uint8_t frame;    /* enum rcvl_frame */
+    uint8_t instance; /* which pose of obj_id in frame_seq, 0..RCVL_INSTANCE_MAX */
 } rcvl_pose_t;
 
 typedef struct {
@@ -103,6 +106,7 @@ typedef struct {
     uint16_t confidence_q16;
     uint32_t frame_seq;
     uint64_t capture_ts_us;
+    uint8_t instance; /* as in rcvl_pose_t */
 } rcvl_status_t;
 
 typedef struct {
@@ -269,8 +273,8 @@ static inline int rcvl_quat_norm_ok(const float q[4]) {
 static inline size_t rcvl_payload_size(const rcvl_message_t *m) {
     switch (m->type) {
     case RCVL_HEARTBEAT: return 15;
-    case RCVL_POSE: return 50;
-    case RCVL_STATUS: return 17;
+    case RCVL_POSE: return 51;
+    case RCVL_STATUS: return 18;
     case RCVL_PONG: return 8;
     case RCVL_PING: return 4;
     case RCVL_SET_RATE: return 4;
@@ -287,6 +291,7 @@ static inline rcvl_result_t rcvl_check_values(const rcvl_message_t *m) {
         const rcvl_pose_t *p = &m->u.pose;
         if (p->status > RCVL_OBJ_ERROR) return RCVL_BAD_VALUE;
         if (p->frame > RCVL_FRAME_LAST) return RCVL_BAD_VALUE;
+        if (p->instance > RCVL_INSTANCE_MAX) return RCVL_BAD_VALUE;
         for (i = 0; i < 3; i++)
             if (!rcvl_finite(p->t[i])) return RCVL_BAD_VALUE;
         for (i = 0; i < 4; i++)
@@ -294,6 +299,7 @@ static inline rcvl_result_t rcvl_check_values(const rcvl_message_t *m) {
         return rcvl_quat_norm_ok(p->q) ? RCVL_OK : RCVL_BAD_VALUE;
     }
     case RCVL_STATUS:
+        if (m->u.status.instance > RCVL_INSTANCE_MAX) return RCVL_BAD_VALUE;
         return m->u.status.status > RCVL_OBJ_ERROR ? RCVL_BAD_VALUE : RCVL_OK;
     case RCVL_HEARTBEAT:
         if (m->u.heartbeat.state > RCVL_STATE_STOPPING) return RCVL_BAD_VALUE;
@@ -362,6 +368,7 @@ static inline rcvl_result_t rcvl_decode_body(const uint8_t *b, size_t n, rcvl_me
         for (i = 0; i < 3; i++) m->u.pose.t[i] = rcvl_rdf(pl + 21 + 4 * i);
         for (i = 0; i < 4; i++) m->u.pose.q[i] = rcvl_rdf(pl + 33 + 4 * i);
         m->u.pose.frame = pl[49];
+        m->u.pose.instance = pl[50];
         break;
     case RCVL_STATUS:
         m->u.status.obj_id = rcvl_rd16(pl);
@@ -369,6 +376,7 @@ static inline rcvl_result_t rcvl_decode_body(const uint8_t *b, size_t n, rcvl_me
         m->u.status.confidence_q16 = rcvl_rd16(pl + 3);
         m->u.status.frame_seq = rcvl_rd32(pl + 5);
         m->u.status.capture_ts_us = rcvl_rd64(pl + 9);
+        m->u.status.instance = pl[17];
         break;
     case RCVL_PONG:
         m->u.pong.nonce = rcvl_rd32(pl);
@@ -511,6 +519,7 @@ static inline size_t rcvl_encode(const rcvl_message_t *m, uint8_t out[RCVL_MAX_F
         for (i = 0; i < 3; i++) rcvl_wrf(pl + 21 + 4 * i, m->u.pose.t[i]);
         for (i = 0; i < 4; i++) rcvl_wrf(pl + 33 + 4 * i, m->u.pose.q[i]);
         pl[49] = m->u.pose.frame;
+        pl[50] = m->u.pose.instance;
         break;
     case RCVL_STATUS:
         rcvl_wr16(pl, m->u.status.obj_id);
@@ -518,6 +527,7 @@ static inline size_t rcvl_encode(const rcvl_message_t *m, uint8_t out[RCVL_MAX_F
         rcvl_wr16(pl + 3, m->u.status.confidence_q16);
         rcvl_wr32(pl + 5, m->u.status.frame_seq);
         rcvl_wr64(pl + 9, m->u.status.capture_ts_us);
+        pl[17] = m->u.status.instance;
         break;
     case RCVL_PONG:
         rcvl_wr32(pl, m->u.pong.nonce);

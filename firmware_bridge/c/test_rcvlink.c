@@ -36,7 +36,7 @@ static int msg_equal(const rcvl_message_t *a, const rcvl_message_t *b) {
         const rcvl_pose_t *p = &a->u.pose, *q = &b->u.pose;
         if (p->obj_id != q->obj_id || p->status != q->status || p->confidence_q16 != q->confidence_q16 ||
             p->frame_seq != q->frame_seq || p->capture_ts_us != q->capture_ts_us || p->latency_us != q->latency_us ||
-            p->frame != q->frame)
+            p->frame != q->frame || p->instance != q->instance)
             return 0;
         for (i = 0; i < 3; i++)
             if (!feq(p->t[i], q->t[i])) return 0;
@@ -47,7 +47,8 @@ static int msg_equal(const rcvl_message_t *a, const rcvl_message_t *b) {
     case RCVL_STATUS:
         return a->u.status.obj_id == b->u.status.obj_id && a->u.status.status == b->u.status.status &&
                a->u.status.confidence_q16 == b->u.status.confidence_q16 &&
-               a->u.status.frame_seq == b->u.status.frame_seq && a->u.status.capture_ts_us == b->u.status.capture_ts_us;
+               a->u.status.frame_seq == b->u.status.frame_seq &&
+               a->u.status.capture_ts_us == b->u.status.capture_ts_us && a->u.status.instance == b->u.status.instance;
     case RCVL_HEARTBEAT:
         return a->u.heartbeat.state == b->u.heartbeat.state && a->u.heartbeat.error_flags == b->u.heartbeat.error_flags &&
                feq(a->u.heartbeat.rate_limit_hz, b->u.heartbeat.rate_limit_hz) &&
@@ -114,15 +115,17 @@ static void test_messages(void) {
     }
 }
 
-/* The frozen protocol version 1 frames (vectors/v1_messages.json): every one refused as bad_version. */
-static void test_v1_frames(void) {
+/* The frozen protocol version 1 and 2 frames (vectors/v1_messages.json, v2_messages.json): every one
+ * refused as bad_version (a version 2 POSE, 63 encoded bytes, fits the length limit: its version decides). */
+static void test_old_frames(void) {
     size_t i;
-    CHECK(VEC_PROTOCOL_VERSION == RCVL_VERSION && RCVL_VERSION == 2u, "header speaks %u, vectors %u",
+    CHECK(VEC_PROTOCOL_VERSION == RCVL_VERSION && RCVL_VERSION == 3u, "header speaks %u, vectors %u",
           (unsigned)RCVL_VERSION, (unsigned)VEC_PROTOCOL_VERSION);
-    CHECK(VEC_V1_PROTOCOL_VERSION == 1u, "v1 vectors of version %u", (unsigned)VEC_V1_PROTOCOL_VERSION);
-    CHECK(VEC_COUNT(VEC_V1_FRAMES) > 0, "no v1 vectors");
-    for (i = 0; i < VEC_COUNT(VEC_V1_FRAMES); i++) {
-        const vec_rejected_t *v = &VEC_V1_FRAMES[i];
+    CHECK(VEC_V1_PROTOCOL_VERSION == 1u && VEC_V2_PROTOCOL_VERSION == 2u, "old vectors of versions %u, %u",
+          (unsigned)VEC_V1_PROTOCOL_VERSION, (unsigned)VEC_V2_PROTOCOL_VERSION);
+    CHECK(VEC_COUNT(VEC_OLD_FRAMES) > 0, "no old-version vectors");
+    for (i = 0; i < VEC_COUNT(VEC_OLD_FRAMES); i++) {
+        const vec_rejected_t *v = &VEC_OLD_FRAMES[i];
         rcvl_parser_t p;
         rcvl_message_t got[1];
         size_t n;
@@ -192,9 +195,11 @@ static void test_streams(void) {
         rcvl_parser_init(&p);
         n = parse_all(&p, v->data, v->len, got, 16);
         CHECK(n == v->nseqs, "%s: %zu messages, expected %zu", v->name, n, v->nseqs);
-        for (j = 0; j < n && j < v->nseqs && j < 16; j++)
+        for (j = 0; j < n && j < v->nseqs && j < 16; j++) {
             CHECK(got[j].seq == v->seqs[j], "%s: message %zu has seq %u, expected %u", v->name, j, got[j].seq,
                   v->seqs[j]);
+            CHECK(msg_equal(&got[j], &v->msgs[j]), "%s: message %zu: decoded fields differ", v->name, j);
+        }
         CHECK(p.counters.frames_ok == v->frames_ok && p.counters.frames_bad == v->frames_bad, "%s: ok %u bad %u",
               v->name, (unsigned)p.counters.frames_ok, (unsigned)p.counters.frames_bad);
         for (r = 1; r < RCVL_NUM_RESULTS; r++)
@@ -264,7 +269,8 @@ static void test_encoders(void) {
 
     len = rcvl_encode_select_objects(11, 12, ids, RCVL_MAX_SELECTED, frame);
     rcvl_parser_init(&p);
-    CHECK(len == RCVL_MAX_FRAME - 1 && parse_all(&p, frame, len, got, 1) == 1 &&
+    CHECK(len == 3 + RCVL_HEADER_SIZE + 1 + 2 * RCVL_MAX_SELECTED + RCVL_CRC_SIZE &&
+              parse_all(&p, frame, len, got, 1) == 1 &&
               got[0].u.select_objects.count == RCVL_MAX_SELECTED &&
               got[0].u.select_objects.obj_ids[RCVL_MAX_SELECTED - 1] == 1000 + RCVL_MAX_SELECTED - 1,
           "select_objects round trip, %zu bytes", len);
@@ -292,6 +298,66 @@ static void test_encoders(void) {
                   got[0].u.pose.frame == k && got[0].version == RCVL_VERSION,
               "pose in frame %zu round trip", k);
     }
+    m.u.pose.instance = RCVL_INSTANCE_MAX + 1;
+    CHECK(rcvl_encode(&m, frame) == 0, "pose instance 255 refused");
+    memset(&m, 0, sizeof m);
+    m.type = RCVL_STATUS;
+    m.u.status.instance = RCVL_INSTANCE_MAX + 1;
+    CHECK(rcvl_encode(&m, frame) == 0, "status instance 255 refused");
+    m.u.status.instance = RCVL_INSTANCE_MAX;
+    len = rcvl_encode(&m, frame);
+    rcvl_parser_init(&p);
+    CHECK(len == 3 + RCVL_HEADER_SIZE + 18 + RCVL_CRC_SIZE && parse_all(&p, frame, len, got, 1) == 1 &&
+              got[0].type == RCVL_STATUS && got[0].u.status.instance == RCVL_INSTANCE_MAX,
+          "status instance %u round trip, %zu bytes", RCVL_INSTANCE_MAX, len);
+}
+
+/* Every instance number 0..RCVL_INSTANCE_MAX of one object in one camera frame, back to back:
+ * each decodes once, in order, with its own t; then a CRC-correct instance 255 is refused as
+ * bad_value and the stream goes on. */
+static void test_instances_of_one_object(void) {
+    static uint8_t stream[(RCVL_INSTANCE_MAX + 3) * RCVL_MAX_FRAME];
+    static rcvl_message_t got[RCVL_INSTANCE_MAX + 3];
+    rcvl_message_t m;
+    rcvl_parser_t p;
+    uint8_t body[RCVL_MAX_BODY];
+    size_t len = 0, n, k;
+    memset(&m, 0, sizeof m);
+    m.type = RCVL_POSE;
+    m.u.pose.obj_id = 5;
+    m.u.pose.frame_seq = 2000;
+    m.u.pose.q[0] = 1.0f;
+    m.u.pose.frame = RCVL_FRAME_BASE;
+    for (k = 0; k <= RCVL_INSTANCE_MAX; k++) {
+        m.seq = (uint16_t)k;
+        m.u.pose.instance = (uint8_t)k;
+        m.u.pose.t[0] = 0.01f * (float)k;
+        len += rcvl_encode(&m, stream + len);
+    }
+    /* instance 255: rcvl_encode refuses it, so the body is built by hand (identity pose, correct CRC) */
+    memset(body, 0, sizeof body);
+    body[0] = RCVL_VERSION;
+    body[1] = RCVL_POSE;
+    rcvl_wr16(body + 2, 999);
+    rcvl_wr16(body + RCVL_HEADER_SIZE, 5);
+    rcvl_wrf(body + RCVL_HEADER_SIZE + 33, 1.0f);
+    body[RCVL_HEADER_SIZE + 50] = RCVL_INSTANCE_MAX + 1;
+    rcvl_wr32(body + RCVL_HEADER_SIZE + 51, rcvl_crc32c(body, RCVL_HEADER_SIZE + 51));
+    len += rcvl_frame(body, RCVL_MAX_BODY, stream + len);
+    m.seq = 1000;
+    m.u.pose.instance = 7;
+    len += rcvl_encode(&m, stream + len);
+    rcvl_parser_init(&p);
+    n = parse_all(&p, stream, len, got, RCVL_INSTANCE_MAX + 3);
+    CHECK(n == RCVL_INSTANCE_MAX + 2, "%zu of %u poses decoded", n, RCVL_INSTANCE_MAX + 2);
+    for (k = 0; k <= RCVL_INSTANCE_MAX && k < n; k++)
+        CHECK(got[k].u.pose.obj_id == 5 && got[k].u.pose.frame_seq == 2000 && got[k].u.pose.instance == k &&
+                  feq(got[k].u.pose.t[0], 0.01f * (float)k),
+              "instance %zu decoded as %u", k, (unsigned)got[k].u.pose.instance);
+    CHECK(n == RCVL_INSTANCE_MAX + 2 && got[n - 1].seq == 1000 && got[n - 1].u.pose.instance == 7,
+          "the pose after instance 255");
+    CHECK(p.counters.frames_bad == 1 && p.counters.bad[RCVL_BAD_VALUE] == 1, "instance 255 counted as %s",
+          rcvl_result_name(p.last_result));
 }
 
 /* |q|^2 at the tolerance edge: the parser and rcvl_quat_norm_ok decide as the vector says. */
@@ -332,19 +398,20 @@ int main(void) {
     test_crc();
     test_messages();
     test_rejected();
-    test_v1_frames();
+    test_old_frames();
     test_every_other_version();
     test_streams();
     test_single_damage();
     test_encoders();
+    test_instances_of_one_object();
     test_quat_edge();
     test_overflow();
     if (g_failures) {
         printf("FAILED %d of %d checks\n", g_failures, g_checks);
         return 1;
     }
-    printf("ok %d checks (%zu message, %zu rejected, %zu stream, %zu quat_edge, %zu v1 vectors)\n", g_checks,
+    printf("ok %d checks (%zu message, %zu rejected, %zu stream, %zu quat_edge, %zu v1/v2 vectors)\n", g_checks,
            VEC_COUNT(VEC_MESSAGES), VEC_COUNT(VEC_REJECTED), VEC_COUNT(VEC_STREAMS), VEC_COUNT(VEC_QUAT_EDGE),
-           VEC_COUNT(VEC_V1_FRAMES));
+           VEC_COUNT(VEC_OLD_FRAMES));
     return 0;
 }

@@ -3,13 +3,14 @@ import json
 import os
 import re
 import signal
+import struct
 import subprocess
 import time
 
 import numpy as np
 
 from firmware_bridge import protocol as P
-from firmware_bridge.vector_set import load
+from firmware_bridge.vector_set import FROZEN_MESSAGES, _raw_frame, load
 from firmware_bridge.pty_link import DECODER_PATH
 
 C_DIR = DECODER_PATH.parent
@@ -80,13 +81,38 @@ def test_pose_decoder_prints_the_frame_of_a_pose(decoder_bin):
     assert [(m["obj_id"], m["frame"]) for m in msgs] == [(1, 0), (2, 1)]
 
 
-def test_pose_decoder_refuses_every_version_1_frame(decoder_bin):
-    """The frozen v1 vectors (vectors/v1_messages.json): bad_version, one each, nothing delivered."""
-    vectors = load("v1_messages.json")["vectors"]
-    assert load("v1_messages.json")["protocol_version"] == 1 and len(vectors) >= 10
-    msgs, counters = run_decoder(decoder_bin, b"".join(bytes.fromhex(v["hex"]) for v in vectors))
-    assert msgs == []
-    assert counters["bad_version"] == counters["frames_bad"] == len(vectors) and counters["frames_ok"] == 0
+def test_pose_decoder_tells_the_instances_of_one_object_apart(decoder_bin):
+    """Stream vector instances_of_one_object through the C decoder: instances 0, 1, 2 (POSE) and 3 (STATUS) of
+    obj_id 5 in camera frame 2000, each with its own fields; the v2 POSE and the damaged copy between refused."""
+    v = next(v for v in load("streams.json")["vectors"] if v["name"] == "instances_of_one_object")
+    msgs, counters = run_decoder(decoder_bin, bytes.fromhex(v["hex"]))
+    assert [(m["type"], m["obj_id"], m["frame_seq"], m["instance"]) for m in msgs] == \
+        [("POSE", 5, 2000, 0), ("POSE", 5, 2000, 1), ("POSE", 5, 2000, 2), ("STATUS", 5, 2000, 3)]
+    assert all(same_fields(got, want) for got, want in zip(msgs, v["messages"]))
+    assert {k: counters[k] for k in v["counters"]} == v["counters"]
+    assert counters["bad_version"] == counters["bad_crc"] == 1
+
+
+def test_pose_decoder_on_every_instance_number(decoder_bin):
+    """Instances 0..254 of one object in one camera frame all come out; instance 255 (CRC correct) is bad_value."""
+    sent = [P.Pose(5, frame_seq=7, t=(0.001 * i, 0.0, 0.5), instance=i, seq=i) for i in range(P.MAX_INSTANCE + 1)]
+    reserved = _raw_frame(P.VERSION, P.MsgType.POSE, 999, 0, struct.pack(
+        P.Pose.FORMAT, 5, 0, 65535, 7, 0, 0, 0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 0, 255))
+    msgs, counters = run_decoder(decoder_bin, b"".join(P.encode(m) for m in sent) + reserved + P.encode(sent[3]))
+    assert [m["instance"] for m in msgs] == [*range(P.MAX_INSTANCE + 1), 3]
+    assert all(same_fields(got, P.message_fields(want)) for got, want in zip(msgs, sent))
+    assert counters["bad_value"] == counters["frames_bad"] == 1
+
+
+def test_pose_decoder_refuses_every_version_1_and_2_frame(decoder_bin):
+    """The frozen v1 and v2 vectors (vectors/v1_messages.json, v2_messages.json): bad_version, one each,
+    nothing delivered (a v2 POSE, 63 encoded bytes, fits the v3 length limit: its version byte decides)."""
+    for version, name in FROZEN_MESSAGES.items():
+        vectors = load(name)["vectors"]
+        assert load(name)["protocol_version"] == version and len(vectors) >= 10
+        msgs, counters = run_decoder(decoder_bin, b"".join(bytes.fromhex(v["hex"]) for v in vectors))
+        assert msgs == []
+        assert counters["bad_version"] == counters["frames_bad"] == len(vectors) and counters["frames_ok"] == 0
 
 
 def test_pose_decoder_refuses_every_rejected_vector(decoder_bin):
@@ -100,6 +126,7 @@ def test_pose_decoder_streams(decoder_bin):
     for v in load("streams.json")["vectors"]:
         msgs, counters = run_decoder(decoder_bin, bytes.fromhex(v["hex"]))
         assert [m["seq"] for m in msgs] == v["seqs"], v["name"]
+        assert len(msgs) == len(v["messages"]) and all(map(same_fields, msgs, v["messages"])), v["name"]
         assert {k: counters[k] for k in v["counters"]} == v["counters"], v["name"]
 
 

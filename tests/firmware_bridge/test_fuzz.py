@@ -22,6 +22,7 @@ EXAMPLES = int(os.environ.get("FB_FUZZ_EXAMPLES", "300"))  # hypothesis examples
 
 u = lambda bits: st.integers(0, 2**bits - 1)  # noqa: E731
 obj_id = st.integers(P.MIN_SENT_OBJ_ID, 2**16 - 1)  # what a sender may send
+instance = st.integers(0, P.MAX_INSTANCE)
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 rate = st.floats(0, 1e4, width=32)
 
@@ -36,8 +37,8 @@ def unit_quats(draw):
 header = dict(seq=u(16), timestamp_us=u(32))
 messages = st.one_of(
     st.builds(P.Pose, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), u(32),
-              st.tuples(f32, f32, f32), unit_quats(), st.sampled_from(P.TargetFrame), **header),
-    st.builds(P.ObjectStatus, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), **header),
+              st.tuples(f32, f32, f32), unit_quats(), st.sampled_from(P.TargetFrame), instance, **header),
+    st.builds(P.ObjectStatus, obj_id, st.sampled_from(P.Status), st.floats(0, 1), u(32), u(64), instance, **header),
     st.builds(P.Heartbeat, st.sampled_from(P.LinkState), u(16), rate, rate, u(32), **header),
     st.builds(P.Pong, u(32), u(32), **header),
     st.builds(P.Ping, u(32), **header),
@@ -57,7 +58,7 @@ def check_decoder_invariants(d: P.Decoder, out: list, n_bytes: int) -> None:
 
 
 @given(messages)
-def test_any_valid_message_round_trips_in_64_bytes(msg):
+def test_any_valid_message_round_trips_in_max_frame_bytes(msg):
     frame = P.encode(msg)
     assert len(frame) <= P.MAX_FRAME
     d = P.decode(frame)
@@ -135,9 +136,9 @@ def test_c_parser_libfuzzer_bounded_run(tmp_path):
     corpus = tmp_path / "corpus"
     subprocess.run(["python3", str(C_DIR / "gen_vectors.py"), str(C_DIR.parent / "vectors"), "--corpus", str(corpus)],
                    check=True)
-    assert len(list(corpus.iterdir())) == sum(len(load(n)["vectors"]) for n in
-                                              ("messages.json", "rejected.json", "streams.json",
-                                               "quat_edge.json", "v1_messages.json"))
+    names = ("messages.json", "rejected.json", "streams.json", "quat_edge.json", "v1_messages.json", "v2_messages.json")
+    raw = [p for p in corpus.iterdir() if not p.name.endswith("-bodies")]
+    assert len(raw) == sum(len(load(n)["vectors"]) for n in names)  # one raw seed per vector, and body seeds
     run = subprocess.run([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=2048",
                           str(corpus)], capture_output=True, text=True, timeout=FUZZ_SECONDS + 120)
     log = run.stdout + run.stderr

@@ -127,6 +127,23 @@ def test_camera_to_base_applied_before_sending(link):
     assert m["frame"] == nf["frame"] == P.TargetFrame.BASE == 1  # the wire says which frame (protocol v2)
 
 
+def test_several_instances_of_one_object_reach_the_controller_apart(link):
+    """Three poses and a STATUS of obj_id 5 in one camera frame, through camera_to_base, over the pty into the
+    C decoder: each arrives with its instance, moved to the base frame on its own."""
+    T = np.eye(4)
+    T[:3, 3] = [0.5, 0.0, 0.2]
+    s = PoseStreamer(link.port, camera_to_base=T, heartbeat_hz=0).start()
+    for i in range(3):
+        assert s.submit(pose_from_rt(5, np.eye(3), [0.1 * i, 0.0, 0.6], frame_seq=42, instance=i))
+    assert s.submit(P.ObjectStatus(5, P.Status.ERROR, frame_seq=42, instance=3))
+    got = link.wait_for(lambda m: m["type"] in ("POSE", "STATUS"), 4)
+    s.close()
+    assert [(m["type"], m["obj_id"], m["frame_seq"], m["instance"]) for m in got] == \
+        [("POSE", 5, 42, 0), ("POSE", 5, 42, 1), ("POSE", 5, 42, 2), ("STATUS", 5, 42, 3)]
+    assert [m["t"][0] for m in got[:3]] == [np.float32(0.5 + 0.1 * i) for i in range(3)]
+    assert all(m["frame"] == P.TargetFrame.BASE for m in got[:3])
+
+
 def test_without_camera_to_base_poses_say_camera_frame(link):
     s = PoseStreamer(link.port, heartbeat_hz=0).start()
     s.submit(pose_from_rt(3, np.eye(3), [0.1, 0.2, 0.3]))
@@ -153,6 +170,8 @@ def test_bad_configuration_and_bad_poses_are_refused_clearly(tmp_path):
     for bad in (0, 65536, -1):
         with pytest.raises(ValueError, match=rf"obj_id={bad} is outside .*\[1, 65535\]"):
             s.submit(P.Pose(bad))
+    with pytest.raises(ValueError, match=r"instance=255 is outside the instance numbers \[0, 254\]"):
+        s.submit(P.Pose(1, instance=255))
     assert s.stats()["submitted"] == 0
     with pytest.raises(TypeError):
         s.submit(P.Ping(1))

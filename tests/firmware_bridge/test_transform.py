@@ -1,7 +1,8 @@
-"""firmware_bridge.transform: quaternions, pose_from_rt, the camera-to-base target frame."""
+"""firmware_bridge.transform: quaternions, pose_from_rt, message_from_result, the camera-to-base target frame."""
 import json
 import os
 import threading
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -9,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from firmware_bridge import protocol as P
 from firmware_bridge.transform import (MAX_FILE_BYTES, CameraToBase, TransformError, check_rotation,
-                                       matrix_from_quat, pose_from_rt, quat_from_matrix, quat_multiply)
+                                       matrix_from_quat, message_from_result, pose_from_rt, quat_from_matrix,
+                                       quat_multiply)
 
 
 def random_rotations(n, seed=0):
@@ -72,6 +74,42 @@ def test_pose_from_rt_fields_and_wire_validity():
     assert P.decode(P.encode(b)).frame is P.TargetFrame.BASE
     with pytest.raises(ValueError):
         pose_from_rt(4, R, [0.1, -0.2, 0.7], frame=7)
+    assert p.instance == 0 and pose_from_rt(4, R, [0.1, -0.2, 0.7], instance=2).instance == 2
+    with pytest.raises(ValueError, match=r"instance=255 is outside"):
+        P.encode(pose_from_rt(4, R, [0.1, -0.2, 0.7], instance=255))
+
+
+def result(status="ok", **kw):
+    """An estimator result as edge.estimator.PoseResult has it (no instance attribute unless given)."""
+    has = status in ("ok", "low_confidence")
+    r = SimpleNamespace(obj_id=5, status=status, confidence=kw.pop("confidence", 0.8),
+                        R=axis_angle((0, 0, 1), 30.0) if has else None, t=np.array([0.1, 0.2, 0.6]) if has else None,
+                        has_pose=has, **kw)
+    return r
+
+
+def test_message_from_result_takes_the_instance_when_the_result_has_one():
+    before = message_from_result(result(), frame_seq=9, capture_ts_us=100, latency_us=20)  # no .instance yet
+    assert isinstance(before, P.Pose) and before.instance == 0
+    assert (before.obj_id, before.status, before.frame_seq, before.capture_ts_us, before.latency_us) == \
+        (5, P.Status.OK, 9, 100, 20)
+    assert np.allclose(matrix_from_quat(before.q), axis_angle((0, 0, 1), 30.0), atol=1e-12)
+    several = [message_from_result(result(instance=i), frame_seq=9) for i in range(3)]
+    assert [m.instance for m in several] == [0, 1, 2]
+    assert [P.decode(P.encode(m)).instance for m in several] == [0, 1, 2]
+    assert message_from_result(result(instance=np.uint8(4))).instance == 4  # a numpy int from the estimator
+    low = message_from_result(result("low_confidence", confidence=1.5, instance=1))
+    assert low.status is P.Status.LOW_CONFIDENCE and low.confidence == 1.0  # clipped to the wire's [0, 1]
+
+
+def test_message_from_result_without_a_pose_is_a_status_of_that_instance():
+    m = message_from_result(result("error", instance=3), frame_seq=9, capture_ts_us=100)
+    assert m == P.ObjectStatus(5, P.Status.ERROR, 0.0, 9, 100, instance=3)
+    nf = message_from_result(result("not_found"))
+    assert isinstance(nf, P.ObjectStatus) and nf.status is P.Status.NOT_FOUND and nf.instance == 0
+    assert message_from_result(result(P.Status.NOT_FOUND)).status is P.Status.NOT_FOUND
+    with pytest.raises(ValueError, match=r"instance=255 is outside"):
+        P.encode(message_from_result(result("error", instance=255)))
 
 
 @pytest.mark.parametrize("R, why", [
@@ -118,6 +156,7 @@ def test_camera_to_base_apply_equals_matrix_product():
     assert out.frame_seq == 9 and out.obj_id == 2 and out.q[0] >= 0
     assert pose.frame is P.TargetFrame.CAMERA and out.frame is P.TargetFrame.BASE
     assert P.decode(P.encode(out)).frame is P.TargetFrame.BASE  # the wire says so (protocol v2)
+    assert c2b.apply(pose_from_rt(2, R_cam, [0.05, 0.02, 0.6], instance=4)).instance == 4  # kept (protocol v3)
 
 
 def test_camera_to_base_is_not_applied_twice():

@@ -6,7 +6,7 @@ import pytest
 
 from firmware_bridge import protocol as P
 from firmware_bridge.crc import crc32c
-from firmware_bridge.vector_set import VECTOR_DIR, build, load, message_from_fields, norm2_error_f32
+from firmware_bridge.vector_set import FROZEN_MESSAGES, VECTOR_DIR, build, load, message_from_fields, norm2_error_f32
 
 MESSAGES = load("messages.json")["vectors"]
 REJECTED = load("rejected.json")["vectors"]
@@ -50,6 +50,7 @@ def test_stream_vector(v):
     data = bytes.fromhex(v["hex"])
     out = [m for i in range(len(data)) for m in d.feed(data[i:i + 1])]  # byte at a time, like the C parser
     assert [m.seq for m in out] == v["seqs"]
+    assert [P.message_fields(m) for m in out] == v["messages"]
     assert {k: d.counters[k] for k in v["counters"]} == v["counters"]
 
 
@@ -87,26 +88,43 @@ def test_quat_edge_set_pins_binary32_and_the_order():
             assert reversed_ok != v["accepted"], v["name"]
 
 
-def test_pose_vectors_cover_both_frames_and_record_the_v1_verdict():
+def test_pose_vectors_cover_both_frames_and_record_the_older_verdicts():
     poses = [v for v in MESSAGES if v["message"]["type"] == "POSE"]
     assert {v["message"]["frame"] for v in poses} == {int(f) for f in P.TargetFrame}
-    assert all(v["v1_decoder"] == ("bad_too_long" if v in poses else "bad_version") for v in MESSAGES)
+    for key in ("v1_decoder", "v2_decoder"):
+        assert all(v[key] == ("bad_too_long" if v in poses else "bad_version") for v in MESSAGES), key
 
 
-def test_v1_vectors_are_frozen_version_1_frames():
-    """vectors/v1_messages.json is never rebuilt: real v1 frames (CRC intact, version byte 1)."""
+def test_vectors_hold_several_instances_of_one_object_in_one_frame():
+    """Instances 0, 1, 2 (POSE) and 3 (STATUS) of obj_id 5 in camera frame 2000, and the limits 254 / 255."""
+    same = [v["message"] for v in MESSAGES if v["message"]["type"] in ("POSE", "STATUS")
+            and (v["message"]["obj_id"], v["message"]["frame_seq"]) == (5, 2000)]
+    assert [(m["type"], m["instance"]) for m in same] == [("POSE", 0), ("POSE", 1), ("POSE", 2), ("STATUS", 3)]
+    assert len({tuple(m["t"]) for m in same if m["type"] == "POSE"}) == 3  # three poses, not one sent thrice
+    assert {v["message"]["instance"] for v in MESSAGES if "instance" in v["message"]} >= {0, P.MAX_INSTANCE}
+    reasons = {v["name"]: v["reason"] for v in REJECTED}
+    assert reasons["pose_instance_255"] == reasons["status_instance_255"] == "bad_value"
+    stream = next(v for v in STREAMS if v["name"] == "instances_of_one_object")
+    got = [(m["obj_id"], m["frame_seq"], m["instance"]) for m in stream["messages"]]
+    assert got == [(5, 2000, i) for i in range(4)]
+
+
+@pytest.mark.parametrize("version", sorted(FROZEN_MESSAGES))
+def test_older_vectors_are_frozen_frames_of_their_version(version):
+    """vectors/v1_messages.json and v2_messages.json are never rebuilt: real frames (CRC intact, their version byte)."""
     from firmware_bridge.cobs import cobs_decode
 
-    v1 = load("v1_messages.json")
-    assert v1["protocol_version"] == 1 and "v1_messages.json" not in build()
-    for v in v1["vectors"]:
+    old = load(FROZEN_MESSAGES[version])
+    assert old["protocol_version"] == version and FROZEN_MESSAGES[version] not in build()
+    for v in old["vectors"]:
         body = cobs_decode(bytes.fromhex(v["hex"]).strip(b"\x00"))
-        assert body[0] == 1 and crc32c(body[:-4]) == int.from_bytes(body[-4:], "little"), v["name"]
-        assert "frame" not in v["message"]
+        assert body[0] == version and crc32c(body[:-4]) == int.from_bytes(body[-4:], "little"), v["name"]
+        assert "instance" not in v["message"] and ("frame" in v["message"]) == (v["message"]["type"] == "POSE"
+                                                                                 and version >= 2)
 
 
 def test_protocol_md_examples_are_the_vectors():
-    """PROTOCOL.md section 5's bytes are the pose_typical and ping vectors, and it states version 2."""
+    """PROTOCOL.md section 5's bytes are the pose_typical and ping vectors, and it states the version."""
     import re
 
     doc = (VECTOR_DIR.parent / "PROTOCOL.md").read_text()

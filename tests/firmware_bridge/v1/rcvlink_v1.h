@@ -1,6 +1,6 @@
 /* FROZEN: firmware_bridge/c/rcvlink.h as released for protocol version 1 (commit 1b4929d), byte for
  * byte below this comment. Not for firmware: tests/firmware_bridge/test_versions.py builds it to show
- * what a controller still running version 1 does with version 2 frames (PROTOCOL.md section 6). */
+ * what a controller still running version 1 does with version 2 and 3 frames (PROTOCOL.md section 6). */
 /*
  * rcvlink.h - the rcvpose-edge serial pose protocol, version 1 (PROTOCOL.md).
  *

@@ -1,12 +1,12 @@
 /*
- * v1_decode: the frozen version 1 parser (rcvlink_v1.h) on stdin, one line per
- * non-empty frame: "ok <type> <seq>" or the counter it was refused into
- * ("bad_version", "bad_too_long", ...); then "counters frames_ok frames_bad".
+ * frozen_decode: a frozen older parser (v1/rcvlink_v1.h or v2/rcvlink_v2.h, chosen at build time with
+ * -DFROZEN_HEADER='"rcvlink_vN.h"' -I vN) on stdin, one line per non-empty frame: "ok <type> <seq>" or
+ * the counter it was refused into ("bad_version", "bad_too_long", ...); then "counters frames_ok frames_bad".
  * Built and run by tests/firmware_bridge/test_versions.py.
  */
 #include <stdio.h>
 
-#include "rcvlink_v1.h"
+#include FROZEN_HEADER
 
 int main(void) {
     rcvl_parser_t p;
