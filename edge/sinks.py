@@ -205,23 +205,14 @@ class SerialSink(Sink):
 
     def submit(self, results: list[PoseResult], frame_seq: int, capture_s: float | None = None) -> None:
         """capture_s: time.monotonic() at capture (latency = now - capture)."""
-        from firmware_bridge import protocol as P
-        from firmware_bridge.transform import pose_from_rt
+        from firmware_bridge.transform import message_from_result
 
         now = time.monotonic()
         cap_us = int((capture_s if capture_s is not None else now) * 1e6)
         lat_us = max(0, int((now - capture_s) * 1e6)) if capture_s is not None else 0
         for r in results:
-            status = P.Status[r.status.upper()]
             try:
-                if r.has_pose:
-                    msg = pose_from_rt(r.obj_id, r.R, r.t, status=status,
-                                       confidence=min(max(r.confidence, 0.0), 1.0), frame_seq=frame_seq & 0xFFFFFFFF,
-                                       capture_ts_us=cap_us, latency_us=lat_us)
-                else:
-                    msg = P.ObjectStatus(obj_id=r.obj_id, status=status, confidence=0.0,
-                                         frame_seq=frame_seq & 0xFFFFFFFF, capture_ts_us=cap_us)
-                if self.streamer.submit(msg):
+                if self.streamer.submit(message_from_result(r, frame_seq & 0xFFFFFFFF, cap_us, lat_us)):
                     self.sent += 1
             except ValueError as e:  # a pose the codec refuses must not stop the loop
                 self.refused += 1
