@@ -1,7 +1,7 @@
 """Static INT8 quantization (onnxruntime QDQ) with calibration and the accuracy gate.
 
 quant_pre_process (shape inference + graph optimisation), then
-quantize_static: QDQ format, per-channel int8 weights, uint8 activations
+quantize_static: QDQ format, per-channel int8 weights in 7 bits (reduce_range), uint8 activations
 (U8S8; on this CPU ~3x faster than fp32, while S8S8 was slower than fp32,
 see FACTS.md), MinMax calibration on rendered frames of the object. The head
 (the last Conv and what follows it: sigmoid, slices) stays fp32 so that the
@@ -57,8 +57,13 @@ def head_nodes(model) -> list[str]:
 
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequence[np.ndarray],
-                  input_name: str = "image", keep_head_fp32: bool = True) -> dict:
-    """fp32 ONNX -> U8S8 QDQ ONNX calibrated on inputs (each (1,C,H,W)). Returns a report."""
+                  input_name: str = "image", keep_head_fp32: bool = True, reduce_range: bool = True) -> dict:
+    """fp32 ONNX -> U8S8 QDQ ONNX calibrated on inputs (each (1,C,H,W)). Returns a report.
+
+    reduce_range: 7-bit weights. x86 CPUs without VNNI multiply u8 x s8 pairs into saturating
+    int16 (vpmaddubsw), so full-range weights overflow there and the bundle is worse on exactly
+    the hosts that differ from the export machine; 7 bits cannot overflow.
+    """
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
 
@@ -71,9 +76,10 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequ
         exclude = head_nodes(onnx.load(str(pre))) if keep_head_fp32 else []
         quantize_static(str(pre), str(out_path), _Reader(input_name, calibration), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=exclude or None)
+                        calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=exclude or None,
+                        reduce_range=reduce_range)
     return {"file": str(out_path), "method": "static QDQ, MinMax, per-channel", "activations": "uint8",
-            "weights": "int8", "calibration_frames": len(calibration), "fp32_nodes": exclude,
+            "weights": "int7 (reduce_range)" if reduce_range else "int8", "calibration_frames": len(calibration), "fp32_nodes": exclude,
             "bytes": out_path.stat().st_size, "seconds": round(time.time() - t0, 1)}
 
 
