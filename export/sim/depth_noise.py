@@ -122,6 +122,16 @@ def discontinuities(depth: np.ndarray, rel_jump: float) -> np.ndarray:
     return edge & (z > 0)
 
 
+def edge_holes(z: np.ndarray, rng: np.random.Generator, rel_jump: float, band_px: int, prob: float) -> np.ndarray:
+    """(H,W) bool: pixels lost at depth discontinuities, each with probability prob within
+    band_px of one (the matching window straddles two depths)."""
+    band = discontinuities(z, rel_jump)
+    if band_px > 1:
+        k = 2 * (band_px - 1) + 1
+        band = cv2.dilate(band.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    return band & (rng.random(z.shape) < prob)
+
+
 def apply_stereo_noise(depth: np.ndarray, rng: np.random.Generator, params: StereoNoise = StereoNoise(),
                        fx: float | None = None) -> np.ndarray:
     """Noise-free depth (H,W) float32 m -> OAK-D-like depth (H,W) float32 m, 0 = invalid.
@@ -141,11 +151,7 @@ def apply_stereo_noise(depth: np.ndarray, rng: np.random.Generator, params: Ster
     if params.shadow:
         valid &= ~occlusion_shadow(disparity(z, f if fx is None else fx, B), params.shadow_side)
     if params.edge_drop_prob > 0:
-        band = discontinuities(z, params.edge_rel_jump)
-        if params.edge_band_px > 1:
-            k = 2 * (params.edge_band_px - 1) + 1
-            band = cv2.dilate(band.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        valid &= ~(band & (rng.random(z.shape) < params.edge_drop_prob))
+        valid &= ~edge_holes(z, rng, params.edge_rel_jump, params.edge_band_px, params.edge_drop_prob)
     if params.dropout_prob > 0:
         valid &= rng.random(z.shape) >= params.dropout_prob
     if params.blob_rate > 0:
@@ -247,11 +253,7 @@ def apply_structured_light_noise(depth: np.ndarray, rng: np.random.Generator,
     if params.shadow:
         valid &= ~occlusion_shadow(disparity(z, f if fx is None else fx, B), params.shadow_side)
     if params.edge_drop_prob > 0:
-        band = discontinuities(z, params.edge_rel_jump)
-        if params.edge_band_px > 1:
-            k = 2 * (params.edge_band_px - 1) + 1
-            band = cv2.dilate(band.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        valid &= ~(band & (rng.random(z.shape) < params.edge_drop_prob))
+        valid &= ~edge_holes(z, rng, params.edge_rel_jump, params.edge_band_px, params.edge_drop_prob)
     weak = np.zeros(z.shape, bool)
     if rgb is not None:
         lum = _linear_luminance(rgb)
