@@ -40,13 +40,16 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
                    help="pose up to this many mask blobs and keep the one the scene supports best (0: one pose)")
     p.add_argument("--max-side", type=int, default=EstimatorConfig.max_side,
                    help="frames wider or taller than this (px) are refused, frame by frame")
+    p.add_argument("--max-instances", type=int, default=EstimatorConfig.max_instances,
+                   help="poses per object and frame: one per blob the scene supports (1: the best only)")
 
 
 def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
-    if a.threads < 1 or a.max_points < 3 or a.max_side < 1:
-        raise StartupError("--threads must be >= 1, --max-points >= 3 and --max-side >= 1")
+    if a.threads < 1 or a.max_points < 3 or a.max_side < 1 or not 1 <= a.max_instances <= 255:
+        raise StartupError("--threads must be >= 1, --max-points >= 3, --max-side >= 1 and --max-instances "
+                           "in 1..255 (the wire's instance field)")
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
-                           max_side=a.max_side, candidates=a.candidates, **extra)
+                           max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -197,7 +200,7 @@ def run_main(argv: list[str]) -> int:
                           min_confidence=None if st["estimator.min_confidence"] == "bundle"
                           else st["estimator.min_confidence"], max_points=st["estimator.max_points"],
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
-                          candidates=st["estimator.candidates"])
+                          candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

@@ -73,6 +73,8 @@ SPEC: dict[str, Setting] = {
     "estimator.max_points": Setting("int", 2000, _range(3, 1_000_000), "voters per keypoint"),
     "estimator.candidates": Setting("int", 4, _range(0, 16),
                                     "pose up to this many mask blobs, keep the best supported (0: one pose)"),
+    "estimator.max_instances": Setting("int", 1, _range(1, 255),
+                                       "poses per object and frame, one per blob the scene supports (1: best only)"),
     "estimator.sensor": Setting("str", "none", _one_of("none", "oak-d", "kinect"),
                                 "depth noise model for the confidence (edge.sensors): none, oak-d, kinect"),
     "estimator.max_side": Setting("int", 4096, _range(1, 65536), "frames wider or taller than this are refused"),

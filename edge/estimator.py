@@ -44,6 +44,8 @@ class PoseResult:
     first from 0, or -1 for all segmented pixels together (the only choice with fewer
     than 2 blobs). coverage: fraction of the posed model's expected visible surface the
     posed pixels explain; None unless candidates were compared.
+    instance: which pose of this object in this frame (0 the best supported; more with
+    config max_instances > 1, one per blob the scene supports, see Estimator._instances).
     """
     obj_id: int
     name: str
@@ -61,6 +63,7 @@ class PoseResult:
     n_candidates: int = 0
     candidate: int = -1
     coverage: float | None = None
+    instance: int = 0
 
     @property
     def has_pose(self) -> bool:
@@ -102,6 +105,14 @@ class EstimatorConfig:
     # (agreement x coverage); the zoom pass centres on the blob kept. 0 or 1: all pixels only.
     candidates: int = 4
     candidate_gap: float = 0.25
+    # several instances of one object (a bin of parts): besides the best pose, report up to
+    # max_instances - 1 more, one per other blob whose own pose the scene supports (agreement
+    # >= instance_min_agreement and coverage >= instance_min_coverage) and whose centre is more
+    # than instance_separation x the diameter from every pose already kept. 1: one per object.
+    max_instances: int = 1
+    instance_min_agreement: float = 0.9
+    instance_min_coverage: float = 0.3
+    instance_separation: float = 0.5
     # below this a pose is low_confidence; None: each bundle's own threshold (manifest
     # confidence.min_confidence, chosen on held-out frames), DEFAULT_MIN_CONFIDENCE without one
     min_confidence: float | None = None
@@ -212,7 +223,8 @@ class Estimator:
     def estimate(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> list[PoseResult]:
         """rgb (H,W,3) uint8 RGB, depth_m (H,W) float32 metres (0 = none), K (3,3).
 
-        Returns one PoseResult per bundle, in bundle order.
+        Returns one PoseResult per bundle, in bundle order; with config max_instances > 1,
+        each bundle's further instances follow its first (instance 1, 2, ...).
         """
         try:
             K = check_frame(rgb, depth_m, K, self.config.max_side)
@@ -223,16 +235,20 @@ class Estimator:
         out = []
         for obj in self.objects:
             res = PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR)
+            more: list[PoseResult] = []
             try:
-                self._estimate_one(obj, rgb, depth_m, K, tensors, res)
+                more = self._estimate_one(obj, rgb, depth_m, K, tensors, res)
             except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
                 res.status, res.reason = ERROR, f"{type(e).__name__}: {e}"
                 res.R = res.t = None
+                more = []
             out.append(res)
+            out.extend(more)
         return out
 
-    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, res: PoseResult) -> PoseResult:
-        """Fills res (timings as each stage ends, so a failure keeps what was measured)."""
+    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, res: PoseResult) -> list[PoseResult]:
+        """Fills res (timings as each stage ends, so a failure keeps what was measured); returns the
+        further instances (empty unless config max_instances > 1)."""
         b, cfg = obj.bundle, self.config
         tm = res.timings
         tm.update({st: 0.0 for st in STAGES})
@@ -253,11 +269,12 @@ class Estimator:
         first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None)
         blobs = self._blobs(obj, *first, tm)
         h_first = None
+        blob_hyps: list[_Hypothesis] = []  # the first pass's poses of single blobs (instances)
         window = None
         if cfg.zoom and b.zoom is not None:
             seg = outputs[0].seg > b.seg_threshold
             if len(blobs) > 1:  # the scene picks a blob first, and the zoom looks closer at that one
-                h_first = self._pass(obj, *first, blobs, tm)
+                h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
             window = zoom.zoom_window(seg, depth_m.shape, b.input, b.zoom)
@@ -269,44 +286,77 @@ class Estimator:
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)
-            hyps = [self._pass(obj, *second, self._blobs(obj, *second, tm), tm)]
+            hyps = [self._pass(obj, *second, self._blobs(obj, *second, tm), tm)[0]]
             # both passes give a pose; the scene decides (zoom wins ties)
             if cfg.zoom_keep_best:
-                hyps.append(h_first or self._pass(obj, *first, blobs, tm))
+                if h_first is None:
+                    h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
+                hyps.append(h_first)
         else:
-            hyps = [h_first or self._pass(obj, *first, blobs, tm)]
+            if h_first is None:
+                h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
+            hyps = [h_first]
 
         found = [h for h in hyps if h.reason == ""]
         if not found:
             res.n_points = max(h.n_points for h in hyps)
             res.status, res.reason = NOT_FOUND, hyps[0].reason
-            return res
+            return []
         if any(x.n_candidates > 1 for x in found):  # candidates were compared: the passes compare alike
             for x in found:
                 self._cover(obj, x)
             h = max(found, key=lambda x: x.support)
         else:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
+        tm["icp"] = 0.0
+        self._fill(obj, h, depth_m, K, res)
+        return self._instances(obj, h, blob_hyps, depth_m, K, tm) if cfg.max_instances > 1 else []
+
+    def _fill(self, obj: ObjectModel, h: "_Hypothesis", depth_m, K, res: PoseResult) -> None:
+        """res from hypothesis h: its pose (ICP-refined when configured), confidence and status."""
+        cfg = self.config
         res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
         res.zoom = h.window.zoom if h.window is not None else 1.0
         res.n_candidates, res.candidate, res.coverage = h.n_candidates, h.candidate, h.coverage
         R, t, res.confidence = h.R, h.t, h.confidence
-
-        tm["icp"] = 0.0
         if cfg.icp:
             t4 = time.perf_counter()
             R, t, res.icp_applied = self._refine(obj, depth_m, K, h.masks, h.window, h.points, R, t)
             if res.icp_applied:
                 res.confidence = surface_agreement(h.points, obj.surface, R, t, cfg.inlier_distance, cfg.sensor)
-            tm["icp"] = time.perf_counter() - t4
-
+            res.timings["icp"] = res.timings.get("icp", 0.0) + time.perf_counter() - t4
         res.R, res.t = R, t
         if res.confidence < obj.min_confidence:
             res.status = LOW_CONFIDENCE
             res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {obj.min_confidence:.1%})"
         else:
             res.status = OK
-        return res
+
+    def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
+                   tm: dict) -> list[PoseResult]:
+        """The further instances: the first pass's single-blob poses the scene supports (agreement
+        and coverage, config instance_min_*), best supported first, each more than
+        instance_separation x the diameter (model centres) from every pose kept before it.
+        Their timings are in instance 0's (the stages ran once for all)."""
+        cfg, b = self.config, obj.bundle
+        centre = b.model_points.mean(0).astype(np.float64)
+        kept = [best.R @ centre + best.t]
+        out: list[PoseResult] = []
+        for h in sorted(blob_hyps, key=lambda x: -x.support):
+            if len(out) + 1 >= cfg.max_instances:
+                break
+            if h.candidate < 0 or h.confidence < cfg.instance_min_agreement or \
+                    (h.coverage or 0.0) < cfg.instance_min_coverage:
+                continue
+            c = h.R @ centre + h.t
+            if min(float(np.linalg.norm(c - k)) for k in kept) <= cfg.instance_separation * b.diameter:
+                continue
+            kept.append(c)
+            r = PoseResult(b.obj_id, b.name, ERROR, instance=len(out) + 1)
+            self._fill(obj, h, depth_m, K, r)
+            tm["icp"] += r.timings.pop("icp", 0.0)
+            out.append(r)
+        return out
 
     def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict) -> list[np.ndarray]:
         """The candidate blobs of one pass's masks (edge.candidates), largest first; [] when switched off."""
@@ -321,21 +371,23 @@ class Estimator:
         tm["vote"] += time.perf_counter() - t0
         return found
 
-    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, blobs: list, tm: dict) -> "_Hypothesis":
-        """One pass's pose. With 2 or more blobs, every segmented pixel together and each of the
-        largest config.candidates blobs alone are posed, and the pose with the most support is kept
-        (ties: all pixels together); otherwise all pixels together, as without candidates."""
+    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, blobs: list,
+              tm: dict) -> tuple["_Hypothesis", list["_Hypothesis"]]:
+        """One pass's pose, and the poses found of single blobs. With 2 or more blobs, every
+        segmented pixel together and each of the largest config.candidates blobs alone are posed,
+        and the pose with the most support is kept (ties: all pixels together); otherwise all
+        pixels together, as without candidates (and no blob poses)."""
         whole = self._hypothesis(obj, outputs, depth_small, Ks, window, tm)
         whole.n_candidates = len(blobs)
         if len(blobs) < 2 or whole.reason:
-            return whole
+            return whole, []
         hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, tm, region=m, candidate=i)
                           for i, m in enumerate(blobs[:self.config.candidates])]
         found = [h for h in hyps if h.reason == ""]
         for h in found:
             h.n_candidates = len(blobs)
             self._cover(obj, h)
-        return max(found, key=lambda h: h.support)
+        return max(found, key=lambda h: h.support), [h for h in found if h.candidate >= 0]
 
     def _cover(self, obj: ObjectModel, h: "_Hypothesis") -> None:
         """h.coverage, once (edge.candidates.coverage)."""
