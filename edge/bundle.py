@@ -1,6 +1,7 @@
 """Object bundle: manifest + ONNX networks + model points, verified on load.
 
-The format is described in docs/interfaces.md (schema_version 1). A bundle is
+The format is described in docs/interfaces.md (schema_version 1: one object;
+schema_version 2: several objects behind one network, `load_objects`). A bundle is
 refused before anything runs when a file is missing, a hash is wrong, or the
 manifest contradicts itself; the reason is in the BundleError message, one
 line naming the bundle, the file and the field.
@@ -26,6 +27,7 @@ import numpy as np
 from edge import files
 
 SCHEMA_VERSION = 1
+SCHEMA_VERSIONS = (1, 2)  # 2: "objects", one network with a seg channel and 3 radius channels per object
 MANIFEST = "manifest.json"
 PRECISIONS = ("fp32", "fp16", "int8")
 NUM_KEYPOINTS = 3
@@ -76,6 +78,15 @@ class NetworkSpec:
     seg_output: str
     radius_output: str
     model: bytes = field(repr=False, compare=False)  # the verified ONNX bytes; sessions load these
+    # which output channels are this object's (schema 2: seg channel k, radius 3k..3k+2), and how
+    # many the network has in all; schema 1: channel 0 and every radius channel
+    seg_channel: int = 0
+    radius_channels: tuple[int, ...] | None = None
+    out_channels: tuple[int, int] | None = None  # (seg, radius); None: (1, len(keypoints))
+
+    @property
+    def channels(self) -> tuple[int, int]:
+        return self.out_channels or (1, len(self.keypoints))
 
 
 @dataclass(frozen=True)
@@ -350,16 +361,16 @@ def forbid_external_data(so) -> None:
 
 # --- sections of the manifest -----------------------------------------------------------------
 
-def _parse_object(obj: dict) -> tuple[str, int, float, bool]:
-    name = _get(obj, "name", str, "object.")
-    obj_id = _get(obj, "obj_id", int, "object.")
+def _parse_object(obj: dict, where: str = "object.") -> tuple[str, int, float, bool]:
+    name = _get(obj, "name", str, where)
+    obj_id = _get(obj, "obj_id", int, where)
     lo, hi = OBJ_ID_RANGE
     if not lo <= obj_id <= hi:
-        raise _bad("object.obj_id", f"must be an integer in {lo}..{hi}, got {obj_id}")
-    diameter = _finite_positive(_get(obj, "diameter", float, "object."), "object.diameter")
+        raise _bad(where + "obj_id", f"must be an integer in {lo}..{hi}, got {obj_id}")
+    diameter = _finite_positive(_get(obj, "diameter", float, where), where + "diameter")
     if diameter > 5.0:
-        raise _bad("object.diameter", f"{diameter} m is implausible (metres expected)")
-    symmetric = _opt(obj, "symmetric", bool, "object.", False)
+        raise _bad(where + "diameter", f"{diameter} m is implausible (metres expected)")
+    symmetric = _opt(obj, "symmetric", bool, where, False)
     return name, obj_id, diameter, symmetric
 
 
@@ -407,33 +418,33 @@ def _parse_input(d: dict) -> InputSpec:
     return InputSpec(w, h, rw, rh, order, tuple(mean), tuple(std), channels)
 
 
-def _parse_zoom(d) -> ZoomSpec:
+def _parse_zoom(d, where: str = "") -> ZoomSpec:
     if not isinstance(d, dict):
-        raise _bad("zoom", f"must be an object {{object_px, max_zoom}}, got {_show(d)}")
-    px = _finite_positive(_get(d, "object_px", float, "zoom."), "zoom.object_px")
-    mz = _get(d, "max_zoom", float, "zoom.")
+        raise _bad(where + "zoom", f"must be an object {{object_px, max_zoom}}, got {_show(d)}")
+    px = _finite_positive(_get(d, "object_px", float, where + "zoom."), where + "zoom.object_px")
+    mz = _get(d, "max_zoom", float, where + "zoom.")
     if not (math.isfinite(mz) and 1.0 <= mz <= 8.0):
-        raise _bad("zoom.max_zoom", f"must be in [1, 8], got {mz}")
+        raise _bad(where + "zoom.max_zoom", f"must be in [1, 8], got {mz}")
     return ZoomSpec(float(px), float(mz))
 
 
-def _parse_keypoints(v: Any) -> np.ndarray:
+def _parse_keypoints(v: Any, where: str = "") -> np.ndarray:
     if not isinstance(v, list) or len(v) != NUM_KEYPOINTS:
-        raise _bad("keypoints", f"must be {NUM_KEYPOINTS} points [x, y, z], got {_show(v)}")
-    return np.array([_numbers(p, 3, f"keypoints[{i}]") for i, p in enumerate(v)], np.float64)
+        raise _bad(where + "keypoints", f"must be {NUM_KEYPOINTS} points [x, y, z], got {_show(v)}")
+    return np.array([_numbers(p, 3, f"{where}keypoints[{i}]") for i, p in enumerate(v)], np.float64)
 
 
-def _check_keypoints(kps: np.ndarray, points: np.ndarray, diameter: float) -> None:
+def _check_keypoints(kps: np.ndarray, points: np.ndarray, diameter: float, where: str = "") -> None:
     """The keypoints span a triangle (Horn needs 3 non-collinear points) near the model."""
     area = 0.5 * float(np.linalg.norm(np.cross(kps[1] - kps[0], kps[2] - kps[0])))
     if area < MIN_KEYPOINT_AREA * diameter ** 2:
-        raise _bad("keypoints", f"are collinear or coincident: triangle area {area / diameter ** 2:.2e} "
+        raise _bad(where + "keypoints", f"are collinear or coincident: triangle area {area / diameter ** 2:.2e} "
                                 f"diameter^2, need >= {MIN_KEYPOINT_AREA:g}")
     centre = 0.5 * (points.max(0) + points.min(0)).astype(np.float64)
     reach = np.linalg.norm(kps - centre, axis=1) / diameter
     far = int(np.argmax(reach))
     if reach[far] > MAX_KEYPOINT_REACH:
-        raise _bad(f"keypoints[{far}]", f"is {reach[far]:.1f} diameters from the model points' centre "
+        raise _bad(f"{where}keypoints[{far}]", f"is {reach[far]:.1f} diameters from the model points' centre "
                                         f"(at most {MAX_KEYPOINT_REACH:g})")
 
 
@@ -445,16 +456,18 @@ def _parse_seg_threshold(m: dict) -> float:
     return thr
 
 
-def _parse_confidence(d: Any) -> float:
+def _parse_confidence(d: Any, where: str = "") -> float:
     if not isinstance(d, dict):
-        raise _bad("confidence", f"must be an object {{min_confidence, ...}}, got {_show(d)}")
-    thr = _get(d, "min_confidence", float, "confidence.")
+        raise _bad(where + "confidence", f"must be an object {{min_confidence, ...}}, got {_show(d)}")
+    thr = _get(d, "min_confidence", float, where + "confidence.")
     if not 0.0 <= thr <= 1.0:
-        raise _bad("confidence.min_confidence", f"must be in [0, 1], got {thr}")
+        raise _bad(where + "confidence.min_confidence", f"must be in [0, 1], got {thr}")
     return thr
 
 
-def _parse_network(n: Any, i: int, root: Path, real_root: Path) -> NetworkSpec:
+def _parse_network(n: Any, i: int, root: Path, real_root: Path, objects: int = 0) -> NetworkSpec:
+    """networks[i]. objects: 0 for schema 1 (its keypoints field names the radius channels); K for
+    schema 2 (K seg and 3K radius channels; the caller picks each object's)."""
     where = f"networks[{i}]."
     if not isinstance(n, dict):
         raise _bad(f"networks[{i}]", f"must be an object, got {_show(n)}")
@@ -463,9 +476,13 @@ def _parse_network(n: Any, i: int, root: Path, real_root: Path) -> NetworkSpec:
     prec = _get(n, "precision", str, where)
     if prec not in PRECISIONS:
         raise _bad(where + "precision", f"must be one of {PRECISIONS}, got {_show(prec)}")
-    kp = _get(n, "keypoints", list, where)
-    if not kp or not all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k < NUM_KEYPOINTS for k in kp):
-        raise _bad(where + "keypoints", f"must be indices in 0..{NUM_KEYPOINTS - 1}, got {_show(kp)}")
+    if objects:
+        kp = list(range(NUM_KEYPOINTS))
+    else:
+        kp = _get(n, "keypoints", list, where)
+        if not kp or not all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k < NUM_KEYPOINTS
+                             for k in kp):
+            raise _bad(where + "keypoints", f"must be indices in 0..{NUM_KEYPOINTS - 1}, got {_show(kp)}")
     outs = _get(n, "outputs", dict, where)
     seg = _get(outs, "seg", str, where + "outputs.")
     radius = _get(outs, "radius", str, where + "outputs.")
@@ -478,12 +495,13 @@ def _parse_network(n: Any, i: int, root: Path, real_root: Path) -> NetworkSpec:
     if external:
         raise BundleError(f"{rel}: uses ONNX external data, which {MANIFEST} {where}sha256 does not cover; "
                           f"re-export with external_data=False")
-    return NetworkSpec(root / rel, sha, prec, tuple(kp), input_name, seg, radius, model)
+    out_channels = (objects, NUM_KEYPOINTS * objects) if objects else None
+    return NetworkSpec(root / rel, sha, prec, tuple(kp), input_name, seg, radius, model, out_channels=out_channels)
 
 
-def _parse_model_points(mp: dict, diameter: float, real_root: Path) -> np.ndarray:
-    rel = _get(mp, "file", str, "model_points.")
-    data = _read_verified(real_root, rel, _sha_field(mp, "model_points."), "model_points.")
+def _parse_model_points(mp: dict, diameter: float, real_root: Path, where: str = "") -> np.ndarray:
+    rel = _get(mp, "file", str, where + "model_points.")
+    data = _read_verified(real_root, rel, _sha_field(mp, where + "model_points."), where + "model_points.")
     try:
         pts = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - any parse failure is a bad bundle
@@ -492,15 +510,15 @@ def _parse_model_points(mp: dict, diameter: float, real_root: Path) -> np.ndarra
             or pts.shape[1] != 3 or len(pts) < 3 or not np.all(np.isfinite(pts))):
         raise BundleError(f"{rel}: model points must be finite numbers (M,3) with M >= 3, "
                           f"got {getattr(pts, 'shape', '?')} {getattr(pts, 'dtype', type(pts).__name__)}")
-    count = _opt(mp, "count", int, "model_points.", len(pts))
+    count = _opt(mp, "count", int, where + "model_points.", len(pts))
     if count != len(pts):
-        raise _bad("model_points.count", f"says {count} points, {rel} has {len(pts)}")
+        raise _bad(where + "model_points.count", f"says {count} points, {rel} has {len(pts)}")
     pts = pts.astype(np.float32)
     # bounding-box diagonal: diameter <= diagonal <= sqrt(3) * diameter for any point set
     extent = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     if not (0.3 * diameter <= extent <= 1.75 * diameter + 1e-6):
         raise BundleError(f"{rel}: model points span {extent * 1000:.1f} mm, inconsistent with {MANIFEST} "
-                          f"object.diameter {diameter * 1000:.1f} mm (units?)")
+                          f"{where or 'object.'}diameter {diameter * 1000:.1f} mm (units?)")
     return pts
 
 
@@ -517,8 +535,9 @@ def _parse_networks(m: dict, root: Path, real_root: Path) -> list[NetworkSpec]:
 
 # --- loading ----------------------------------------------------------------------------------
 
-def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
-    """Load and verify a bundle folder; raises BundleError with the reason.
+def load_objects(bundle_dir: str | Path, check_onnx: bool = True) -> list[Bundle]:
+    """Every object of a bundle folder, verified (schema 1: one; schema 2: one per objects[k], sharing
+    the network, whose outputs each reads its own channels of); raises BundleError with the reason.
 
     check_onnx: also open each network with onnxruntime, check its input and
     output names and shapes, and run it once on a blank input.
@@ -530,40 +549,85 @@ def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
         raise BundleError(f"bundle {root}: {e}") from None
 
 
-def _load(root: Path, check_onnx: bool) -> Bundle:
+def load_bundle(bundle_dir: str | Path, check_onnx: bool = True) -> Bundle:
+    """The one object of a bundle folder (load_objects for a bundle of several)."""
+    objs = load_objects(bundle_dir, check_onnx)
+    if len(objs) != 1:
+        raise BundleError(f"bundle {bundle_dir}: holds {len(objs)} objects "
+                          f"({', '.join(b.name for b in objs)}); load them with load_objects")
+    return objs[0]
+
+
+def _load(root: Path, check_onnx: bool) -> list[Bundle]:
     if not root.is_dir():
         raise BundleError("folder does not exist")
     real_root = root.resolve()
     m = _read_manifest(real_root)
     ver = _get(m, "schema_version", int, "")
-    if ver != SCHEMA_VERSION:
-        raise _bad("schema_version", f"{ver} not supported (this runtime reads {SCHEMA_VERSION})")
-    name, obj_id, diameter, symmetric = _parse_object(_get(m, "object", dict, ""))
+    if ver not in SCHEMA_VERSIONS:
+        raise _bad("schema_version", f"{ver} not supported (this runtime reads {', '.join(map(str, SCHEMA_VERSIONS))})")
     radius_scale = _parse_units(m)
-    kps = _parse_keypoints(_get(m, "keypoints", list, ""))
     seg_thr = _parse_seg_threshold(m)
     inp = _parse_input(_get(m, "input", dict, ""))
-    zoom = _parse_zoom(m["zoom"]) if m.get("zoom") is not None else None
-    min_conf = _parse_confidence(m["confidence"]) if m.get("confidence") is not None else None
-    networks = _parse_networks(m, root, real_root)
-    pts = _parse_model_points(_get(m, "model_points", dict, ""), diameter, real_root)
-    _check_keypoints(kps, pts, diameter)
-    b = Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts, zoom,
-               min_conf)
+    if ver == 1:
+        out = [_object(m, "", root, real_root, radius_scale, seg_thr, inp, _parse_networks(m, root, real_root))]
+    else:
+        out = _load_objects(m, root, real_root, radius_scale, seg_thr, inp)
     if check_onnx:
-        for i, net in enumerate(networks):
+        for i, net in enumerate(out[0].networks):
             _check_network(net, i, inp)
-    return b
+    return out
+
+
+def _object(d: dict, where: str, root: Path, real_root: Path, radius_scale: float, seg_thr: float,
+            inp: InputSpec, networks: list[NetworkSpec]) -> Bundle:
+    """One object's Bundle: its fields from d (schema 1: the manifest, object.*; schema 2: objects[k].*)."""
+    obj_where = where or "object."
+    name, obj_id, diameter, symmetric = _parse_object(_get(d, "object", dict, "") if not where else d, obj_where)
+    kps = _parse_keypoints(_get(d, "keypoints", list, where), where)
+    zoom = _parse_zoom(d["zoom"], where) if d.get("zoom") is not None else None
+    min_conf = _parse_confidence(d["confidence"], where) if d.get("confidence") is not None else None
+    pts = _parse_model_points(_get(d, "model_points", dict, where), diameter, real_root, where)
+    _check_keypoints(kps, pts, diameter, where)
+    return Bundle(root, d, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts,
+                  zoom, min_conf)
+
+
+def _load_objects(m: dict, root: Path, real_root: Path, radius_scale: float, seg_thr: float,
+                  inp: InputSpec) -> list[Bundle]:
+    """Schema 2: objects[k] is seg channel k and radius channels 3k..3k+2 of the one network."""
+    from dataclasses import replace
+
+    objs = _get(m, "objects", list, "")
+    if not objs:
+        raise _bad("objects", "is empty")
+    nets_raw = _get(m, "networks", list, "")
+    if len(nets_raw) != 1:
+        raise _bad("networks", f"must hold exactly one network in schema_version 2, got {len(nets_raw)}")
+    net = _parse_network(nets_raw[0], 0, root, real_root, objects=len(objs))
+    out = []
+    for k, d in enumerate(objs):
+        where = f"objects[{k}]."
+        if not isinstance(d, dict):
+            raise _bad(f"objects[{k}]", f"must be an object, got {_show(d)}")
+        ch = NUM_KEYPOINTS * k
+        spec = replace(net, seg_channel=k, radius_channels=tuple(range(ch, ch + NUM_KEYPOINTS)))
+        out.append(_object(d, where, root, real_root, radius_scale, seg_thr, inp, [spec]))
+    ids = [b.obj_id for b in out]
+    if len(set(ids)) != len(ids):
+        raise _bad("objects", f"obj_ids must differ, got {ids}")
+    return out
 
 
 # --- networks ---------------------------------------------------------------------------------
 
-def output_shape_error(seg: np.ndarray, radius: np.ndarray, k: int, h: int, w: int) -> str | None:
+def output_shape_error(seg: np.ndarray, radius: np.ndarray, channels: tuple[int, int], h: int, w: int) -> str | None:
     """Why a network's (seg, radius) outputs cannot be cropped to the (h, w) resize area, or None.
 
-    seg must be float32 (1,1,>=h,>=w), radius float32 (1,k,>=h,>=w) (docs/interfaces.md).
+    seg must be float32 (1,S,>=h,>=w), radius float32 (1,R,>=h,>=w) with (S, R) = channels
+    (NetworkSpec.channels; docs/interfaces.md).
     """
-    for role, a, ch in (("seg", seg, 1), ("radius", radius, k)):
+    for role, a, ch in (("seg", seg, channels[0]), ("radius", radius, channels[1])):
         if a.ndim != 4 or a.shape[:2] != (1, ch) or a.shape[2] < h or a.shape[3] < w:
             return f"{role} output shape {a.shape}, expected (1,{ch},>={h},>={w})"
         if a.dtype != np.float32:
@@ -583,7 +647,7 @@ def _check_session_io(sess, net: NetworkSpec, where: str, inp: InputSpec) -> Non
     if len(shape) != 4 or any(isinstance(s, int) and s != w for s, w in zip(shape, want)):
         raise BundleError(f"{net.file.name}: input shape {shape} != {want} ({MANIFEST} input.channels "
                           f"{inp.channels!r}, input.width/height)")
-    for role, name, ch in (("seg", net.seg_output, 1), ("radius", net.radius_output, len(net.keypoints))):
+    for role, name, ch in (("seg", net.seg_output, net.channels[0]), ("radius", net.radius_output, net.channels[1])):
         if name not in outs:
             raise BundleError(f"{net.file.name}: no {role} output {name!r} ({MANIFEST} {where}outputs.{role}; "
                               f"has {list(outs)})")
@@ -614,7 +678,7 @@ def _check_network(net: NetworkSpec, i: int, inp: InputSpec) -> None:
     except Exception as e:  # noqa: BLE001
         raise BundleError(f"{net.file.name}: fails on a blank {inp.width}x{inp.height} input "
                           f"({_one_line(e)})") from None
-    why = output_shape_error(seg, radius, len(net.keypoints), inp.resize_height, inp.resize_width)
+    why = output_shape_error(seg, radius, net.channels, inp.resize_height, inp.resize_width)
     if why:
         raise BundleError(f"{net.file.name}: on a blank input, {why} ({MANIFEST} {where}keypoints, input.resize)")
     if not (np.all(np.isfinite(seg)) and np.all(np.isfinite(radius))):

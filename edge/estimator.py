@@ -190,10 +190,11 @@ def check_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_side: i
 class ObjectModel:
     """A bundle with its sessions and what the estimator precomputes for it."""
 
-    def __init__(self, bundle: Bundle, cfg: EstimatorConfig, several: bool = False):
+    def __init__(self, bundle: Bundle, cfg: EstimatorConfig, several: bool = False, pool: dict | None = None):
         self.bundle = bundle
         self.min_confidence = ok_threshold(bundle, cfg)
-        self.networks = BundleNetworks(bundle, threads=cfg.threads, several=several, providers=cfg.providers)
+        self.networks = BundleNetworks(bundle, threads=cfg.threads, several=several, providers=cfg.providers,
+                                       pool=pool)
         self.surface = icp.model_surface(bundle.model_points)
 
 
@@ -205,8 +206,9 @@ class Estimator:
             raise ValueError("need at least one bundle")
         self.config = config or EstimatorConfig()
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
-        several = sum(len(b.networks) for b in bundles) > 1 or not self.config.spinning
-        self.objects = [ObjectModel(b, self.config, several) for b in bundles]
+        several = len({(str(n.file), n.sha256) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
+        pool: dict = {}  # objects of one multi-object bundle share its network's session
+        self.objects = [ObjectModel(b, self.config, several, pool) for b in bundles]
 
     def warm_up(self) -> None:
         """Load the numba kernels and run each session once, so the first frame is not slow."""
@@ -232,12 +234,13 @@ class Estimator:
             return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, f"bad frame: {e}") for o in self.objects]
         numba.set_num_threads(max(1, min(self.config.vote_threads, numba.config.NUMBA_NUM_THREADS)))
         tensors: dict = {}  # bundles with the same input spec share the preprocessing
+        raw: dict = {}  # and objects of one network share its whole-frame pass (edge.infer.NetworkSession)
         out = []
         for obj in self.objects:
             res = PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR)
             more: list[PoseResult] = []
             try:
-                more = self._estimate_one(obj, rgb, depth_m, K, tensors, res)
+                more = self._estimate_one(obj, rgb, depth_m, K, tensors, raw, res)
             except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
                 res.status, res.reason = ERROR, f"{type(e).__name__}: {e}"
                 res.R = res.t = None
@@ -246,7 +249,8 @@ class Estimator:
             out.extend(more)
         return out
 
-    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, res: PoseResult) -> list[PoseResult]:
+    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, raw: dict,
+                      res: PoseResult) -> list[PoseResult]:
         """Fills res (timings as each stage ends, so a failure keeps what was measured); returns the
         further instances (empty unless config max_instances > 1)."""
         b, cfg = obj.bundle, self.config
@@ -259,7 +263,7 @@ class Estimator:
         tensor = tensors[key]
         t1 = time.perf_counter()
         tm["preprocess"] = t1 - t0
-        outputs = obj.networks.run(tensor)
+        outputs = obj.networks.run(tensor, raw.setdefault(key, {}))
         t2 = time.perf_counter()
         tm["infer"] = t2 - t1
 

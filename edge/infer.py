@@ -135,42 +135,58 @@ class NetworkOutput:
 
 class NetworkSession:
     """One onnxruntime session for one network of a bundle, made from the bytes load_bundle
-    hashed (net.model), not from the file, which may have changed since."""
+    hashed (net.model), not from the file, which may have changed since. Objects of one
+    schema-2 bundle share a network: give them the same session (pool, keyed by file and sha256)."""
 
     def __init__(self, net: NetworkSpec, spec: InputSpec, threads: int = 2, several: bool = False,
-                 providers: list[str] | None = None):
+                 providers: list[str] | None = None, pool: dict | None = None):
         import onnxruntime as ort
 
         self.net = net
         self.spec = spec
-        self.session = ort.InferenceSession(net.model, session_options(threads, several),
-                                            providers=providers or ["CPUExecutionProvider"])
+        self.key = (str(net.file), net.sha256)  # one network file of one bundle folder
+        session = None if pool is None else pool.get(self.key)
+        if session is None:
+            session = ort.InferenceSession(net.model, session_options(threads, several),
+                                           providers=providers or ["CPUExecutionProvider"])
+            if pool is not None:
+                pool[self.key] = session
+        self.session = session
 
-    def run(self, tensor: np.ndarray) -> NetworkOutput:
-        """tensor: (1,C,H,W) float32 from preprocess()."""
-        try:
-            seg, radius = self.session.run([self.net.seg_output, self.net.radius_output],
-                                           {self.net.input_name: tensor})
-        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types
-            raise InferenceError(f"{self.net.file.name}: {e}") from None
+    def run(self, tensor: np.ndarray, memo: dict | None = None) -> NetworkOutput:
+        """tensor: (1,C,H,W) float32 from preprocess(). memo: the raw outputs of networks already
+        run on this same tensor, by (file, sha256) (one pass serves every object of the network)."""
+        raw = None if memo is None else memo.get(self.key)
+        if raw is None:
+            try:
+                raw = self.session.run([self.net.seg_output, self.net.radius_output], {self.net.input_name: tensor})
+            except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types
+                raise InferenceError(f"{self.net.file.name}: {e}") from None
+            if memo is not None:
+                memo[self.key] = raw
+        return self.crop(*raw)
+
+    def crop(self, seg: np.ndarray, radius: np.ndarray) -> NetworkOutput:
+        """This object's channels of the raw outputs, cropped to the resize area."""
         h, w = self.spec.resize_height, self.spec.resize_width
-        why = output_shape_error(seg, radius, len(self.net.keypoints), h, w)
+        why = output_shape_error(seg, radius, self.net.channels, h, w)
         if why:
             raise InferenceError(f"{self.net.file.name}: {why}")
-        return NetworkOutput(seg[0, 0, :h, :w], radius[0, :, :h, :w], self.net.keypoints)
+        rc = slice(None) if self.net.radius_channels is None else list(self.net.radius_channels)
+        return NetworkOutput(seg[0, self.net.seg_channel, :h, :w], radius[0, rc, :h, :w], self.net.keypoints)
 
 
 class BundleNetworks:
-    """All sessions of one bundle; run() maps a colour frame to network outputs."""
+    """All sessions of one bundle object; run() maps a colour frame to network outputs."""
 
     def __init__(self, bundle: Bundle, threads: int = 2, several: bool | None = None,
-                 providers: list[str] | None = None):
+                 providers: list[str] | None = None, pool: dict | None = None):
         self.bundle = bundle
         several = len(bundle.networks) > 1 if several is None else several
-        self.sessions = [NetworkSession(n, bundle.input, threads, several, providers) for n in bundle.networks]
+        self.sessions = [NetworkSession(n, bundle.input, threads, several, providers, pool) for n in bundle.networks]
 
-    def run(self, tensor: np.ndarray) -> list[NetworkOutput]:
-        return [s.run(tensor) for s in self.sessions]
+    def run(self, tensor: np.ndarray, memo: dict | None = None) -> list[NetworkOutput]:
+        return [s.run(tensor, memo) for s in self.sessions]
 
 
 def output_to_frame_pixels(shape_out: tuple[int, int], shape_frame: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

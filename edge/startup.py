@@ -8,15 +8,16 @@ import sys
 
 import numpy as np
 
-from edge.bundle import Bundle, BundleError, load_bundle
+from edge.bundle import Bundle, BundleError, load_objects
 
 
 def load_bundles(dirs: list[str]) -> list[Bundle]:
-    """Load and verify every bundle; BundleError (with the folder) on the first bad one."""
+    """Load and verify every bundle, one Bundle per object (a schema-2 bundle holds several);
+    BundleError (with the folder) on the first bad one."""
     out = []
     for d in dirs:
         try:
-            out.append(load_bundle(d))
+            out.extend(load_objects(d))
         except BundleError as e:  # the message starts with "bundle DIR:"
             raise BundleError(f"refusing {e}" if str(e).startswith("bundle ") else f"refusing bundle {d}: {e}") from None
     ids = [b.obj_id for b in out]

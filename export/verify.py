@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from edge.bundle import BundleError, load_bundle
+from edge.bundle import BundleError, load_objects
 
 
 def main(argv: list[str]) -> int:
@@ -17,9 +17,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-onnx", action="store_true", help="skip opening the networks with onnxruntime")
     a = p.parse_args(argv)
     try:
-        b = load_bundle(a.bundle, check_onnx=not a.no_onnx)
+        objs = load_objects(a.bundle, check_onnx=not a.no_onnx)
     except BundleError as e:
         print(f"INVALID: {e}")
         return 1
-    print(f"OK: {b.summary()}")
+    for b in objs:
+        print(f"OK: {b.summary()}")
     return 0

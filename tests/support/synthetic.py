@@ -137,13 +137,16 @@ def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarra
 
 
 def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(128, 160)) -> Path:
-    """An ONNX graph image -> (seg, radius) returning the baked maps (+ 0 * mean(image))."""
+    """An ONNX graph image -> (seg, radius) returning the baked maps (+ 0 * mean(image)).
+
+    seg (h,w), or (S,h,w) for S seg channels (a multi-object network); radius (k,h,w)."""
     from onnx import helper, numpy_helper
 
     H, W = in_hw
     k = radius.shape[0]
-    seg_p = np.zeros((1, 1, H, W), np.float32)
-    seg_p[0, 0, :seg.shape[0], :seg.shape[1]] = seg
+    seg = seg[None] if seg.ndim == 2 else seg
+    seg_p = np.zeros((1, seg.shape[0], H, W), np.float32)
+    seg_p[0, :, :seg.shape[1], :seg.shape[2]] = seg
     rad_p = np.zeros((1, k, H, W), np.float32)
     rad_p[0, :, :radius.shape[1], :radius.shape[2]] = radius
     inits = [numpy_helper.from_array(seg_p, "seg_map"), numpy_helper.from_array(rad_p, "radius_map"),
@@ -152,7 +155,35 @@ def onnx_constant_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_hw=(12
              helper.make_node("Mul", ["m", "zero"], ["m0"]),
              helper.make_node("Add", ["seg_map", "m0"], ["seg"]),
              helper.make_node("Add", ["radius_map", "m0"], ["radius"])]
-    return _save_net(nodes, inits, "tiny", 3, H, W, k, path)
+    return _save_net(nodes, inits, "tiny", 3, H, W, k, path, seg_channels=seg_p.shape[1])
+
+
+def make_multi_bundle(out: Path, objects: list[tuple[Box, str, dict | None]], boxes: list[Box],
+                      K: np.ndarray = K_DEFAULT) -> Path:
+    """A verified tiny schema-2 bundle: one network with a seg channel and 3 radius channels per
+    object. objects: (the box whose pose the object's radii follow, name, decoys of baked_maps);
+    every object is a box of EXTENT with its own obj_id (1, 2, ...); boxes: the scene."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pts = box_points(EXTENT)
+    kps = keypoints_of(EXTENT)
+    np.save(out / "model_points.npy", pts)
+    segs, radii = [], []
+    for bx, _, decoys in objects:
+        seg, radius = baked_maps(boxes, next(i for i, b in enumerate(boxes) if b is bx), K, kps, decoys=decoys)
+        segs.append(seg)
+        radii.append(radius)
+    f = onnx_constant_net(out / "net.onnx", np.stack(segs), np.concatenate(radii))
+    m = tiny_manifest("multi", 1, float(np.linalg.norm(EXTENT)), kps, [], out, len(pts))
+    mp = m.pop("model_points")
+    obj, kp = m.pop("object"), m.pop("keypoints")
+    m["schema_version"] = 2
+    m["objects"] = [dict(obj, name=name, obj_id=i + 1, keypoints=kp, model_points=mp)
+                    for i, (_, name, _) in enumerate(objects)]
+    m["networks"] = [{"file": f.name, "sha256": file_sha256(f), "precision": "fp32", "input_name": "image",
+                      "outputs": {"seg": "seg", "radius": "radius"}}]
+    write_manifest(out, m)
+    return out
 
 
 def tiny_manifest(name: str, obj_id: int, diameter: float, keypoints: np.ndarray, networks: list[dict],
@@ -341,13 +372,14 @@ def onnx_normals_gated_net(path: Path, seg: np.ndarray, radius: np.ndarray, in_h
     return _save_net(nodes, inits, "tiny_rgbn", 6, H, W, k, path)
 
 
-def _save_net(nodes, inits, name: str, channels: int, H: int, W: int, k: int, path):
-    """A checked opset-17 model: input "image" (1,channels,H,W), outputs "seg" (1,1,H,W), "radius" (1,k,H,W)."""
+def _save_net(nodes, inits, name: str, channels: int, H: int, W: int, k: int, path, seg_channels: int = 1):
+    """A checked opset-17 model: input "image" (1,channels,H,W), outputs "seg" (1,seg_channels,H,W),
+    "radius" (1,k,H,W)."""
     import onnx
     from onnx import TensorProto, helper
     graph = helper.make_graph(
         nodes, name, [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, channels, H, W])],
-        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, 1, H, W]),
+        [helper.make_tensor_value_info("seg", TensorProto.FLOAT, [1, seg_channels, H, W]),
          helper.make_tensor_value_info("radius", TensorProto.FLOAT, [1, k, H, W])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
