@@ -15,13 +15,14 @@ import json
 import queue
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 from edge.app import (StartupError, add_estimator_options, add_output_options, build_outputs, estimator_config,
                       finish)
 from edge.startup import load_bundles, load_startup
 from edge import logs
-from edge.bundle import BundleError
+from edge.bundle import Bundle, BundleError
 from edge.estimator import Estimator, EstimatorConfig
 from edge.exitcodes import ExitCode
 from edge.loop import Sink, run_frames
@@ -217,6 +218,11 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
+    p.add_argument("--objects", help="comma-separated object counts, e.g. 1,3,8: fps against the number of "
+                                     "objects (copies of the first bundle's object under other obj_ids)")
+    p.add_argument("--separate", action="store_true",
+                   help="with --objects: each copy its own network session (one pass per object, as K "
+                        "schema-1 bundles), instead of one network for all (a schema-2 bundle)")
     a = p.parse_args(argv)
     prog = "rcvpose-edge bench replay"
     dirs = a.bundle or [str(DEMO_BUNDLE)]
@@ -230,10 +236,20 @@ def bench(argv: list[str]) -> int:
         return int(ExitCode.REFUSED)
     for b in bundles:
         print(b.summary())
-    estimator = Estimator(bundles, EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points,
-                                                   vote_threads=a.vote_threads, radial_fit=a.radial_fit,
-                                                   spinning=a.spin))
+    cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
+                          radial_fit=a.radial_fit, spinning=a.spin)
     stop = StopFlag().install()
+    if a.objects:
+        try:
+            counts = [int(x) for x in a.objects.split(",")]
+            if not counts or min(counts) < 1 or max(counts) > 64:
+                raise ValueError
+        except ValueError:
+            print(f"{prog}: --objects must be counts in 1..64 separated by commas, got {a.objects!r}",
+                  file=sys.stderr)
+            return int(ExitCode.REFUSED)
+        return _bench_objects(bundles[0], counts, a.separate, scenes, cfg, a, stop)
+    estimator = Estimator(bundles, cfg)
     replay(scenes, estimator, limit=a.warmup, stop=stop)
     shapes: set = set()
 
@@ -262,4 +278,39 @@ def bench(argv: list[str]) -> int:
     if lat:
         print(f"latency frame read -> poses ready: p50 {lat['p50']:.0f} p95 {lat['p95']:.0f} p99 {lat['p99']:.0f} ms")
     print(json.dumps({"bench": "replay", **best}, sort_keys=True))
+    return int(ExitCode.OK)
+
+
+def object_copies(bundle: Bundle, k: int, separate: bool) -> list[Bundle]:
+    """k copies of a bundle's object under obj_ids obj_id, obj_id + 1, ...: one network for all
+    (the estimator shares a session by network file and runs its pass once per frame, as for
+    a schema-2 bundle's objects), or with separate=True each reading its own copy of the
+    network file's bytes, so each gets its own session and pass (as k schema-1 bundles)."""
+    out = []
+    for i in range(k):
+        nets = [replace(n, file=n.file.with_name(f"{n.file.stem}.copy{i}{n.file.suffix}")) if separate and i
+                else n for n in bundle.networks]
+        out.append(replace(bundle, obj_id=bundle.obj_id + i, name=f"{bundle.name}{i}" if i else bundle.name,
+                           networks=nets))
+    return out
+
+
+def _bench_objects(bundle: Bundle, counts: list[int], separate: bool, scenes: list[Path], cfg: EstimatorConfig,
+                   a, stop) -> int:
+    """fps and ms per stage against the number of objects (see object_copies)."""
+    rows = []
+    for k in counts:
+        if stopped(stop):
+            break
+        est = Estimator(object_copies(bundle, k, separate), cfg)
+        replay(scenes, est, limit=a.warmup, stop=stop)
+        best = max((replay(scenes, est, limit=a.limit, prefetch=a.prefetch, stop=stop).as_dict()
+                    for _ in range(a.repeat)), key=lambda d: d["fps"] or 0)
+        rows.append({"objects": k, "fps": best["fps"], "ms": best["ms"], "latency_ms": best.get("latency_ms")})
+        print(f"objects {k:>2}: {best['fps']} fps, infer {best['ms']['infer']:.1f} ms, "
+              f"vote {best['ms']['vote']:.1f} ms, fit {best['ms']['fit']:.1f} ms, total {best['ms']['total']:.1f} "
+              f"ms/frame ({'a network per object' if separate else 'one network for all'})", flush=True)
+    if not rows:
+        return int(ExitCode.INTERRUPTED)
+    print(json.dumps({"bench": "replay objects", "separate": separate, "rows": rows}, sort_keys=True))
     return int(ExitCode.OK)

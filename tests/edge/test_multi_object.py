@@ -93,3 +93,25 @@ def test_bad_multi_object_manifests_are_refused_in_one_line(multi, tmp_path, edi
         load_objects(root)
     msg = str(e.value)
     assert "\n" not in msg and msg.startswith(f"bundle {root}: ") and why in msg, msg
+
+
+def test_object_copies_share_one_network_or_get_their_own(multi):
+    from edge.replay import object_copies
+
+    b = load_objects(multi)[0]
+    shared, separate = object_copies(b, 3, False), object_copies(b, 3, True)
+    assert [c.obj_id for c in shared] == [1, 2, 3] and [c.name for c in shared] == ["a", "a1", "a2"]
+    sessions = lambda bs: {id(s.session) for o in Estimator(bs, EstimatorConfig(threads=1)).objects
+                           for s in o.networks.sessions}
+    assert len(sessions(shared)) == 1 and len(sessions(separate)) == 3
+
+
+def test_bench_prints_fps_against_the_object_count(capsys):
+    from edge.replay import bench
+
+    assert bench(["--objects", "1,2", "--limit", "1", "--warmup", "0"]) == 0
+    out = capsys.readouterr().out
+    d = json.loads(out.strip().splitlines()[-1])
+    assert [r["objects"] for r in d["rows"]] == [1, 2] and all(r["fps"] > 0 for r in d["rows"])
+    assert "objects  2:" in out and "one network for all" in out
+    assert bench(["--objects", "0,x"]) == 2
