@@ -36,6 +36,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
     p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
     p.add_argument("--render-seed", type=int, default=0)
+    p.add_argument("--render-workers", type=int, default=0,
+                   help="processes rendering the training frames (0: one per CPU core)")
     p.add_argument("--poses", choices=("uniform", "resting"), default="resting",
                    help="training orientations: uniform, or resting on a table seen from above")
     p.add_argument("--sensor", choices=("oak-d", "kinect"), default="oak-d",
@@ -70,9 +72,9 @@ def main(argv: list[str]) -> int:
                          f"{a.sensor!r}; use another --work folder")
     print(f"[2/7] training frames ({a.sensor} depth): {have} cached, {a.frames} wanted")
     if have < a.frames:
-        from export.samples import render_cache
+        from export.samples import render_frames
 
-        render_cache(work, a.frames - have, seed=a.render_seed, start=have, poses=a.poses, sensor=a.sensor)
+        render_frames(work, a.frames, seed=a.render_seed, poses=a.poses, sensor=a.sensor, workers=a.render_workers)
 
     from export.train import network_plan, train_all
 

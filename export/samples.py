@@ -109,6 +109,65 @@ def render_cache(work: str | Path, count: int, seed: int = 0, width: int = 640, 
                        part=start)
 
 
+def missing_ranges(cache_dir: str | Path, total: int, chunk: int = 500) -> list[tuple[int, int]]:
+    """(start, count) chunks of frames 0..total-1 that no finished part of the cache holds.
+
+    A part is finished when its cache_PPPPPP.json is written (the last thing write_cache does);
+    frames are never counted twice, whatever order parallel parts finished in.
+    """
+    have = np.zeros(total, bool)
+    for p in Path(cache_dir).glob("cache_*.json"):
+        info = json.loads(p.read_text())
+        a = int(info["part"])
+        have[a:a + int(info["count"])] = True
+    out = []
+    i = 0
+    while i < total:
+        if have[i]:
+            i += 1
+            continue
+        j = i
+        while j < total and not have[j] and j - i < chunk:
+            j += 1
+        out.append((i, j - i))
+        i = j
+    return out
+
+
+def _render_part(args: tuple) -> dict:
+    work, start, count, seed, poses, sensor, progress = args
+    cache = Path(work) / "cache"
+    for stale in cache.glob(f"shard_{start:06d}_*.npz"):  # an interrupted earlier try of this part
+        stale.unlink()
+    return render_cache(work, count, seed, start=start, progress=progress, poses=poses, sensor=sensor)
+
+
+def render_frames(work: str | Path, total: int, seed: int = 0, poses: str = "uniform", sensor: str = "oak-d",
+                  workers: int = 0, chunk: int = 500) -> int:
+    """Render what the cache lacks of frames 0..total-1 (missing_ranges), in `workers` processes
+    (0: one per CPU core; rendering is single-threaded); returns the frames rendered."""
+    import multiprocessing as mp
+    import os
+
+    todo = missing_ranges(Path(work) / "cache", total, chunk)
+    if not todo:
+        return 0
+    workers = min(len(todo), workers or os.cpu_count() or 1)
+    jobs = [(str(work), a, n, seed, poses, sensor, i == 0 and workers == 1) for i, (a, n) in enumerate(todo)]
+    if workers == 1:
+        for j in jobs:
+            _render_part(j)
+    else:
+        from tqdm import tqdm
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            bar = tqdm(total=sum(n for _, n in todo), desc=f"render ({workers} processes)", unit="frame")
+            for info in pool.imap_unordered(_render_part, jobs):
+                bar.update(info["count"])
+            bar.close()
+    return sum(n for _, n in todo)
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="rcvpose-export samples", description=__doc__.splitlines()[0])
     p.add_argument("--work", required=True)

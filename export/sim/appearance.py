@@ -123,6 +123,10 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
+_SRGB_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
+_TONE_LEVELS = 4096
+
+
 def camera_effects(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
     """A camera's image formation, in physical order, on a rendered frame (H,W,3) uint8 RGB -> uint8 RGB.
 
@@ -140,7 +144,7 @@ def camera_effects(rgb: np.ndarray, rng: np.random.Generator, strength: float = 
     if strength <= 0:
         return rgb
     s = float(strength)
-    x = srgb_to_linear(np.asarray(rgb, np.float32) / 255.0)
+    x = _SRGB_TO_LINEAR[np.asarray(rgb, np.uint8)]  # a table: the input has 256 levels
     x *= np.float32(2.0 ** (rng.uniform(-1.0, 0.7) * s))
     x *= (1.0 + rng.uniform(-0.1, 0.1, 3) * s).astype(np.float32)
     if rng.random() < 0.4 * s:
@@ -154,12 +158,18 @@ def camera_effects(rgb: np.ndarray, rng: np.random.Generator, strength: float = 
                  (int(round(c + c * np.cos(a))), int(round(c + c * np.sin(a)))), 1.0, 1)
         x = cv2.filter2D(x, -1, k / k.sum())
     full_well = float(np.exp(rng.uniform(np.log(1500.0), np.log(12000.0))))
-    e = np.clip(x, 0.0, None) * np.float32(full_well)
+    e = np.clip(x, 0.0, None, out=x)
+    e *= np.float32(full_well)
     read = float(rng.uniform(2.0, 8.0))
-    e = e + rng.standard_normal(e.shape, dtype=np.float32) * np.sqrt(e + np.float32(read * read)) * np.float32(s)
-    x = np.clip(e / np.float32(full_well), 0.0, 1.0)
-    gamma = np.float32(np.exp(rng.uniform(np.log(0.85), np.log(1.15)) * s))
-    out = np.clip(linear_to_srgb(x) ** gamma * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    noise = rng.standard_normal(e.shape, dtype=np.float32)
+    noise *= np.sqrt(e + np.float32(read * read))
+    e += noise * np.float32(s)
+    # back to 8-bit sRGB with the tone curve: a table over 4096 linear levels (finer than the output's)
+    gamma = float(np.exp(rng.uniform(np.log(0.85), np.log(1.15)) * s))
+    levels = np.clip(e * np.float32((_TONE_LEVELS - 1) / full_well), 0, _TONE_LEVELS - 1).astype(np.int32)
+    curve = np.clip(linear_to_srgb(np.linspace(0.0, 1.0, _TONE_LEVELS, dtype=np.float32)) ** gamma * 255.0 + 0.5,
+                    0, 255).astype(np.uint8)
+    out = curve[levels]
     if rng.random() < 0.5 * s:
         q = int(rng.integers(60, 96))
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, q])

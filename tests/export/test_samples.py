@@ -40,3 +40,37 @@ def test_mirror_planes_and_keypoints_on_them():
     assert 0 not in mirror_planes(wedge) and 1 not in mirror_planes(wedge) and 2 in mirror_planes(wedge)
     k = mirror_plane_keypoints(wedge, np.array([[1.0, 2, 3], [4, 5, 6], [7, 8, 10]]), 2)
     assert np.allclose(k[:, 2], 0.01) and np.allclose(k[:, :2], [[1, 2], [4, 5], [7, 8]])
+
+
+def test_missing_ranges_skip_finished_parts_in_any_order(tmp_path):
+    import json
+
+    from export.samples import missing_ranges
+
+    c = tmp_path / "cache"
+    c.mkdir()
+    assert missing_ranges(c, 1200, chunk=500) == [(0, 500), (500, 500), (1000, 200)]
+    (c / "cache_000500.json").write_text(json.dumps({"part": 500, "count": 500}))  # a later part finished first
+    assert missing_ranges(c, 1200, chunk=500) == [(0, 500), (1000, 200)]
+    (c / "cache_000000.json").write_text(json.dumps({"part": 0, "count": 300}))
+    assert missing_ranges(c, 1200, chunk=500) == [(300, 200), (1000, 200)]
+    assert missing_ranges(c, 400, chunk=500) == [(300, 100)]
+
+
+@pytest.mark.slow
+def test_parallel_rendering_gives_the_frames_of_one_process(tmp_path):
+    from export.dataset import load_cache
+    from export.samples import render_frames
+    from export.sim.objects import duck
+    from export.workdir import define_object
+
+    caches = []
+    for workers in (1, 2):
+        work = tmp_path / f"w{workers}"
+        define_object(work, duck())
+        assert render_frames(work, 4, seed=3, poses="resting", workers=workers, chunk=2) == 4
+        assert render_frames(work, 4, seed=3, poses="resting", workers=workers, chunk=2) == 0  # all there
+        caches.append(load_cache(work / "cache"))
+    a, b = caches
+    for k in ("rgb", "depth", "depth_sensor", "mask", "R", "t"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
