@@ -10,8 +10,10 @@ graph; 8-neighbours are joined when their back-projected points are closer
 than ``gap`` (metres). Its connected components are the blobs: single linkage
 on the grid, so a blob ends where the mask ends or where the depth jumps (a
 thing standing in front of the object, touching it in the image, is a blob of
-its own). Blobs with fewer than ``min_points`` points are dropped; the rest
-come largest first.
+its own). A blob wider than the object (copies touching side by side at the
+same depth) is split by k-means into the fewest parts no wider than the object.
+Blobs with fewer than ``min_points`` points are dropped; the rest come largest
+first.
 
 Support of a pose of one blob, both factors in 0..1:
 
@@ -40,11 +42,14 @@ from edge.icp import ModelSurface
 _NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))
 
 
-def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_points: int) -> list[np.ndarray]:
+def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_points: int,
+          max_extent: float | None = None, max_parts: int = 8) -> list[np.ndarray]:
     """The blobs of a segmentation on the network grid, largest first.
 
     mask: (h,w) bool, segmented pixels; depth: (h,w) metres on the same grid (<= 0: none);
     K: that grid's intrinsics; gap: metres between neighbouring points that still join them.
+    max_extent (metres, e.g. the object's diameter): a blob wider than this cannot be one
+    object (copies touching at the same depth) and is split (split_wide).
     Returns (h,w) bool masks (segmented pixels with depth only), each with >= min_points pixels.
     """
     valid = mask & np.isfinite(depth) & (depth > 0)
@@ -75,6 +80,8 @@ def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_po
     r, c = np.concatenate(rows), np.concatenate(cols)
     graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
+    if max_extent is not None:
+        labels = split_wide(pts[box], labels, max_extent, max_parts)
     sizes = np.bincount(labels)
     out = []
     for lab in np.argsort(-sizes, kind="stable"):
@@ -83,6 +90,45 @@ def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_po
         m = np.zeros(valid.shape, bool)
         m[y0:y1, x0:x1][box] = labels == lab
         out.append(m)
+    return out
+
+
+EXTENT_QUANTILE = 0.98  # of the pairwise distances: a few flying pixels do not make a blob wide
+
+
+def extent(points: np.ndarray, sample: int = 400) -> float:
+    """The width of a point set (N,3): the EXTENT_QUANTILE quantile of its pairwise distances
+    (on an even subsample of at most `sample` points), metres."""
+    from scipy.spatial.distance import pdist
+
+    p = np.asarray(points, np.float64)
+    if len(p) < 2:
+        return 0.0
+    p = p[np.linspace(0, len(p) - 1, min(sample, len(p))).astype(int)]
+    return float(np.quantile(pdist(p), EXTENT_QUANTILE))
+
+
+def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_parts: int = 8) -> np.ndarray:
+    """labels (N,) of points (N,3) with every component wider than max_extent (extent) split by
+    k-means into the fewest parts (2..max_parts) that are each at most max_extent wide
+    (max_parts parts if none is). k-means is seeded: the same points give the same parts."""
+    from scipy.cluster.vq import kmeans2
+
+    out = labels.copy()
+    nxt = int(labels.max()) + 1 if len(labels) else 0
+    for lab in np.unique(labels):
+        idx = np.flatnonzero(labels == lab)
+        if len(idx) < 4 or extent(points[idx]) <= max_extent:
+            continue
+        best = None
+        for k in range(2, max_parts + 1):
+            _, part = kmeans2(points[idx], k, minit="++", seed=np.random.default_rng(0))
+            best = part
+            if all(extent(points[idx[part == j]]) <= max_extent for j in range(k) if np.any(part == j)):
+                break
+        for j in range(1, int(best.max()) + 1):
+            out[idx[best == j]] = nxt
+            nxt += 1
     return out
 
 

@@ -105,6 +105,8 @@ class EstimatorConfig:
     # (agreement x coverage); the zoom pass centres on the blob kept. 0 or 1: all pixels only.
     candidates: int = 4
     candidate_gap: float = 0.25
+    # blobs wider than this x the diameter are split (edge.candidates.split_wide); 0: never
+    split_extent: float = 1.0
     # several instances of one object (a bin of parts): besides the best pose, report up to
     # max_instances - 1 more, one per other blob whose own pose the scene supports (agreement
     # >= instance_min_agreement and coverage >= instance_min_coverage) and whose centre is more
@@ -371,7 +373,9 @@ class Estimator:
         seg = outputs[0].seg > obj.bundle.seg_threshold
         for o in outputs[1:]:
             seg = seg | (o.seg > obj.bundle.seg_threshold)
-        found = candidates.blobs(seg, depth_small, Ks, cfg.candidate_gap * obj.bundle.diameter, cfg.min_points)
+        d = obj.bundle.diameter
+        found = candidates.blobs(seg, depth_small, Ks, cfg.candidate_gap * d, cfg.min_points,
+                                 max_extent=cfg.split_extent * d if cfg.split_extent > 0 else None)
         tm["vote"] += time.perf_counter() - t0
         return found
 

@@ -91,3 +91,41 @@ def test_max_instances_is_checked_at_the_command_line():
     assert estimator_config(p.parse_args(["--max-instances", "3"])).max_instances == 3
     with pytest.raises(StartupError, match="max-instances"):
         estimator_config(p.parse_args(["--max-instances", "0"]))
+
+
+def test_copies_touching_at_the_same_depth_are_split_into_two_instances(tmp_path):
+    from edge import candidates
+    from edge.infer import output_to_frame_pixels, scale_intrinsics
+
+    # the second copy against the first's +x face: one blob in the image and in depth
+    side = synth.Box(synth.EXTENT, BOX.R, BOX.t + BOX.R @ np.array([synth.EXTENT[0] + 0.002, 0.0, 0.0]))
+    boxes = [BOX, side]
+    b = load_bundle(synth.make_bundle(tmp_path / "b", boxes, decoys={1: (side.R, side.t)}))
+    rgb, depth, masks = synth.render(boxes)
+    d = depth.astype(np.float32) / 1000
+    seg, _ = synth.baked_maps(boxes, 0, K, synth.keypoints_of(), decoys={1: None})
+    rows, cols = output_to_frame_pixels((120, 160), d.shape)
+    dg, Kg = d[rows][:, cols], scale_intrinsics(K, (120, 160), d.shape)
+    gap = 0.25 * b.diameter
+    assert len(candidates.blobs(seg > 0.5, dg, Kg, gap, 30)) == 1  # touching: no depth jump between them
+    parts = candidates.blobs(seg > 0.5, dg, Kg, gap, 30, max_extent=b.diameter)
+    assert len(parts) == 2
+    for m in parts:  # each part lies on one copy
+        on = [(m & masks[i][rows][:, cols]).sum() / m.sum() for i in range(2)]
+        assert max(on) > 0.8  # k-means on the points: the cut is near, not on, the contact face
+    rs = _estimate(b, boxes, max_instances=4)
+    assert len(rs) == 2
+    errs = np.array([[_add(r, b, box) for box in boxes] for r in rs])
+    assert sorted(errs.argmin(1).tolist()) == [0, 1] and errs.min(1).max() < 0.05 * b.diameter
+    off = _estimate(b, boxes, max_instances=4, split_extent=0.0)
+    assert len(off) == 1  # without the split: one blob, one pose
+
+
+def test_extent_is_robust_to_a_few_flying_pixels():
+    from edge.candidates import extent
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.04, 0.04, (1000, 3))
+    pts[:5] += 1.0  # flying pixels far behind
+    assert extent(pts) < 0.15
+    assert extent(np.concatenate([pts[5:], pts[5:] + [0.2, 0, 0]])) > 0.2
