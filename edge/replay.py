@@ -61,14 +61,16 @@ class ReaderFailure:
         self.reason = reason
 
 
-def scene_items(scenes: list[Path], max_side: int | None = None):
-    """Frames and FrameErrors of every scene; a scene the reader refuses becomes one ReaderFailure."""
+def scene_items(scenes: list[Path], max_side: int | None = None, obj_map: dict[int, int] | None = None):
+    """Frames and FrameErrors of every scene; a scene the reader refuses becomes one ReaderFailure.
+    obj_map: bundle obj_id -> dataset obj_id (edge.objmap); the ground truth comes renumbered."""
+    from edge.objmap import to_bundle_ids
     from edge.sources.bop_scene import read_scene
 
     kw = {} if max_side is None else {"max_side": max_side}
     for scene in scenes:
         try:
-            yield from read_scene(scene, **kw)
+            yield from to_bundle_ids(read_scene(scene, **kw), obj_map or {})
         except Exception as e:  # noqa: BLE001 - a reader bug must not lose the run
             yield ReaderFailure(Path(scene), f"{scene}: {type(e).__name__}: {e}")
 
@@ -129,14 +131,15 @@ class Prefetch:
 
 
 def replay(scenes: list[Path], estimator: Estimator, sinks: list[Sink] = (), progress: bool = False,
-           limit: int = 0, stop=None, prefetch: int = 2, max_side: int | None = None) -> Summary:
+           limit: int = 0, stop=None, prefetch: int = 2, max_side: int | None = None,
+           obj_map: dict[int, int] | None = None) -> Summary:
     """Run the estimator over every frame of the scenes through edge.loop; returns the Summary
     (its ``outcome`` says how the loop ended). sinks: more outputs, after the summary."""
     summary = Summary(estimator.bundles)
     all_sinks: list[Sink] = [summary, *sinks]
     if progress:
         all_sinks.append(ProgressSink(_count_frames(scenes)))
-    items = scene_items(scenes, max_side)
+    items = scene_items(scenes, max_side, obj_map)
     source = Prefetch(items, prefetch) if prefetch else items
     run_frames(source, estimator, all_sinks, stop, limit=limit)
     return summary
@@ -150,7 +153,33 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     add_output_options(p)
     p.add_argument("--limit", type=int, default=0, help="stop after this many frames")
     p.add_argument("--no-progress", action="store_true")
+    add_obj_map_options(p)
     return p
+
+
+def add_obj_map_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--obj-map", action="append", metavar="BUNDLE_ID=DATASET_ID",
+                   help="score bundle object BUNDLE_ID against the dataset's DATASET_ID (repeatable)")
+    p.add_argument("--no-model-check", action="store_true",
+                   help="do not check the bundles' diameters against the dataset's models_info.json")
+
+
+def check_objects(prog: str, a, bundles, scenes: list[Path]) -> dict[int, int] | None:
+    """The --obj-map, after the diameter check (edge.objmap); None after printing why not."""
+    from edge.objmap import check_diameters, parse_obj_map
+
+    try:
+        obj_map = parse_obj_map(a.obj_map)
+        unknown = sorted(set(obj_map) - {b.obj_id for b in bundles})
+        if unknown:
+            raise ValueError(f"--obj-map names bundle obj_id {unknown[0]}, which no --bundle has")
+        if not a.no_model_check:
+            for note in check_diameters(bundles, scenes, obj_map):
+                logs.get("replay").info("%s", note)
+    except ValueError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+    return obj_map
 
 
 def check_scene(prog: str, scene: str | None) -> list[Path] | None:
@@ -181,6 +210,9 @@ def main(argv: list[str]) -> int:
         return int(ExitCode.REFUSED)
     bundles, extrinsic = loaded
     log = logs.setup(a.log_level)
+    obj_map = check_objects(prog, a, bundles, scenes)
+    if obj_map is None:
+        return int(ExitCode.REFUSED)
     try:
         cfg = estimator_config(a)
         progress = [] if a.no_progress else [ProgressSink(_count_frames(scenes))]
@@ -195,7 +227,8 @@ def main(argv: list[str]) -> int:
         log.info("%s", b.summary())
     stop = StopFlag().install()
     estimator = Estimator(bundles, cfg)
-    outcome = run_frames(Prefetch(scene_items(scenes, a.max_side)), estimator, outputs.sinks, stop, limit=a.limit)
+    outcome = run_frames(Prefetch(scene_items(scenes, a.max_side, obj_map)), estimator, outputs.sinks, stop,
+                         limit=a.limit)
     return finish(prog, outputs, outcome, a.max_failed)
 
 
@@ -220,6 +253,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--objects", help="comma-separated object counts, e.g. 1,3,8: fps against the number of "
                                      "objects (copies of the first bundle's object under other obj_ids)")
+    add_obj_map_options(p)
     p.add_argument("--separate", action="store_true",
                    help="with --objects: each copy its own network session (one pass per object, as K "
                         "schema-1 bundles), instead of one network for all (a schema-2 bundle)")
@@ -236,6 +270,9 @@ def bench(argv: list[str]) -> int:
         return int(ExitCode.REFUSED)
     for b in bundles:
         print(b.summary())
+    obj_map = check_objects(prog, a, bundles, scenes)
+    if obj_map is None:
+        return int(ExitCode.REFUSED)
     cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
                           radial_fit=a.radial_fit, spinning=a.spin)
     stop = StopFlag().install()
@@ -250,7 +287,7 @@ def bench(argv: list[str]) -> int:
             return int(ExitCode.REFUSED)
         return _bench_objects(bundles[0], counts, a.separate, scenes, cfg, a, stop)
     estimator = Estimator(bundles, cfg)
-    replay(scenes, estimator, limit=a.warmup, stop=stop)
+    replay(scenes, estimator, limit=a.warmup, stop=stop, obj_map=obj_map)
     shapes: set = set()
 
     class Shapes(Sink):
@@ -261,7 +298,7 @@ def bench(argv: list[str]) -> int:
     for _ in range(a.repeat):
         if stopped(stop):
             break
-        s = replay(scenes, estimator, [Shapes()], limit=a.limit, prefetch=a.prefetch, stop=stop)
+        s = replay(scenes, estimator, [Shapes()], limit=a.limit, prefetch=a.prefetch, stop=stop, obj_map=obj_map)
         sums.append(s.as_dict())
     if not sums or not sums[0]["frames"]:
         print(f"{prog}: no frames timed", file=sys.stderr)

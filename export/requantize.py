@@ -109,7 +109,7 @@ def calibration_inputs(bundle, scenes: list[Path], count: int) -> list[np.ndarra
     if not frames:
         raise ValueError(f"no frames in the calibration scenes {[str(s) for s in scenes]}")
     pick = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int))
-    return [preprocess(frames[i].rgb, bundle.input, depth_m=frames[i].depth_m, K=frames[i].K) for i in pick]
+    return [preprocess(frames[i].rgb, bundle.input, depth_m=frames[i].depth_m(), K=frames[i].K) for i in pick]
 
 
 def requantize_bundle(src: str | Path, out: str | Path, scenes: list[str | Path], count: int = 64) -> dict:
