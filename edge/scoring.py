@@ -34,6 +34,7 @@ class Target:
     keypoint_error: float | None = None  # mean over the keypoints, metres
     status: str | None = None  # status of the matched estimate; None when missed
     confidence: float | None = None
+    visib_fract: float | None = None  # of the instance (scene_gt_info), None when unknown
 
     @property
     def wrong_but_ok(self) -> bool:
@@ -79,12 +80,13 @@ def score_frame(results: Sequence[PoseResult], gts: Sequence, bundles: Sequence[
             matched[free.pop(j)] = (errs[j], r)
         for i, g in enumerate(insts):
             if i not in matched:
-                targets.append(Target(b.obj_id, math.inf, False))
+                targets.append(Target(b.obj_id, math.inf, False, visib_fract=g.visib_fract))
                 continue
             e, r = matched[i]
             kp = None
             if r.keypoints is not None:
                 kp_gt = geometry.transform(b.keypoints, g.R, g.t)
                 kp = float(metrics.keypoint_error(r.keypoints, kp_gt).mean())
-            targets.append(Target(b.obj_id, e, metrics.is_correct(e, b.diameter), kp, r.status, r.confidence))
+            targets.append(Target(b.obj_id, e, metrics.is_correct(e, b.diameter), kp, r.status, r.confidence,
+                                  g.visib_fract))
     return FrameScore(targets, false_pos)

@@ -20,7 +20,8 @@ from edge.loop import Sink
 
 
 def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = False, threads: int = 2,
-                   limit: int = 0, radial_fit: bool = True, oracle: bool = False, max_points: int = 2000) -> dict:
+                   limit: int = 0, radial_fit: bool = True, oracle: bool = False, max_points: int = 2000,
+                   max_instances: int = 1) -> dict:
     """Figures of one bundle on one scene folder, through edge.loop and edge.scoring (as replay
     scores). oracle: also the exact-radius figures of OracleRadius (key "oracle")."""
     from edge.bundle import load_bundle
@@ -28,7 +29,8 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
     from edge.replay import replay
 
     b = load_bundle(bundle_dir)
-    est = Estimator([b], EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit))
+    est = Estimator([b], EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit,
+                                         max_instances=max_instances))
     sinks = [OracleRadius(b, est, max_points)] if oracle else []
     summary = replay([Path(scene_dir)], est, sinks, limit=limit)
     ts = summary.targets
@@ -39,7 +41,7 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
     statuses = {k: v for k, v in summary.statuses.items() if v}
     if summary.frame_errors:
         statuses["unreadable"] = summary.frame_errors
-    out = {"scene": str(scene_dir), "frames": int(len(e)),
+    out = {"scene": str(scene_dir), "frames": int(len(e)), "false_positives": summary.false_positives,
            "add_accuracy": float(np.mean(right)) if len(e) else 0.0,
            "add_median_mm": float(np.median(e) * 1000) if len(e) else None,
            "keypoint_error_mean_mm": float(np.mean(kp) * 1000) if kp else None,
@@ -49,8 +51,29 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
            "ms_per_frame": summary.frame_s / summary.estimated * 1000 if summary.estimated else None,
            "precision": sorted({n.precision for n in b.networks}), "icp": icp,
            "radial_fit": radial_fit}
+    out["by_visibility"] = by_visibility(ts)
     if oracle:
         out["oracle"] = sinks[0].figures(str(scene_dir))
+    return out
+
+
+VISIBILITY_BANDS = ((0.5, 1.01, "visib >= 0.5"), (0.3, 0.5, "visib 0.3-0.5"), (0.0, 0.3, "visib < 0.3"))
+
+
+def by_visibility(targets) -> dict:
+    """ADD(-S) accuracy per object and visibility band: {obj_id: {band: {"n", "right", "accuracy"}}}
+    (instances without a visib_fract are left out)."""
+    out: dict = {}
+    for t in targets:
+        if t.visib_fract is None:
+            continue
+        band = next(name for lo, hi, name in VISIBILITY_BANDS if lo <= t.visib_fract < hi)
+        d = out.setdefault(str(t.obj_id), {}).setdefault(band, {"n": 0, "right": 0})
+        d["n"] += 1
+        d["right"] += int(t.correct)
+    for bands in out.values():
+        for d in bands.values():
+            d["accuracy"] = d["right"] / d["n"]
     return out
 
 
@@ -135,14 +158,19 @@ def main(argv: list[str]) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--max-instances", type=int, default=1, help="poses per object and frame (edge.estimator)")
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
-    out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit, a.oracle_radius) for s in a.scenes]
+    out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit, a.oracle_radius,
+                          max_instances=a.max_instances) for s in a.scenes]
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "
               f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{','.join(r['precision'])}{'' if r['radial_fit'] else ', no radial fit'}]")
+        for obj, bands in r["by_visibility"].items():
+            print(f"  obj {obj}: " + ", ".join(f"{k} {v['right']}/{v['n']}" for k, v in bands.items())
+                  + f"; false positives {r['false_positives']}")
         if "oracle" in r:
             o = r["oracle"]
             print(f"  mask IoU {o['mask_iou']:.3f}, network radius error {o['radius_error_mm']:.1f} mm; "

@@ -34,3 +34,16 @@ def test_evaluation_runs_and_exact_radii_recover_the_pose(shipped):
     # the bundle's segmentation + exact radii through voting and Horn: the pose is right
     assert o["frames"] == 2 and o["mask_iou"] > 0.5
     assert o["add_accuracy_exact_radii_predicted_mask"] == 1.0
+
+
+def test_accuracy_by_object_and_visibility_band():
+    from edge.scoring import Target
+    from export.evaluate import by_visibility
+
+    ts = [Target(1, 0.001, True, visib_fract=0.9), Target(1, 0.05, False, visib_fract=0.6),
+          Target(1, 0.002, True, visib_fract=0.4), Target(2, 0.001, True, visib_fract=1.0),
+          Target(2, float("inf"), False, visib_fract=0.1), Target(2, 0.001, True)]
+    d = by_visibility(ts)
+    assert d["1"]["visib >= 0.5"] == {"n": 2, "right": 1, "accuracy": 0.5}
+    assert d["1"]["visib 0.3-0.5"]["accuracy"] == 1.0
+    assert d["2"]["visib >= 0.5"]["n"] == 1 and d["2"]["visib < 0.3"]["right"] == 0  # unknown visib left out
