@@ -138,7 +138,8 @@ def requantize_bundle(src: str | Path, out: str | Path, scenes: list[str | Path]
             onnx.save(fold_qdq(onnx.load_from_string(spec.model)), str(folded))
             rep = quantize_int8(folded, out / entry["file"], xs, input_name=spec.input_name)
             entry["sha256"] = file_sha256(out / entry["file"])
-            section["networks"][Path(entry["file"]).stem] = {"shipped": "int8", **{k: rep[k] for k in ("weights", "fp32_nodes", "bytes")}}
+            section["networks"][Path(entry["file"]).stem] = {"shipped": "int8",
+                                                             **{k: rep[k] for k in ("weights", "fp32_nodes", "bytes")}}
     manifest["quantization"] = section
     manifest.pop("confidence", None)  # chosen for the old networks: choose again (export.confidence)
     write_manifest(out, manifest)
