@@ -115,7 +115,8 @@ class BinScene:
         self.poses = [self.r.get_pose(b) for _, b in self.bodies]  # model -> world
         self.solo_bodies = [self.solo.add(obj, *_park(), rgba=rgba, texture=tex)
                             for (obj, _), (tex, rgba) in zip(self.bodies, self._looks)]
-        pts = np.concatenate([o.vertices.astype(np.float64) @ R.T + t for (o, _), (R, t) in zip(self.bodies, self.poses)])
+        pts = np.concatenate([o.vertices.astype(np.float64) @ R.T + t
+                              for (o, _), (R, t) in zip(self.bodies, self.poses)])
         self.center_w = 0.5 * (pts.max(0) + pts.min(0))
         self.light = random_light(rng)
 
