@@ -3,8 +3,13 @@
     rcvpose-export render --preset sim_inputs --out sim_inputs/duck
         the committed set: models/ + scene 000001 (duck alone on a table, 24 frames)
         + scene 000002 (duck among 7 dropped distractors, 24 frames, visib_fract 0.3-0.9)
+    rcvpose-export render --preset sim_inputs --renderer cycles --out DIR
+        the same scenes, poses and masks, imaged by Blender Cycles (export/sim/cycles.py, the pbr extra)
     rcvpose-export render --out DIR --kind table|clutter|training --frames N --seed S
         [--mesh PATH --scale S --name NAME --obj-id I] [--camera oak|linemod] [--width W --height H]
+
+--renderer tiny (default: pybullet's TinyRenderer) or cycles (table scenes only: physics and
+poses from pybullet, image, depth and visible mask from Cycles).
 
 Depth on disk is the stereo-noise depth (uint16 mm, depth_scale 1.0); with
 --clean-depth the noise-free depth also goes to depth_clean/ (not a BOP folder).
@@ -50,17 +55,28 @@ def _write_extra_depth(scene_dir: Path, im_id: int, depth_m: np.ndarray) -> None
     cv2.imwrite(str(d / f"{im_id:06d}.png"), to_uint16_mm(depth_m), [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
+RENDERERS = ("tiny", "cycles")
+
+
 def write_table_scene(out: Path, scene_id: int, obj: MeshObject, frames: int, seed: int,
                       config: TableSceneConfig, K: np.ndarray, width: int, height: int,
-                      noise: StereoNoise = StereoNoise(), clean_depth: bool = False, progress: bool = True) -> Path:
-    """Render one table-top scene into out/<scene_id:06d>/ (BOP)."""
+                      noise: StereoNoise = StereoNoise(), clean_depth: bool = False, progress: bool = True,
+                      renderer: str = "tiny") -> Path:
+    """Render one table-top scene into out/<scene_id:06d>/ (BOP), with TinyRenderer or Cycles."""
     from tqdm import tqdm
 
+    if renderer not in RENDERERS:
+        raise ValueError(f"unknown renderer {renderer!r} ({' or '.join(RENDERERS)})")
     scene_dir = out / f"{scene_id:06d}"
     scene = TableScene(obj, width, height, K, seed, config, noise)
     try:
         with SceneWriter(scene_dir, scene_id) as w:
-            it = scene.frames(frames)
+            if renderer == "cycles":
+                from .cycles import table_frames
+
+                it = table_frames(scene, frames, seed)
+            else:
+                it = scene.frames(frames)
             for im_id, f in enumerate(tqdm(it, total=frames, desc=f"scene {scene_id:06d}", disable=not progress,
                                            file=sys.stderr)):
                 gt = GroundTruth(obj.obj_id, f.R, f.t)
@@ -88,14 +104,15 @@ def write_training_scene(out: Path, scene_id: int, obj: MeshObject, frames: int,
     return scene_dir
 
 
-def render_sim_inputs(out: Path, camera: str = "oak", progress: bool = True, clean_depth: bool = False) -> None:
-    """The committed sim_inputs/duck set (see SIM_INPUTS)."""
+def render_sim_inputs(out: Path, camera: str = "oak", progress: bool = True, clean_depth: bool = False,
+                      renderer: str = "tiny") -> None:
+    """The committed sim_inputs/duck set (see SIM_INPUTS); renderer cycles: the same scenes with Cycles."""
     obj = duck(obj_id=1)
     write_models([obj], out / "models")
     K = camera_K(camera, 640, 480)
     for sid, spec in SIM_INPUTS.items():
         write_table_scene(out, sid, obj, spec["frames"], spec["seed"], spec["config"], K, 640, 480,
-                          clean_depth=clean_depth, progress=progress)
+                          clean_depth=clean_depth, progress=progress, renderer=renderer)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,11 +133,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--distractors", type=int, default=7, help="for --kind clutter")
     ap.add_argument("--clean-depth", action="store_true", help="also write noise-free depth to depth_clean/")
+    ap.add_argument("--renderer", choices=RENDERERS, default="tiny",
+                    help="tiny: pybullet TinyRenderer; cycles: Blender Cycles on the CPU "
+                         "(table scenes, needs the pbr extra)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     progress = not a.quiet
+    if a.renderer == "cycles":
+        import importlib.util
+
+        if a.kind == "training" and not a.preset:
+            raise SystemExit("--renderer cycles renders table scenes (--kind table|clutter, --preset sim_inputs)")
+        if importlib.util.find_spec("bpy") is None:
+            raise SystemExit('--renderer cycles needs Blender as a Python module: pip install -e ".[pbr]"')
     if a.preset == "sim_inputs":
-        render_sim_inputs(a.out, a.camera, progress, a.clean_depth)
+        render_sim_inputs(a.out, a.camera, progress, a.clean_depth, a.renderer)
         print(f"wrote {a.out}")
         return 0
     if a.frames < 1:
@@ -135,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = TableSceneConfig() if a.kind == "table" else TableSceneConfig(
             n_distractors=a.distractors, distractor_ring=(0.05, 0.14), visib_range=(0.3, 0.9))
         d = write_table_scene(a.out, a.scene_id, obj, a.frames, a.seed, cfg, K, a.width, a.height,
-                              clean_depth=a.clean_depth, progress=progress)
+                              clean_depth=a.clean_depth, progress=progress, renderer=a.renderer)
     print(f"wrote {d}")
     return 0
 

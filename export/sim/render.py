@@ -35,6 +35,24 @@ class Light:
     shadow: bool = False
 
 
+@dataclass(frozen=True)
+class BodyVisual:
+    """What one body looks like, exactly as given to pybullet (for mirroring the world in another renderer).
+
+    vertices (N,3) float32 m, model frame; faces (F,3) int32; uv (N,2) in [0,1] (v up) or None;
+    normals (N,3) unit vertex normals; texture (h,w,3) uint8 RGB or None; rgba multiplies it
+    (display space). R (3,3), t (3,) m: the model-to-world pose."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None
+    normals: np.ndarray
+    texture: np.ndarray | None
+    rgba: tuple[float, float, float, float]
+    R: np.ndarray
+    t: np.ndarray
+
+
 @dataclass
 class RenderResult:
     rgb: np.ndarray    # (H,W,3) uint8 RGB
@@ -70,6 +88,9 @@ class Renderer:
         self._tex: dict[int, int] = {}         # id(texture array) -> texture id
         self._keep: list = []                  # keep objects alive while ids refer to them
         self._com: dict[int, np.ndarray] = {}  # body -> centre of mass in model frame
+        # pybullet does not report a body's mesh or texture back, so keep them for visuals()
+        self._geometry: dict[int, tuple] = {}  # visual shape id -> (v, f, uv, normals)
+        self._body_visual: dict[int, list] = {}  # body -> [visual shape id, texture | None, rgba]
         self._P = to_bullet(gl_projection(self.K, self.width, self.height, self.near, self.far))
 
     # -- resources -------------------------------------------------------------------
@@ -112,6 +133,7 @@ class Renderer:
             if vs < 0:
                 raise RuntimeError(f"pybullet refused mesh {obj.name} ({len(v)} vertices)")
             self._visual[key] = vs
+            self._geometry[vs] = (v, f, uv, np.asarray(normals, np.float32))
             self._keep.append(obj)
         return self._visual[key]
 
@@ -140,16 +162,36 @@ class Renderer:
         if tex is not None:
             pb.changeVisualShape(body, -1, textureUniqueId=self.texture(tex), rgbaColor=[1, 1, 1, 1],
                                  physicsClientId=self.cid)
+            self._body_visual[body] = [vs, tex, (1.0, 1.0, 1.0, 1.0)]
         else:
             pb.changeVisualShape(body, -1, rgbaColor=list(rgba or obj.rgba), physicsClientId=self.cid)
+            self._body_visual[body] = [vs, None, tuple(rgba or obj.rgba)]
         return body
+
+    def register(self, body: int, visual_shape: int, texture: np.ndarray | None = None,
+                 rgba=(1.0, 1.0, 1.0, 1.0)) -> None:
+        """Record the look of a body made with pybullet directly (from _visual_shape), for visuals()."""
+        self._body_visual[body] = [visual_shape, texture, tuple(rgba)]
 
     def set_appearance(self, body: int, rgba=None, texture: np.ndarray | None = None) -> None:
         if texture is not None:
             pb.changeVisualShape(body, -1, textureUniqueId=self.texture(texture),
                                  rgbaColor=list(rgba or (1, 1, 1, 1)), physicsClientId=self.cid)
+            if body in self._body_visual:
+                self._body_visual[body][1:] = [texture, tuple(rgba or (1, 1, 1, 1))]
         elif rgba is not None:
             pb.changeVisualShape(body, -1, rgbaColor=list(rgba), physicsClientId=self.cid)
+            if body in self._body_visual:
+                self._body_visual[body][2] = tuple(rgba)
+
+    def visuals(self) -> dict[int, BodyVisual]:
+        """Every body added or registered: its mesh, texture, colour and current pose."""
+        out = {}
+        for body, (vs, tex, rgba) in self._body_visual.items():
+            v, f, uv, n = self._geometry[vs]
+            R, t = self.get_pose(body)
+            out[body] = BodyVisual(v, f, uv, n, tex, rgba, R, t)
+        return out
 
     def set_pose(self, body: int, R, t) -> None:
         R = np.asarray(R, dtype=np.float64)
@@ -164,6 +206,7 @@ class Renderer:
     def remove(self, body: int) -> None:
         pb.removeBody(body, physicsClientId=self.cid)
         self._com.pop(body, None)
+        self._body_visual.pop(body, None)
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):

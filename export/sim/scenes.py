@@ -97,9 +97,10 @@ class TableScene:
         table_tex = procedural_texture(rng, 512, pattern=str(rng.choice(["wood", "noise", "checker", "grid"])))
         cid = self.r.cid
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
-        self.table = pb.createMultiBody(0, plane, self.r._visual_shape(_quad(config.table_size)),
-                                        physicsClientId=cid)
+        table_vs = self.r._visual_shape(_quad(config.table_size))
+        self.table = pb.createMultiBody(0, plane, table_vs, physicsClientId=cid)
         pb.changeVisualShape(self.table, -1, textureUniqueId=self.r.texture(table_tex), physicsClientId=cid)
+        self.r.register(self.table, table_vs, texture=table_tex)
         pb.changeDynamics(self.table, -1, lateralFriction=1.0, physicsClientId=cid)
         # target, upright with a random yaw, dropped from just above the table
         R0 = _rot_z(rng.uniform(0, 2 * np.pi)) @ _upright(obj)
