@@ -118,7 +118,9 @@ def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_pa
     nxt = int(labels.max()) + 1 if len(labels) else 0
     for lab in np.unique(labels):
         idx = np.flatnonzero(labels == lab)
-        if len(idx) < 4 or extent(points[idx]) <= max_extent:
+        if len(idx) < 4 or float(np.linalg.norm(np.ptp(points[idx], axis=0))) <= max_extent:
+            continue  # the box's diagonal bounds every pairwise distance: narrow enough
+        if extent(points[idx]) <= max_extent:
             continue
         best = None
         for k in range(2, max_parts + 1):
