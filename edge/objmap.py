@@ -13,7 +13,6 @@ the same mesh gives the same diameter up to the model-point sampling (< 1%).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Iterable

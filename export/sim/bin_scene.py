@@ -20,8 +20,8 @@ from .camera import look_at, project
 from .depth_noise import StereoNoise, apply_stereo_noise
 from .objects import MeshObject
 from .render import Renderer
-from .scenes import _rot_z, _upright
-from .training import _planar_uv, _quad
+from .scenes import _rot_z, _upright, add_table
+from .training import _planar_uv
 
 _PARK = np.array([0.0, 0.0, -100.0])
 
@@ -86,14 +86,7 @@ class BinScene:
         self.r = Renderer(self.W, self.H, self.K)
         self.solo = Renderer(self.W, self.H, self.K)
         self.background = cv2.resize(procedural_texture(rng, 256), (self.W, self.H))
-        table_tex = procedural_texture(rng, 512, pattern=str(rng.choice(["wood", "noise", "checker", "grid"])))
-        cid = self.r.cid
-        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
-        table_vs = self.r._visual_shape(_quad(config.table_size))
-        table = pb.createMultiBody(0, plane, table_vs, physicsClientId=cid)
-        pb.changeVisualShape(table, -1, textureUniqueId=self.r.texture(table_tex), physicsClientId=cid)
-        self.r.register(table, table_vs, texture=table_tex)
-        pb.changeDynamics(table, -1, lateralFriction=1.0, physicsClientId=cid)
+        add_table(self.r, rng, config.table_size)
         self.bodies: list[tuple[MeshObject, int]] = []
         self._looks: list[tuple[np.ndarray | None, tuple]] = []
         (first, copies), others = objects[0], objects[1:]

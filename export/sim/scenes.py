@@ -75,6 +75,18 @@ def _upright(obj: MeshObject) -> np.ndarray:
     return R if np.linalg.det(R) > 0 else -R
 
 
+def add_table(r: Renderer, rng: np.random.Generator, size: float) -> int:
+    """A static table in r: z = 0 plane collision, a textured quad of side size (m); returns its body."""
+    tex = procedural_texture(rng, 512, pattern=str(rng.choice(["wood", "noise", "checker", "grid"])))
+    plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=r.cid)
+    vs = r._visual_shape(_quad(size))
+    body = pb.createMultiBody(0, plane, vs, physicsClientId=r.cid)
+    pb.changeVisualShape(body, -1, textureUniqueId=r.texture(tex), physicsClientId=r.cid)
+    r.register(body, vs, texture=tex)
+    pb.changeDynamics(body, -1, lateralFriction=1.0, physicsClientId=r.cid)
+    return body
+
+
 def _rot_z(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
@@ -93,15 +105,8 @@ class TableScene:
         self.r = Renderer(self.W, self.H, self.K)
         self.solo = Renderer(self.W, self.H, self.K)
         self.background = cv2.resize(procedural_texture(rng, 256), (self.W, self.H))
-        # table: static plane collision + textured quad
-        table_tex = procedural_texture(rng, 512, pattern=str(rng.choice(["wood", "noise", "checker", "grid"])))
+        self.table = add_table(self.r, rng, config.table_size)
         cid = self.r.cid
-        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
-        table_vs = self.r._visual_shape(_quad(config.table_size))
-        self.table = pb.createMultiBody(0, plane, table_vs, physicsClientId=cid)
-        pb.changeVisualShape(self.table, -1, textureUniqueId=self.r.texture(table_tex), physicsClientId=cid)
-        self.r.register(self.table, table_vs, texture=table_tex)
-        pb.changeDynamics(self.table, -1, lateralFriction=1.0, physicsClientId=cid)
         # target, upright with a random yaw, dropped from just above the table
         R0 = _rot_z(rng.uniform(0, 2 * np.pi)) @ _upright(obj)
         lowest = (obj.vertices.astype(np.float64) @ R0.T)[:, 2].min()
