@@ -570,7 +570,7 @@ def _load(root: Path, check_onnx: bool) -> list[Bundle]:
     seg_thr = _parse_seg_threshold(m)
     inp = _parse_input(_get(m, "input", dict, ""))
     if ver == 1:
-        out = [_object(m, "", root, real_root, radius_scale, seg_thr, inp, _parse_networks(m, root, real_root))]
+        out = [_object(m, m, "", root, real_root, radius_scale, seg_thr, inp, _parse_networks(m, root, real_root))]
     else:
         out = _load_objects(m, root, real_root, radius_scale, seg_thr, inp)
     if check_onnx:
@@ -579,9 +579,10 @@ def _load(root: Path, check_onnx: bool) -> list[Bundle]:
     return out
 
 
-def _object(d: dict, where: str, root: Path, real_root: Path, radius_scale: float, seg_thr: float,
+def _object(m: dict, d: dict, where: str, root: Path, real_root: Path, radius_scale: float, seg_thr: float,
             inp: InputSpec, networks: list[NetworkSpec]) -> Bundle:
-    """One object's Bundle: its fields from d (schema 1: the manifest, object.*; schema 2: objects[k].*)."""
+    """One object's Bundle of manifest m: its fields from d (schema 1: m itself, object.*; schema 2:
+    objects[k].*); Bundle.manifest is m in both."""
     obj_where = where or "object."
     name, obj_id, diameter, symmetric = _parse_object(_get(d, "object", dict, "") if not where else d, obj_where)
     kps = _parse_keypoints(_get(d, "keypoints", list, where), where)
@@ -589,7 +590,7 @@ def _object(d: dict, where: str, root: Path, real_root: Path, radius_scale: floa
     min_conf = _parse_confidence(d["confidence"], where) if d.get("confidence") is not None else None
     pts = _parse_model_points(_get(d, "model_points", dict, where), diameter, real_root, where)
     _check_keypoints(kps, pts, diameter, where)
-    return Bundle(root, d, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts,
+    return Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts,
                   zoom, min_conf)
 
 
@@ -612,7 +613,7 @@ def _load_objects(m: dict, root: Path, real_root: Path, radius_scale: float, seg
             raise _bad(f"objects[{k}]", f"must be an object, got {_show(d)}")
         ch = NUM_KEYPOINTS * k
         spec = replace(net, seg_channel=k, radius_channels=tuple(range(ch, ch + NUM_KEYPOINTS)))
-        out.append(_object(d, where, root, real_root, radius_scale, seg_thr, inp, [spec]))
+        out.append(_object(m, d, where, root, real_root, radius_scale, seg_thr, inp, [spec]))
     ids = [b.obj_id for b in out]
     if len(set(ids)) != len(ids):
         raise _bad("objects", f"obj_ids must differ, got {ids}")

@@ -81,7 +81,7 @@ def blobs(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, gap: float, min_po
     graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     if max_extent is not None:
-        labels = split_wide(pts[box], labels, max_extent, max_parts)
+        labels = split_wide(pts[box], labels, max_extent, max_parts, min_size=min_points)
     sizes = np.bincount(labels)
     out = []
     for lab in np.argsort(-sizes, kind="stable"):
@@ -108,17 +108,19 @@ def extent(points: np.ndarray, sample: int = 400) -> float:
     return float(np.quantile(pdist(p), EXTENT_QUANTILE))
 
 
-def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_parts: int = 8) -> np.ndarray:
+def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_parts: int = 8,
+               min_size: int = 4) -> np.ndarray:
     """labels (N,) of points (N,3) with every component wider than max_extent (extent) split by
     k-means into the fewest parts (2..max_parts) that are each at most max_extent wide
-    (max_parts parts if none is). k-means is seeded: the same points give the same parts."""
+    (max_parts parts if none is). Components under min_size points are left whole (their parts
+    would be dropped as blobs anyway). k-means is seeded: the same points give the same parts."""
     from scipy.cluster.vq import kmeans2
 
     out = labels.copy()
     nxt = int(labels.max()) + 1 if len(labels) else 0
     for lab in np.unique(labels):
         idx = np.flatnonzero(labels == lab)
-        if len(idx) < 4 or float(np.linalg.norm(np.ptp(points[idx], axis=0))) <= max_extent:
+        if len(idx) < max(4, min_size) or float(np.linalg.norm(np.ptp(points[idx], axis=0))) <= max_extent:
             continue  # the box's diagonal bounds every pairwise distance: narrow enough
         if extent(points[idx]) <= max_extent:
             continue

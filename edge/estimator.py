@@ -22,7 +22,7 @@ import numpy as np
 
 from edge import candidates, geometry, horn, icp, radial_fit, sensors, voting, zoom
 from edge.bundle import Bundle
-from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics
+from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
 
 # "vote" includes masking and back-projection (a few % of it)
 STAGES = ("preprocess", "infer", "vote", "horn", "fit", "icp")
@@ -208,7 +208,7 @@ class Estimator:
             raise ValueError("need at least one bundle")
         self.config = config or EstimatorConfig()
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
-        several = len({(str(n.file), n.sha256) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
+        several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
         self.objects = [ObjectModel(b, self.config, several, pool) for b in bundles]
 
@@ -351,8 +351,7 @@ class Estimator:
         for h in sorted(blob_hyps, key=lambda x: -x.support):
             if len(out) + 1 >= cfg.max_instances:
                 break
-            if h.candidate < 0 or h.confidence < cfg.instance_min_agreement or \
-                    (h.coverage or 0.0) < cfg.instance_min_coverage:
+            if h.confidence < cfg.instance_min_agreement or (h.coverage or 0.0) < cfg.instance_min_coverage:
                 continue
             c = h.R @ centre + h.t
             if min(float(np.linalg.norm(c - k)) for k in kept) <= cfg.instance_separation * b.diameter:

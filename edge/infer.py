@@ -133,6 +133,11 @@ class NetworkOutput:
     keypoints: tuple[int, ...]
 
 
+def session_key(net: NetworkSpec) -> tuple[str, str]:
+    """What makes two objects' networks one session and one pass: the same file of one bundle, same bytes."""
+    return str(net.file), net.sha256
+
+
 class NetworkSession:
     """One onnxruntime session for one network of a bundle, made from the bytes load_bundle
     hashed (net.model), not from the file, which may have changed since. Objects of one
@@ -144,7 +149,7 @@ class NetworkSession:
 
         self.net = net
         self.spec = spec
-        self.key = (str(net.file), net.sha256)  # one network file of one bundle folder
+        self.key = session_key(net)
         session = None if pool is None else pool.get(self.key)
         if session is None:
             session = ort.InferenceSession(net.model, session_options(threads, several),

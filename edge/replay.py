@@ -285,7 +285,7 @@ def bench(argv: list[str]) -> int:
             print(f"{prog}: --objects must be counts in 1..64 separated by commas, got {a.objects!r}",
                   file=sys.stderr)
             return int(ExitCode.REFUSED)
-        return _bench_objects(bundles[0], counts, a.separate, scenes, cfg, a, stop)
+        return _bench_objects(bundles[0], counts, a.separate, scenes, cfg, a, stop, obj_map)
     estimator = Estimator(bundles, cfg)
     replay(scenes, estimator, limit=a.warmup, stop=stop, obj_map=obj_map)
     shapes: set = set()
@@ -333,15 +333,15 @@ def object_copies(bundle: Bundle, k: int, separate: bool) -> list[Bundle]:
 
 
 def _bench_objects(bundle: Bundle, counts: list[int], separate: bool, scenes: list[Path], cfg: EstimatorConfig,
-                   a, stop) -> int:
+                   a, stop, obj_map: dict[int, int]) -> int:
     """fps and ms per stage against the number of objects (see object_copies)."""
     rows = []
     for k in counts:
         if stopped(stop):
             break
         est = Estimator(object_copies(bundle, k, separate), cfg)
-        replay(scenes, est, limit=a.warmup, stop=stop)
-        best = max((replay(scenes, est, limit=a.limit, prefetch=a.prefetch, stop=stop).as_dict()
+        replay(scenes, est, limit=a.warmup, stop=stop, obj_map=obj_map)
+        best = max((replay(scenes, est, limit=a.limit, prefetch=a.prefetch, stop=stop, obj_map=obj_map).as_dict()
                     for _ in range(a.repeat)), key=lambda d: d["fps"] or 0)
         rows.append({"objects": k, "fps": best["fps"], "ms": best["ms"], "latency_ms": best.get("latency_ms")})
         print(f"objects {k:>2}: {best['fps']} fps, infer {best['ms']['infer']:.1f} ms, "

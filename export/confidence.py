@@ -50,14 +50,11 @@ def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float
 def render_scene_pair(obj, out: Path, seeds: tuple[int, int], frames: int) -> list[Path]:
     """Two BOP table-top scenes of a MeshObject under out/ (000001 unoccluded, 000002 among 7
     distractors, visib 0.3-0.9; the layout of sim_inputs/duck), from the two seeds."""
-    from export.sim.generate import camera_K, write_table_scene
-    from export.sim.scenes import TableSceneConfig
+    from export.sim.generate import SIM_INPUTS, camera_K, write_table_scene
 
     K = camera_K("oak", 640, 480)
-    configs = (TableSceneConfig(), TableSceneConfig(n_distractors=7, distractor_ring=(0.05, 0.14),
-                                                    visib_range=(0.3, 0.9)))
-    return [write_table_scene(out, sid, obj, frames, seed, cfg, K, 640, 480, progress=False)
-            for sid, (seed, cfg) in enumerate(zip(seeds, configs), start=1)]
+    return [write_table_scene(out, sid, obj, frames, seed, SIM_INPUTS[sid]["config"], K, 640, 480, progress=False)
+            for sid, seed in zip((1, 2), seeds)]
 
 
 def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) -> list[Path]:

@@ -25,6 +25,7 @@ EXPORT_RESERVE_MIN = 3.0  # ONNX export, INT8 calibration + gate, bundle check, 
 
 
 def main(argv: list[str]) -> int:
+    from export.sim.depth_noise import SENSOR_NOISE
     from export.train import add_train_args, config_from_args
 
     p = argparse.ArgumentParser(prog="rcvpose-export new-object", description=__doc__.splitlines()[0])
@@ -40,7 +41,7 @@ def main(argv: list[str]) -> int:
                    help="processes rendering the training frames (0: one per CPU core)")
     p.add_argument("--poses", choices=("uniform", "resting"), default="resting",
                    help="training orientations: uniform, or resting on a table seen from above")
-    p.add_argument("--sensor", choices=("oak-d", "kinect"), default="oak-d",
+    p.add_argument("--sensor", choices=tuple(SENSOR_NOISE), default="oak-d",
                    help="the depth camera the bundle is for: training depth goes through its model "
                         "(OAK-D stereo, or Kinect-class structured light), and the bundle records it")
     p.add_argument("--validation-frames", type=int, default=24,

@@ -79,7 +79,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequ
                         calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=exclude or None,
                         reduce_range=reduce_range)
     return {"file": str(out_path), "method": "static QDQ, MinMax, per-channel", "activations": "uint8",
-            "weights": "int7 (reduce_range)" if reduce_range else "int8", "calibration_frames": len(calibration), "fp32_nodes": exclude,
+            "weights": "int7 (reduce_range)" if reduce_range else "int8", "calibration_frames": len(calibration),
+            "fp32_nodes": exclude,
             "bytes": out_path.stat().st_size, "seconds": round(time.time() - t0, 1)}
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from export.dataset import write_cache
+from export.sim.depth_noise import SENSOR_NOISE
 
 
 def stable_poses(obj, threshold: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
@@ -61,7 +62,7 @@ def resting_rotation(rng: np.random.Generator, rests: np.ndarray, probs: np.ndar
 
 
 def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.ndarray, start: int = 0,
-                         clutter: bool = True, noise=None, **prior):
+                         clutter: bool = True, noise=SENSOR_NOISE["oak-d"], **prior):
     """export.sim's training scenes with the object's orientation from resting_rotation."""
     from export.sim.training import SceneConfig, TrainingScene
 
@@ -73,8 +74,7 @@ def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.
             R = resting_rotation(np.random.default_rng([seed, 77, int(rng.integers(2**62))]), rests, probs, **prior)
             return R, c - R @ self.obj.bbox_center, c
 
-    scene = _Resting(obj, width, height, K, seed, SceneConfig(clutter=clutter),
-                     **({} if noise is None else {"noise": noise}))
+    scene = _Resting(obj, width, height, K, seed, SceneConfig(clutter=clutter), noise)
     try:
         for i in range(start, start + n):
             yield scene.sample(i)
@@ -178,7 +178,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--poses", choices=("uniform", "resting"), default="uniform",
                    help="object orientations: uniform over SO(3), or resting on a table seen from above "
                         "(stable poses of the mesh, camera elevation 10-85 deg; 20%% uniform)")
-    p.add_argument("--sensor", choices=("oak-d", "kinect"), default="oak-d",
+    p.add_argument("--sensor", choices=tuple(SENSOR_NOISE), default="oak-d",
                    help="depth model of the frames: OAK-D stereo or Kinect-class structured light")
     a = p.parse_args(argv)
     info = render_cache(a.work, a.count, a.seed, clutter=not a.no_clutter, start=a.start, poses=a.poses,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .camera import linear_to_srgb, srgb_to_linear  # noqa: F401 - part of this module's API
 from .render import Light
 
 PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "wood", "grid", "flat")
@@ -110,17 +111,6 @@ def photometric(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0
     if sensor_noise:
         img = img + rng.standard_normal(img.shape, dtype=np.float32) * sigma
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
-
-
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] -> linear light (IEC 61966-2-1)."""
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """Linear light in [0, 1] -> sRGB-encoded values."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
 _SRGB_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)

@@ -1,4 +1,4 @@
-"""Pinhole camera <-> OpenGL matrices for pybullet, and depth-buffer linearisation.
+"""Pinhole camera <-> OpenGL matrices for pybullet, depth-buffer linearisation, the sRGB transfer function.
 
 Conventions: K is OpenCV (x right, y down, z forward); a camera pose is
 world-to-camera (R_cw, t_cw) with x_cam = R_cw @ x_world + t_cw. pybullet takes
@@ -104,3 +104,14 @@ def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (N,3) -> pixels (N,2) [u, v]."""
     uvw = points @ np.asarray(K, dtype=np.float64).T
     return uvw[:, :2] / uvw[:, 2:3]
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] -> linear light (IEC 61966-2-1)."""
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """Linear light in [0, 1] -> sRGB-encoded values."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)

@@ -224,9 +224,9 @@ def sensor_noise(name: str) -> SensorNoise:
 
 def _linear_luminance(rgb: np.ndarray) -> np.ndarray:
     """(H,W,3) uint8 sRGB -> (H,W) linear luminance in [0, 1] (Rec. 709 weights)."""
-    x = np.asarray(rgb, np.float32) / 255.0
-    lin = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-    return lin @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    from .camera import srgb_to_linear
+
+    return srgb_to_linear(np.asarray(rgb, np.float32) / 255.0) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def apply_structured_light_noise(depth: np.ndarray, rng: np.random.Generator,

@@ -32,6 +32,7 @@ def test_each_object_reads_its_own_channels_and_the_network_runs_once(multi):
     objs = load_objects(multi)
     assert [(b.name, b.obj_id) for b in objs] == [("a", 1), ("b", 2)]
     assert [b.networks[0].seg_channel for b in objs] == [0, 1]
+    assert all(b.manifest["schema_version"] == 2 and "objects" in b.manifest for b in objs)  # the whole manifest
     assert [b.networks[0].radius_channels for b in objs] == [(0, 1, 2), (3, 4, 5)]
     est = Estimator(objs, EstimatorConfig(threads=1))
     sessions = {id(s.session) for o in est.objects for s in o.networks.sessions}
