@@ -283,12 +283,13 @@ class Estimator:
                 h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
-            window = zoom.zoom_window(seg, depth_m.shape, b.input, b.zoom)
+            window = zoom.zoom_window(seg, depth_m.shape, b.input, b.zoom,
+                                      grid=zoom.grid_side(b.zoom, b.input) if obj.networks.dynamic else None)
         if window is not None:
             zoomed_input = zoom.preprocess_window(rgb, b.input, window, depth_m=depth_m, K=K)
             t2b = time.perf_counter()
             tm["preprocess"] += t2b - t2
-            zoomed = obj.networks.run(zoomed_input)
+            zoomed = obj.networks.run(zoomed_input, grid=(window.h, window.w))
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)

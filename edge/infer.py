@@ -31,9 +31,11 @@ def in_spec_order(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.
     return image if order == spec.channel_order else image[:, :, ::-1]
 
 
-def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = None) -> np.ndarray:
+def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = None,
+              shape: tuple[int, int] | None = None) -> np.ndarray:
     """(h,w,3) colour in [0,255] on the resize grid -> (1,C,spec.height,spec.width) float32,
-    (x/255 - mean)/std, zero-padded bottom/right; C = spec.num_channels.
+    (x/255 - mean)/std, zero-padded bottom/right; C = spec.num_channels. shape: another (height,
+    width) to pad to (a zoom grid, for networks that take any grid).
 
     normals: (h,w,3) on the same grid, channels 3..5 as they are (already in [-1, 1]);
     required when the spec wants them ("rgbn"), refused otherwise.
@@ -45,7 +47,7 @@ def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = N
     a = (1.0 / (255.0 * np.asarray(spec.std, np.float32))).astype(np.float32)
     b = (-np.asarray(spec.mean, np.float32) / np.asarray(spec.std, np.float32)).astype(np.float32)
     h, w = image.shape[:2]
-    out = np.zeros((1, spec.num_channels, spec.height, spec.width), np.float32)
+    out = np.zeros((1, spec.num_channels) + (shape or (spec.height, spec.width)), np.float32)
     chw = np.ascontiguousarray(image.transpose(2, 0, 1))
     out[0, :3, :h, :w] = chw * a[:, None, None] + b[:, None, None]
     if normals is not None:
@@ -157,10 +159,14 @@ class NetworkSession:
             if pool is not None:
                 pool[self.key] = session
         self.session = session
+        dims = session.get_inputs()[0].shape
+        # a graph of symbolic height and width (export.dynamic_grid) runs on any multiple-of-32 grid
+        self.dynamic = len(dims) == 4 and not (isinstance(dims[2], int) or isinstance(dims[3], int))
 
-    def run(self, tensor: np.ndarray, memo: dict | None = None) -> NetworkOutput:
+    def run(self, tensor: np.ndarray, memo: dict | None = None, grid: tuple[int, int] | None = None) -> NetworkOutput:
         """tensor: (1,C,H,W) float32 from preprocess(). memo: the raw outputs of networks already
-        run on this same tensor, by (file, sha256) (one pass serves every object of the network)."""
+        run on this same tensor, by (file, sha256) (one pass serves every object of the network).
+        grid: (h, w) to crop the outputs to (default: the resize area)."""
         raw = None if memo is None else memo.get(self.key)
         if raw is None:
             try:
@@ -169,11 +175,11 @@ class NetworkSession:
                 raise InferenceError(f"{self.net.file.name}: {e}") from None
             if memo is not None:
                 memo[self.key] = raw
-        return self.crop(*raw)
+        return self.crop(*raw, grid=grid)
 
-    def crop(self, seg: np.ndarray, radius: np.ndarray) -> NetworkOutput:
-        """This object's channels of the raw outputs, cropped to the resize area."""
-        h, w = self.spec.resize_height, self.spec.resize_width
+    def crop(self, seg: np.ndarray, radius: np.ndarray, grid: tuple[int, int] | None = None) -> NetworkOutput:
+        """This object's channels of the raw outputs, cropped to grid (h, w) (default: the resize area)."""
+        h, w = grid or (self.spec.resize_height, self.spec.resize_width)
         why = output_shape_error(seg, radius, self.net.channels, h, w)
         if why:
             raise InferenceError(f"{self.net.file.name}: {why}")
@@ -190,8 +196,13 @@ class BundleNetworks:
         several = len(bundle.networks) > 1 if several is None else several
         self.sessions = [NetworkSession(n, bundle.input, threads, several, providers, pool) for n in bundle.networks]
 
-    def run(self, tensor: np.ndarray, memo: dict | None = None) -> list[NetworkOutput]:
-        return [s.run(tensor, memo) for s in self.sessions]
+    @property
+    def dynamic(self) -> bool:
+        """Whether every network runs on any multiple-of-32 grid (export.dynamic_grid)."""
+        return all(s.dynamic for s in self.sessions)
+
+    def run(self, tensor: np.ndarray, memo: dict | None = None, grid: tuple[int, int] | None = None) -> list[NetworkOutput]:
+        return [s.run(tensor, memo, grid) for s in self.sessions]
 
 
 def output_to_frame_pixels(shape_out: tuple[int, int], shape_frame: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

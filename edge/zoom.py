@@ -13,7 +13,10 @@ A window maps frame pixel centres (u, v) to grid pixel centres
 
     u' = sx u + bx,   v' = sy v + by
 
-(the first pass is the window sx = w/W, bx = sx/2 - 1/2). Measured on
+(the first pass is the window sx = w/W, bx = sx/2 - 1/2). Networks that take
+any multiple-of-32 grid (export.dynamic_grid) look through a small square grid
+around the object (grid_side: twice zoom.object_px) instead of one as large as
+the first pass's, which costs a fraction of the pass. Measured on
 sim_inputs/duck with a partly trained demo network: ADD < 10% of the diameter
 58% -> 92% (unoccluded) and 29% -> 46% (occluded) with object_px 52.
 """
@@ -69,13 +72,26 @@ def object_side(mask: np.ndarray) -> int:
     return int(max(xs.max() - xs.min(), ys.max() - ys.min()) + 1)
 
 
+GRID_MULTIPLE = 32  # the network's five stride-2 stages
+GRID_MARGIN = 2.0  # zoom grid side over zoom.object_px: the magnified object and as much context again
+
+
+def grid_side(zoom: ZoomSpec, spec: InputSpec) -> int:
+    """Side (px) of the square zoom grid of a network that takes any grid: GRID_MARGIN x object_px,
+    up to a multiple of 32, never more than the first pass's grid."""
+    side = int(np.ceil(GRID_MARGIN * zoom.object_px / GRID_MULTIPLE)) * GRID_MULTIPLE
+    most = min(spec.resize_height, spec.resize_width) // GRID_MULTIPLE * GRID_MULTIPLE
+    return max(GRID_MULTIPLE, min(side, most))
+
+
 def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec, zoom: ZoomSpec,
-                min_zoom: float = 1.1) -> Window | None:
+                min_zoom: float = 1.1, grid: int | None = None) -> Window | None:
     """The magnified window around the object of a first-pass mask, or None when no zoom is worth it.
 
     mask: (resize_height, resize_width) bool, the first pass's segmentation.
     z = min(zoom.object_px / side, zoom.max_zoom); None when z < min_zoom or the mask is empty.
-    The window is centred on the mask's bounding box and covers the same grid.
+    The window is centred on the mask's bounding box and covers the same grid as the first pass,
+    or a grid x grid square (grid_side) for networks that take any grid.
     """
     side = object_side(mask)
     if side == 0:
@@ -84,8 +100,8 @@ def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec,
     if z < min_zoom:
         return None
     H, W = frame_shape
-    h, w = spec.resize_height, spec.resize_width
-    s0x, s0y = w / W, h / H
+    s0x, s0y = spec.resize_width / W, spec.resize_height / H
+    h, w = (grid, grid) if grid else (spec.resize_height, spec.resize_width)
     ys, xs = np.nonzero(mask)
     # box centre on the first grid -> frame coordinates (pixel centres at integers)
     gx, gy = (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0
@@ -120,4 +136,5 @@ def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order:
     mean = tuple(float(m) * 255.0 for m in spec.mean)
     img = cv2.warpAffine(image.astype(np.float32), window.affine, (window.w, window.h), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=mean)
-    return to_tensor(img, spec, normals)
+    full = (window.h, window.w) == (spec.resize_height, spec.resize_width)
+    return to_tensor(img, spec, normals, shape=None if full else (window.h, window.w))

@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "onnx": ("export.onnx_export", "main", "export trained networks to ONNX (opset 17) with parity check"),
     "quantize": ("export.quantize", "main", "static INT8 (U8S8 QDQ) quantization + accuracy gate vs fp32"),
     "requantize": ("export.requantize", "main", "re-quantize a bundle's INT8 networks (7-bit weights), no work folder"),
+    "dynamic-grid": ("export.dynamic_grid", "main", "let a bundle's networks take any multiple-of-32 grid (zoom pass)"),
     "bundle": ("export.bundle_writer", "main", "write the verified object bundle (manifest + ONNX + points)"),
     "confidence": ("export.confidence", "main", "choose a bundle's ok threshold on held-out rendered frames"),
     "verify": ("export.verify", "main", "verify a bundle folder (exit 0 when sound)"),

@@ -165,3 +165,47 @@ def test_preprocess_window_adds_the_windows_normals_for_rgbn():
     assert inner.sum() > 0.9 * inside.sum() and np.all(x[0, 5, :240][inner] < -0.5)
     with pytest.raises(ValueError, match="depth_m and K"):
         preprocess_window(img, spec, w)
+
+
+def test_grid_side_is_twice_the_zoomed_object_in_multiples_of_32():
+    from edge.zoom import grid_side
+
+    assert grid_side(ZoomSpec(52.0, 2.0), SPEC) == 128
+    assert grid_side(ZoomSpec(64.0, 2.0), SPEC) == 128
+    assert grid_side(ZoomSpec(65.0, 2.0), SPEC) == 160
+    assert grid_side(ZoomSpec(200.0, 2.0), SPEC) == 224  # never beyond the first pass's 240 rows
+    w = zoom_window(_mask(40, 60, 20), (480, 640), SPEC, ZOOM, grid=128)
+    assert (w.h, w.w) == (128, 128)
+    full = zoom_window(_mask(40, 60, 20), (480, 640), SPEC, ZOOM)
+    # the same magnification and the same frame pixel at the grid centre
+    assert (w.sx, w.sy, w.zoom) == (full.sx, full.sy, full.zoom)
+    c = np.linalg.solve(np.vstack([full.affine, [0, 0, 1]]), [159.5, 119.5, 1])
+    assert np.allclose(w.affine @ c, [63.5, 63.5])
+    x = preprocess_window(np.zeros((480, 640, 3), np.uint8), SPEC, w)
+    assert x.shape == (1, 3, 128, 128)
+
+
+def test_a_network_of_any_grid_zooms_through_a_small_grid(tmp_path, coded, monkeypatch):
+    """Same pose as the whole-grid zoom of the same network, from a 128x128 second pass."""
+    from edge import infer
+
+    box, rgb, depth = coded
+    zoom = {"object_px": 52, "max_zoom": 2.0}
+    static = load_bundle(synth.make_decoder_bundle(tmp_path / "s", box, zoom=zoom))
+    dynamic = load_bundle(synth.make_decoder_bundle(tmp_path / "d", box, zoom=zoom, dynamic=True))
+    shapes = []
+    run = infer.NetworkSession.run
+    monkeypatch.setattr(infer.NetworkSession, "run", lambda self, x, *a, **k: shapes.append(x.shape[2:]) or
+                        run(self, x, *a, **k))
+    rs = Estimator([static], EstimatorConfig(threads=1)).estimate(rgb, depth, K)[0]
+    assert shapes == [(256, 320), (256, 320)]
+    shapes.clear()
+    est = Estimator([dynamic], EstimatorConfig(threads=1))
+    assert est.objects[0].networks.dynamic
+    rd = est.estimate(rgb, depth, K)[0]
+    assert shapes == [(256, 320), (128, 128)]
+    assert rd.status == OK and rd.zoom == rs.zoom > 1.5
+    # the far box fits the small grid whole: the same pixels, the same pose
+    assert rd.n_points == rs.n_points
+    assert np.allclose(rd.t, rs.t, atol=1e-4) and metrics.add(rd.R, rd.t, box.R, box.t, dynamic.model_points) < \
+        0.005 * dynamic.diameter

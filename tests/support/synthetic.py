@@ -319,13 +319,15 @@ def onnx_radius_decoder_net(path: Path, mean, std, in_hw=(256, 320), radius_scal
     return _save_net(nodes, inits, "radius_decoder", 3, H, W, 3, path)
 
 
-def make_decoder_bundle(out: Path, box: Box, zoom: dict | None = None, resize=(320, 240)) -> Path:
-    """A verified bundle for box whose network decodes radius-coded frames (see radius_coded_frame)."""
+def make_decoder_bundle(out: Path, box: Box, zoom: dict | None = None, resize=(320, 240),
+                        dynamic: bool = False) -> Path:
+    """A verified bundle for box whose network decodes radius-coded frames (see radius_coded_frame);
+    dynamic: its input height and width are symbolic (runs on any grid, as export.dynamic_grid's)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     w, h = resize
     f = onnx_radius_decoder_net(out / "decoder.onnx", [0.485, 0.456, 0.406], [0.229, 0.224, 0.225],
-                                (-(-h // 32) * 32, -(-w // 32) * 32))
+                                ("H", "W") if dynamic else (-(-h // 32) * 32, -(-w // 32) * 32))
     pts = box_points(box.extent)
     np.save(out / "model_points.npy", pts)
     manifest = tiny_manifest("box", box.obj_id, float(np.linalg.norm(box.extent)), keypoints_of(box.extent),
