@@ -2,21 +2,22 @@
 
 From the work folder: the object definition, the model points, and per
 network the ONNX file the quantization verdict chose (int8 when its gate
-passed, fp32 otherwise), with training and quantization figures in the
-manifest. The written bundle is verified with edge.bundle.load_bundle before
+passed, fp32 otherwise), made to run on any multiple-of-32 grid
+(export.dynamic_grid: the zoom pass's small grid), with training and
+quantization figures in the manifest. The written bundle is verified with edge.bundle.load_bundle before
 the command reports success.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 
 from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_bundle, write_manifest
 from export.dataset import MEAN, STD, cache_info, cached_object_sides, network_input_kind
+from export.dynamic_grid import dynamic_file
 
 ZOOM_MARGIN = 1.0  # zoom target: the q95 training object size x this (the network knows that size)
 
@@ -101,7 +102,7 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     for s in sorted(summaries, key=lambda s: s["keypoints"]):
         src, precision, qrep = _choice(work, s["name"], prefer)
         dst = out / f"{s['name']}.onnx"
-        shutil.copyfile(src, dst)
+        dynamic_file(src, dst)  # traced at one size (quantization needs static shapes), shipped for any
         networks.append({"file": dst.name, "sha256": file_sha256(dst), "precision": precision,
                          "keypoints": list(s["keypoints"]), "input_name": "image",
                          "outputs": {"seg": "seg", "radius": "radius"},

@@ -8,7 +8,9 @@ and width become symbolic: the same weights then run on the small square
 grid of the zoom pass (edge.zoom.grid_side), at a fraction of the cost of
 the whole frame grid. The rewrite is refused unless shape inference shows
 every Resize doubling its input at the traced size, and the result must
-match the traced graph exactly there.
+match the traced graph exactly there. The work folder keeps the traced
+graphs (onnxruntime's quantizer needs their static shapes); the bundle
+writer ships them rewritten.
 
     rcvpose-export dynamic-grid --bundle IN --out OUT
 """

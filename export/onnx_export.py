@@ -1,11 +1,9 @@
 """torch -> ONNX (opset 17, weights inside the file) with a parity check.
 
 The exported graph takes ``image`` (1,C,H,W) float32 (normalised, as the
-bundle's preprocessing; C = 3 for rgb networks, 6 for rgbn; H and W any multiples of 32,
-export.dynamic_grid) and returns ``seg`` (1,1,H,W) probability and
+bundle's preprocessing; C = 3 for rgb networks, 6 for rgbn) and returns ``seg`` (1,1,H,W) probability and
 ``radius`` (1,k,H,W). Parity: max |torch - onnxruntime| over both outputs on
-the given inputs and on their top-left 96x96 crops (the zoom pass's small grid);
-above ``tolerance`` the export fails (ParityError).
+the given inputs; above ``tolerance`` the export fails (ParityError).
 """
 from __future__ import annotations
 
@@ -42,8 +40,8 @@ def ort_forward(sess):
 
 
 def export_onnx(net, path: str | Path, height: int, width: int, opset: int = OPSET) -> Path:
-    """Export net (eval mode), traced at a (1,C,height,width) input, C = net.config.in_channels, then
-    made to take any multiple-of-32 grid (export.dynamic_grid); weights inside the .onnx."""
+    """Export net (eval mode) for a static (1,C,height,width) input, C = net.config.in_channels;
+    weights inside the .onnx."""
     import torch
 
     path = Path(path)
@@ -55,23 +53,16 @@ def export_onnx(net, path: str | Path, height: int, width: int, opset: int = OPS
     data = Path(str(path) + ".data")
     if data.exists():  # never ship split weights
         raise RuntimeError(f"exporter wrote external data {data}")
-    from export.dynamic_grid import dynamic_file
-
-    dynamic_file(path, path)
     return path
 
 
 def parity(net, onnx_path: str | Path, inputs: np.ndarray) -> float:
-    """max |torch - onnxruntime| over seg and radius for inputs (B,C,H,W), one at a time, and for
-    their top-left 96x96 crops."""
+    """max |torch - onnxruntime| over seg and radius for inputs (B,C,H,W), one at a time."""
     import torch
-
-    from export.dynamic_grid import GRID_MULTIPLE
 
     sess = ort_session(onnx_path)
     worst = 0.0
-    side = 3 * GRID_MULTIPLE
-    for x in list(inputs) + [x[:, :side, :side] for x in inputs]:
+    for x in inputs:
         with torch.no_grad():
             ts, tr = net(torch.from_numpy(x[None].astype(np.float32)))
         os_, or_ = ort_forward(sess)(x[None])

@@ -34,11 +34,12 @@ def _tiny_net():
 
 @pytest.mark.slow
 def test_exported_network_matches_torch_on_other_grids(tmp_path):
+    from export.dynamic_grid import dynamic_file
     from export.onnx_export import export_onnx
 
     net = _tiny_net()
-    path = export_onnx(net, tmp_path / "n.onnx", 64, 96)
-    model = onnx.load(str(path))
+    dynamic_file(export_onnx(net, tmp_path / "n.onnx", 64, 96), tmp_path / "d.onnx")
+    model = onnx.load(str(tmp_path / "d.onnx"))
     assert is_dynamic(model) and {n.op_type for n in model.graph.node} >= {"Resize"}
     rng = np.random.default_rng(1)
     for h, w in [(64, 96), (96, 96), (128, 64), (32, 32)]:

@@ -78,6 +78,13 @@ def test_written_bundle_loads_and_verifies(bundle_dir, capsys):
     assert m["input"]["channels"] == "rgb" and b.input.num_channels == 3
     assert verify.main([str(bundle_dir)]) == 0
     assert capsys.readouterr().out.startswith("OK")
+    # shipped for any multiple-of-32 grid (the zoom pass's small one); the work folder keeps the traced graph
+    from edge.infer import BundleNetworks
+
+    assert BundleNetworks(b, threads=1).dynamic
+    x = np.zeros((1, 3, 96, 64), np.float32)
+    out = BundleNetworks(b, threads=1).sessions[0].session.run(None, {"image": x})
+    assert all(o.shape[2:] == (96, 64) for o in out)
 
 
 def test_bundle_zoom_target_comes_from_the_training_frames(quantized, bundle_dir, tmp_path):
