@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -43,7 +44,9 @@ class TrainConfig:
     crops_per_frame: int = 1  # crops per cached frame per epoch
     val_fraction: float = 0.05
     seed: int = 0
-    threads: int = 1  # 2 threads ran 4-5x slower than 1 on this shared 2-core host
+    # torch threads; 0: the CPU's cores over the processes (2 threads: 338 vs 538 ms per step of
+    # 14 rgbn crops of 96 px on a 2-core EPYC; oversubscribed, as beside a render, far slower)
+    threads: int = 0
     augment: bool = True
     init_from: str = ""  # weights to start from (a last.pt or model.pt of the same architecture), not a resume
     # bf16 autocast + channels_last: 1.84x faster per step than fp32 on this CPU class (AMX-BF16)
@@ -240,7 +243,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     out = Path(out_dir)
     if w.lead:
         out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // w.size))
     device = distributed.device_of(w) if w.size > 1 else pick_device()
     kps = np.asarray(keypoints, np.float64)[list(keypoint_ids)]
     check_input(net_config.input)
@@ -465,7 +468,7 @@ def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None
     p.add_argument("--seg-loss", choices=("l1", "bce"), default=d.seg_loss)
     p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="frames held out for validation")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads (0: the CPU cores over the processes)")
     p.add_argument("--init-from", default="", help="start from these weights (last.pt / model.pt of the same "
                    "architecture; fresh optimiser and schedule)")
     p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
