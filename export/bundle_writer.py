@@ -1,10 +1,11 @@
-"""Write the object bundle the edge loads (docs/interfaces.md, schema_version 1).
+"""Write the object bundle the edge loads (docs/interfaces.md: schema_version 1, or 2 for a work folder of
+several objects behind one network).
 
 From the work folder: the object definition, the model points, and per
 network the ONNX file the quantization verdict chose (int8 when its gate
 passed, fp32 otherwise), made to run on any multiple-of-32 grid
 (export.dynamic_grid: the zoom pass's small grid), with training and
-quantization figures in the manifest. The written bundle is verified with edge.bundle.load_bundle before
+quantization figures in the manifest. The written bundle is verified with edge.bundle.load_objects before
 the command reports success.
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_bundle, write_manifest
+from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_objects, write_manifest
 from export.dataset import MEAN, STD, cache_info, cached_object_sides, network_input_kind
 from export.dynamic_grid import dynamic_file
 
@@ -55,6 +56,16 @@ def build_manifest(obj: dict, networks: list[dict], model_points: dict, input_sp
     }
 
 
+def _objects_manifest(m: dict, per_object: list[dict], zooms: list[dict | None]) -> dict:
+    """Schema 2 (docs/interfaces.md): m's object, keypoints and model_points move into objects[k], one per
+    object in network channel order (seg k, radius 3k..3k+2), each from its own manifest in per_object."""
+    m = {k: v for k, v in m.items() if k not in ("object", "keypoints", "model_points")}
+    m["schema_version"] = 2
+    m["objects"] = [dict(p["object"], keypoints=p["keypoints"], model_points=p["model_points"],
+                         **({"zoom": z} if z else {})) for p, z in zip(per_object, zooms)]
+    return m
+
+
 def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, resize_height: int = 240,
                channels: str = "rgb") -> dict:
     """The manifest's input section; channels "rgb" or "rgbn" (rgb + depth normals, computed by the edge)."""
@@ -89,10 +100,11 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
 
     zoom_px: the manifest's zoom.object_px (None: auto_zoom_px from the training frames; 0: no zoom pass).
     """
-    from export.workdir import MODEL_POINTS, read_object
+    from export.workdir import MODEL_POINTS, object_folders, read_objects
 
     work, out = Path(work), Path(out)
-    obj = read_object(work)
+    objs = read_objects(work)
+    obj = objs[0]
     summaries = [json.loads(p.read_text()) for p in sorted((work / "nets").glob("*/summary.json"))]
     if not summaries:
         raise FileNotFoundError(f"no trained networks under {work / 'nets'}")
@@ -104,7 +116,7 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
         dst = out / f"{s['name']}.onnx"
         dynamic_file(src, dst)  # traced at one size (quantization needs static shapes), shipped for any
         networks.append({"file": dst.name, "sha256": file_sha256(dst), "precision": precision,
-                         "keypoints": list(s["keypoints"]), "input_name": "image",
+                         **({"keypoints": list(s["keypoints"])} if len(objs) == 1 else {}), "input_name": "image",
                          "outputs": {"seg": "seg", "radius": "radius"},
                          "architecture": {"type": "fcn_resnet_5skip", **s["net_config"]}})
         training["networks"][s["name"]] = {k: s[k] for k in ("epochs", "minutes_per_epoch", "frames",
@@ -121,21 +133,29 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
             **({k: g[k] for k in ("radius_l1_fp32", "radius_l1_candidate", "radius_increase", "radius_drift",
                                   "mask_iou_vs_fp32", "mask_iou_gt_fp32", "mask_iou_gt_candidate", "frames")
                 if k in g})}
-    pts = np.load(work / MODEL_POINTS, allow_pickle=False).astype(np.float32)
-    np.save(out / MODEL_POINTS, pts, allow_pickle=False)
-    mp = {"file": MODEL_POINTS, "sha256": file_sha256(out / MODEL_POINTS), "count": int(len(pts))}
-    data = cache_info(work / "cache")
-    if data:
-        training["data"] = data
+    folders = object_folders(work)
+    points, zooms = [], []
+    for k, f in enumerate(folders):  # schema 1: model_points.npy; schema 2: model_points_K.npy per object
+        name = MODEL_POINTS if len(objs) == 1 else f"model_points_{k}.npy"
+        pts = np.load(f / MODEL_POINTS, allow_pickle=False).astype(np.float32)
+        np.save(out / name, pts, allow_pickle=False)
+        points.append({"file": name, "sha256": file_sha256(out / name), "count": int(len(pts))})
+        px = auto_zoom_px(f) if zoom_px is None else float(zoom_px)
+        zooms.append({"object_px": px, "max_zoom": float(max_zoom)} if px > 0 else None)
+    data = [cache_info(f / "cache") for f in folders]
+    if data[0]:
+        training["data"] = data[0] if len(objs) == 1 else data
     training["layout"] = "shared" if len(networks) == 1 else "per_keypoint"
     training.update(extra or {})
-    m = build_manifest(obj, networks, mp, input_spec(width, height, resize_width, resize_height, channels),
+    m = build_manifest(obj, networks, points[0], input_spec(width, height, resize_width, resize_height, channels),
                        training, quant)
-    zoom_px = auto_zoom_px(work) if zoom_px is None else float(zoom_px)
-    if zoom_px > 0:
-        m["zoom"] = {"object_px": zoom_px, "max_zoom": float(max_zoom)}
+    if len(objs) == 1:
+        if zooms[0]:
+            m["zoom"] = zooms[0]
+    else:
+        m = _objects_manifest(m, [build_manifest(o, [], p, {}, {}, {}) for o, p in zip(objs, points)], zooms)
     write_manifest(out, m)
-    load_bundle(out)  # refuse to report success on a bundle the edge would refuse
+    load_objects(out)  # refuse to report success on a bundle the edge would refuse
     return m
 
 
@@ -155,7 +175,8 @@ def main(argv: list[str]) -> int:
     except (BundleError, FileNotFoundError, ValueError) as e:
         print(f"rcvpose-export bundle: {e}")
         return 1
-    print(load_bundle(a.out).summary())
+    for b in load_objects(a.out):
+        print(b.summary())
     if "zoom" in m:
         print(f"  zoom pass: objects under {m['zoom']['object_px']} px magnified up to x{m['zoom']['max_zoom']}")
     for name, q in m["quantization"]["networks"].items():

@@ -49,9 +49,15 @@ class Cache:
     t: np.ndarray
     K: np.ndarray
     depth_sensor: np.ndarray | None = None  # (N,h,w) uint16; None in caches written before it
+    # (N,) int: which object of a multi-object network each frame shows (concat_caches); None: object 0
+    obj: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.rgb)
+
+    def object_of(self, i: int) -> int:
+        """Index of the object frame i shows (0 in a single-object cache)."""
+        return 0 if self.obj is None else int(self.obj[i])
 
     def depth_m(self, i: int) -> np.ndarray:
         return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
@@ -150,6 +156,23 @@ def load_cache(cache_dir: str | Path) -> Cache:
     return cache
 
 
+def concat_caches(caches: list[Cache]) -> Cache:
+    """One cache of the frames of K single-object caches, frame by frame marked with its object
+    (Cache.obj = k for the frames of caches[k]): the training set of one network for K objects.
+    Each frame shows one object; the network learns the others' channels there as background."""
+    if not caches:
+        raise ValueError("no caches to concatenate")
+    sizes = {c.rgb.shape[1:3] for c in caches}
+    if len(sizes) != 1:
+        raise ValueError(f"caches of different frame sizes {sorted(sizes)}")
+    fields = ("rgb", "depth", "mask", "R", "t", "K")
+    out = Cache(*(np.concatenate([getattr(c, f) for c in caches]) for f in fields))
+    if all(c.depth_sensor is not None for c in caches):
+        out.depth_sensor = np.concatenate([c.depth_sensor for c in caches])
+    out.obj = np.concatenate([np.full(len(c), k, np.int64) for k, c in enumerate(caches)])
+    return out
+
+
 def object_sides(mask: np.ndarray, max_frames: int = 500) -> np.ndarray:
     """Longest bounding-box side (px) of the object in (up to max_frames evenly spread of) (N,h,w) masks,
     over the frames that show it."""
@@ -217,12 +240,17 @@ class CropSampler:
     normals of the cached frame's depth, cut as the colour), mask (1,c,c) float32 {0,1},
     radius (k,c,c) float32 radius units (0 off the object), valid (1,c,c)
     float32 (object pixel with depth: where the radius loss applies).
+    keypoints (k,3), or (O,k,3) for a network of O objects (a concat_caches cache): then
+    mask is (O,c,c), radius (O*k,c,c) and valid (O*k,c,c), the frame's object in its own
+    channels (seg o, radius o*k..o*k+k-1) and zeros elsewhere.
     """
 
     def __init__(self, cache: Cache, keypoints: np.ndarray, crop: int = 128, radius_scale: float = 0.1,
                  object_fraction: float = 0.8, augment: bool = True, channels: str = "rgb"):
         self.channels, self.in_channels = channels, check_input(channels)
-        self.cache, self.kp = cache, np.asarray(keypoints, np.float64).reshape(-1, 3)
+        kps = np.asarray(keypoints, np.float64)
+        self.objects = kps.shape[0] if kps.ndim == 3 else 1
+        self.cache, self.kps = cache, kps.reshape(self.objects, -1, 3)
         self.crop, self.radius_scale = int(crop), float(radius_scale)
         self.object_fraction, self.augment = object_fraction, augment
 
@@ -243,11 +271,12 @@ class CropSampler:
         y0, x0 = self._origin(i, rng)
         # intersection of the crop with the frame
         fy0, fx0, fy1, fx1 = max(y0, 0), max(x0, 0), min(y0 + c, h), min(x0 + c, w)
-        k = len(self.kp)
+        k, n = self.kps.shape[1], self.objects
+        o = cache.object_of(i) if n > 1 else 0
         img = np.zeros((self.in_channels, c, c), np.float32)
-        mask = np.zeros((1, c, c), np.float32)
-        radius = np.zeros((k, c, c), np.float32)
-        valid = np.zeros((1, c, c), np.float32)
+        mask = np.zeros((n, c, c), np.float32)
+        radius = np.zeros((n * k, c, c), np.float32)
+        valid = np.zeros((1 if n == 1 else n * k, c, c), np.float32)
         if fy1 > fy0 and fx1 > fx0:
             sl = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
             rgb = cache.rgb[i, fy0:fy1, fx0:fx1]
@@ -258,11 +287,11 @@ class CropSampler:
             K = cache.K[i].copy()
             K[0, 2] -= fx0
             K[1, 2] -= fy0
-            r, v = radius_targets(cache.depth_m(i)[fy0:fy1, fx0:fx1], K, m, cache.R[i], cache.t[i], self.kp,
+            r, v = radius_targets(cache.depth_m(i)[fy0:fy1, fx0:fx1], K, m, cache.R[i], cache.t[i], self.kps[o],
                                   self.radius_scale)
-            mask[0, sl[0], sl[1]] = m
-            radius[:, sl[0], sl[1]] = r
-            valid[0, sl[0], sl[1]] = v
+            mask[o, sl[0], sl[1]] = m
+            radius[o * k:(o + 1) * k, sl[0], sl[1]] = r
+            valid[0 if n == 1 else slice(o * k, (o + 1) * k), sl[0], sl[1]] = v
         return img, mask, radius, valid
 
     def batch(self, indices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, ...]:

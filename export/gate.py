@@ -29,12 +29,14 @@ class GateThresholds:
 
 @dataclass(frozen=True)
 class GateFrame:
-    """One held-out frame: input (1,3,H,W), ground-truth mask (h,w) bool, radius target (k,h,w), valid (h,w) bool."""
+    """One held-out frame: input (1,3,H,W), ground-truth mask (h,w) bool, radius target (k,h,w), valid (h,w) bool;
+    obj: which object it shows (a multi-object network: seg channel obj, radius channels obj*k..obj*k+k-1)."""
 
     image: np.ndarray
     mask: np.ndarray
     radius: np.ndarray
     valid: np.ndarray
+    obj: int = 0
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -51,10 +53,11 @@ def compare(fp32: Forward, candidate: Forward, frames: Sequence[GateFrame],
     drift = 0.0
     for fr in frames:
         h, w = fr.mask.shape
+        o, k = fr.obj, len(fr.radius)
         sf, rf = fp32(fr.image)
         sq, rq = candidate(fr.image)
-        sf, sq = sf[0, 0, :h, :w], sq[0, 0, :h, :w]
-        rf, rq = rf[0, :, :h, :w], rq[0, :, :h, :w]
+        sf, sq = sf[0, o, :h, :w], sq[0, o, :h, :w]
+        rf, rq = rf[0, o * k:(o + 1) * k, :h, :w], rq[0, o * k:(o + 1) * k, :h, :w]
         v = fr.valid
         err_f += float(np.abs(rf - fr.radius)[:, v].sum())
         err_q += float(np.abs(rq - fr.radius)[:, v].sum())

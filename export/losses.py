@@ -26,8 +26,10 @@ def seg_bce(logit: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def radius_l1(radius: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Mean |radius - target| over valid pixels and channels; radius, target (N,k,H,W), valid (N,1,H,W)."""
-    n = valid.sum() * radius.shape[1]
+    """Mean |radius - target| over valid pixels and channels; radius, target (N,k,H,W), valid (N,1,H,W)
+    (every channel valid on the object), or (N,k,H,W) (a multi-object network: each pixel counts in
+    the channels of the object it shows)."""
+    n = valid.sum() * (radius.shape[1] if valid.shape[1] == 1 else 1)
     return ((radius - target).abs() * valid).sum() / n.clamp(min=1.0)
 
 

@@ -7,7 +7,7 @@ the same resolution (/32, /16, /8, /4, /2), conv 3x3+BN+ReLU, bilinear
 upsampling to the next skip's size (so any multiple of 32 works), then conv7
 (3x3+BN+ReLU) and conv8 (1x1) at full resolution.
 
-Outputs per pixel: ``seg`` (N,1,H,W) probability (sigmoid in the graph, as the
+Outputs per pixel: ``seg`` (N,S,H,W) probability (S = 1, or one channel per object) (sigmoid in the graph, as the
 bundle contract says) and ``radius`` (N,k,H,W), one channel per keypoint
 predicted by this network, in the radius unit of the bundle (decimetres).
 Training uses :meth:`RCVPoseNet.forward_logits` to keep the seg logit.
@@ -34,7 +34,8 @@ class NetworkConfig:
 
     depth: int = 18
     width: float = 0.5  # channel multiplier of the ResNet (1.0 = the paper's)
-    num_radius: int = 1  # radius channels: 1 per-keypoint network, 3 shared backbone
+    num_radius: int = 1  # radius channels: 1 per-keypoint network, 3 shared backbone, 3K for K objects
+    num_seg: int = 1  # segmentation channels: one per object (schema-2 bundles: K)
     # what the network sees (the bundle's input.channels): "rgb", or "rgbn" = RGB + the camera-frame
     # surface normals of the depth (edge.geometry.depth_normals), 3 more channels of the first conv
     input: str = "rgb"
@@ -107,7 +108,8 @@ class RCVPoseNet(nn.Module):
         super().__init__()
         if config.depth not in RESNET_LAYERS:
             raise ValueError(f"depth must be one of {sorted(RESNET_LAYERS)}, got {config.depth}")
-        if not 0 < config.width <= 4 or config.num_radius < 1 or config.input not in INPUT_CHANNELS:
+        if (not 0 < config.width <= 4 or config.num_radius < 1 or config.num_seg < 1
+                or config.input not in INPUT_CHANNELS):
             raise ValueError(f"bad network config {config}")
         self.config = config
         kind, blocks = RESNET_LAYERS[config.depth]
@@ -134,10 +136,10 @@ class RCVPoseNet(nn.Module):
         self.up2 = _conv_bn_relu(dec[2] + skip[1], dec[3])
         self.up1 = _conv_bn_relu(dec[3] + skip[0], dec[4])
         self.conv7 = _conv_bn_relu(dec[4], dec[4])
-        self.conv8 = nn.Conv2d(dec[4], 1 + config.num_radius, 1)
+        self.conv8 = nn.Conv2d(dec[4], config.num_seg + config.num_radius, 1)
 
     def forward_logits(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(seg logit (N,1,H,W), radius (N,k,H,W))."""
+        """(seg logit (N,S,H,W), radius (N,k,H,W)), S = config.num_seg."""
         x2 = self.conv1(x)
         x4 = self.layer1(self.maxpool(x2))
         x8 = self.layer2(x4)
@@ -150,7 +152,8 @@ class RCVPoseNet(nn.Module):
         y = _up(self.up2(torch.cat([y, x4], 1)), x2)
         y = _up(self.up1(torch.cat([y, x2], 1)), x)
         y = self.conv8(self.conv7(y))
-        return y[:, :1], y[:, 1:]
+        s = self.config.num_seg
+        return y[:, :s], y[:, s:]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(seg probability (N,1,H,W), radius (N,k,H,W)) — the exported graph."""

@@ -1,4 +1,5 @@
-"""`rcvpose-export new-object`: mesh -> verified INT8 bundle, end to end.
+"""`rcvpose-export new-object`: mesh -> verified INT8 bundle, end to end (several meshes: one
+network for all of them, a schema-2 bundle).
 
 Steps (each also a subcommand, all resumable through the work folder):
   1. object    object.json + model_points.npy from the mesh (keypoints: 3
@@ -29,10 +30,13 @@ def main(argv: list[str]) -> int:
     from export.train import add_train_args, config_from_args
 
     p = argparse.ArgumentParser(prog="rcvpose-export new-object", description=__doc__.splitlines()[0])
-    p.add_argument("--mesh", required=True, help="PLY / OBJ / STL mesh of the object")
-    p.add_argument("--name", required=True)
+    p.add_argument("--mesh", required=True, action="append",
+                   help="PLY / OBJ / STL mesh of the object; repeat for several objects behind one network "
+                        "(a schema-2 bundle: one pass per frame for all of them)")
+    p.add_argument("--name", required=True, action="append", help="the object's name (one per --mesh)")
     p.add_argument("--out", required=True, help="bundle folder to write")
-    p.add_argument("--obj-id", type=int, default=1)
+    p.add_argument("--obj-id", type=int, action="append",
+                   help="the object's obj_id (one per --mesh; default 1, 2, ...)")
     p.add_argument("--scale", type=float, default=1.0, help="mesh units -> metres (0.001 for mm meshes)")
     p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
     p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
@@ -53,29 +57,38 @@ def main(argv: list[str]) -> int:
                         "tolerates radius errors far better, see export.workdir.define_object)")
     add_train_args(p, new_object=True)
     a = p.parse_args(argv)
-    work = Path(a.work or Path("work_dirs") / a.name)
+    ids = a.obj_id or list(range(1, len(a.mesh) + 1))
+    if not len(a.mesh) == len(a.name) == len(ids):
+        p.error(f"one --name (and --obj-id, if any) per --mesh: {len(a.mesh)} meshes, {len(a.name)} names, "
+                f"{len(ids)} obj_ids")
+    multi = len(a.mesh) > 1
+    work = Path(a.work or Path("work_dirs") / "_".join(a.name))
     t0 = time.time()
 
-    from export.sim.objects import load_mesh_object
-    from export.workdir import define_object
-
-    print(f"[1/7] object {a.name!r} from {a.mesh} (scale {a.scale}) -> {work}")
-    obj = define_object(work, load_mesh_object(a.mesh, scale=a.scale, name=a.name, obj_id=a.obj_id),
-                        keypoints=a.keypoints, keypoint_scale=a.keypoint_scale)
-    print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
-
     from export.dataset import cache_info
+    from export.samples import render_frames
+    from export.sim.objects import load_mesh_object
+    from export.workdir import define_object, define_objects
 
-    info = cache_info(work / "cache")
-    have = info.get("count", 0)
-    if have and info.get("sensor", "oak-d") != a.sensor:
-        raise ValueError(f"{work / 'cache'}: frames rendered for sensor {info.get('sensor', 'oak-d')!r}, not "
-                         f"{a.sensor!r}; use another --work folder")
-    print(f"[2/7] training frames ({a.sensor} depth): {have} cached, {a.frames} wanted")
-    if have < a.frames:
-        from export.samples import render_frames
-
-        render_frames(work, a.frames, seed=a.render_seed, poses=a.poses, sensor=a.sensor, workers=a.render_workers)
+    # one object: WORK is its folder; several: WORK/objects/NAME each, and WORK/objects.json
+    folders = [work / "objects" / n if multi else work for n in a.name]
+    for mesh, name, obj_id, folder in zip(a.mesh, a.name, ids, folders):
+        print(f"[1/7] object {name!r} (obj_id {obj_id}) from {mesh} (scale {a.scale}) -> {folder}")
+        obj = define_object(folder, load_mesh_object(mesh, scale=a.scale, name=name, obj_id=obj_id),
+                            keypoints=a.keypoints, keypoint_scale=a.keypoint_scale)
+        print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
+    if multi:
+        define_objects(work, [str(f.relative_to(work)) for f in folders])
+    for name, folder in zip(a.name, folders):
+        info = cache_info(folder / "cache")
+        have = info.get("count", 0)
+        if have and info.get("sensor", "oak-d") != a.sensor:
+            raise ValueError(f"{folder / 'cache'}: frames rendered for sensor {info.get('sensor', 'oak-d')!r}, "
+                             f"not {a.sensor!r}; use another --work folder")
+        print(f"[2/7] training frames of {name!r} ({a.sensor} depth): {have} cached, {a.frames} wanted")
+        if have < a.frames:
+            render_frames(folder, a.frames, seed=a.render_seed, poses=a.poses, sensor=a.sensor,
+                          workers=a.render_workers)
 
     from export.train import network_plan, train_all
 
@@ -106,11 +119,17 @@ def main(argv: list[str]) -> int:
               f"(radius +{g['radius_increase']:.4f}, mask IoU vs fp32 {g['mask_iou_vs_fp32']:.3f}, "
               f"{r['latency_ms']['fp32']} -> {r['latency_ms']['int8']} ms)")
 
-    from edge.bundle import load_bundle
+    from edge.bundle import load_objects
     from export.bundle_writer import write_bundle
 
     print(f"[6/7] bundle -> {a.out}")
     write_bundle(work, a.out)
+    if multi:
+        print("[7/7] ok thresholds: not chosen for a bundle of several objects yet (the edge's 0.98 applies)")
+        for b in load_objects(a.out):
+            print(b.summary())
+        print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))
+        return 0
 
     from export.confidence import calibrate
 
@@ -119,6 +138,6 @@ def main(argv: list[str]) -> int:
     print(f"      min_confidence {c['min_confidence']:.3f} ({'' if c['reached'] else 'NOT '}reaching "
           f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['poses']} poses: "
           f"{c['ok_at_threshold']['right']} right, {c['ok_at_threshold']['wrong']} wrong above it)")
-    print(load_bundle(a.out).summary())
+    print(load_objects(a.out)[0].summary())
     print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))
     return 0

@@ -89,10 +89,10 @@ def export_checked(net, path: str | Path, inputs: np.ndarray, tolerance: float =
 def sample_inputs(work: str | Path, count: int, height: int, width: int, seed: int = 1, channels: str = "rgb",
                   cache=None) -> np.ndarray:
     """Cached frames as network inputs (count,C,height,width), zero-padded (train.cached_frame_tensor)."""
-    from export.dataset import load_cache
     from export.train import cached_frame_tensor
+    from export.workdir import work_cache
 
-    cache = load_cache(Path(work) / "cache") if cache is None else cache
+    cache = work_cache(work) if cache is None else cache
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(cache), size=min(count, len(cache)), replace=False)
     return np.stack([cached_frame_tensor(cache, i, channels, size=(height, width)) for i in pick])
@@ -100,11 +100,11 @@ def sample_inputs(work: str | Path, count: int, height: int, width: int, seed: i
 
 def export_all(work: str | Path, height: int = 256, width: int = 320, tolerance: float = 1e-3) -> list[dict]:
     """WORK/nets/* -> WORK/onnx/NAME.fp32.onnx with parity on cached frames (input as each network's)."""
-    from export.dataset import load_cache
     from export.train import load_network
+    from export.workdir import work_cache
 
     work = Path(work)
-    cache = load_cache(work / "cache")
+    cache = work_cache(work)
     inputs: dict[str, np.ndarray] = {}  # per input kind (rgb, rgbn)
     reports = []
     for d in sorted((work / "nets").glob("*/summary.json")):

@@ -87,12 +87,11 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequ
 def gate_frames(work: str | Path, summary: dict, height: int, width: int, count: int = 24,
                 seed: int = 2) -> list[GateFrame]:
     """The network's held-out cached frames (never trained on) with their ground truth, as its input."""
-    from export.dataset import load_cache
     from export.targets import radius_targets
-    from export.workdir import read_object
+    from export.workdir import read_objects, work_cache
 
-    obj = read_object(work)
-    cache = load_cache(Path(work) / "cache")
+    objs = read_objects(work)
+    cache = work_cache(work)
     keypoint_ids = summary["keypoints"]
     pool = np.asarray(summary["held_out"], int)
     if not len(pool):
@@ -102,9 +101,10 @@ def gate_frames(work: str | Path, summary: dict, height: int, width: int, count:
     for i in pick:
         x = cached_input(cache, i, network_input_kind(summary), height, width)
         m = cache.mask[i].astype(bool)
+        obj = objs[cache.object_of(i)]
         r, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i],
                               obj["keypoints"][keypoint_ids], obj["radius_scale"])
-        frames.append(GateFrame(x, m, r, v))
+        frames.append(GateFrame(x, m, r, v, cache.object_of(i)))
     return frames
 
 
@@ -119,9 +119,9 @@ def cached_input(cache, i: int, channels: str, height: int, width: int) -> np.nd
 def calibration_inputs(work: str | Path, count: int, height: int, width: int, held_out=(),
                        seed: int = 3, channels: str = "rgb") -> list[np.ndarray]:
     """Cached frames outside held_out (whole frames, as the edge sees them) for calibration."""
-    from export.dataset import load_cache
+    from export.workdir import work_cache
 
-    cache = load_cache(Path(work) / "cache")
+    cache = work_cache(work)
     train = np.setdiff1d(np.arange(len(cache)), np.asarray(list(held_out), int))
     pick = np.random.default_rng(seed).choice(train, size=min(count, len(train)), replace=False)
     return [cached_input(cache, i, channels, height, width) for i in pick]

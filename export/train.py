@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.dataset import Cache, CropSampler, check_input, frame_input, load_cache, object_sides
+from export.dataset import Cache, CropSampler, check_input, frame_input, object_sides
 from export.targets import radius_targets
 
 
@@ -159,16 +159,20 @@ def evaluate_frames(forward, cache: Cache, indices: np.ndarray, keypoints: np.nd
     seg_l1, radius_l1 (mean over object pixels with depth, radius units),
     mask_iou (predicted seg > threshold vs visible mask, summed over frames).
     """
+    kps = np.asarray(keypoints, np.float64)
+    kps = kps.reshape((-1,) + kps.shape[-2:]) if kps.ndim == 3 else kps[None]  # (objects, k, 3)
+    k = kps.shape[1]
     seg_err, rad_err, rad_n, inter, union = 0.0, 0.0, 0, 0, 0
     for i in indices:
         h, w = cache.mask.shape[1:]
+        o = cache.object_of(i)  # a multi-object network: the frame's object's channels
         seg, rad = forward(cached_frame_tensor(cache, i, channels)[None])
-        seg, rad = seg[0, 0, :h, :w], rad[0, :, :h, :w]
+        seg, rad = seg[0, o, :h, :w], rad[0, o * k:(o + 1) * k, :h, :w]
         m = cache.mask[i].astype(bool)
-        tr, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i], keypoints, radius_scale)
+        tr, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i], kps[o], radius_scale)
         seg_err += float(np.abs(seg - m).mean())
         rad_err += float(np.abs(rad - tr)[:, v].sum())
-        rad_n += int(v.sum()) * len(keypoints)
+        rad_n += int(v.sum()) * k
         p = seg > seg_threshold
         inter += int((p & m).sum())
         union += int((p | m).sum())
@@ -205,11 +209,14 @@ def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Gen
     import torch
 
     img, mask, rad, valid = sampler.batch(rng.choice(indices, size=min(crops, len(indices))), rng)
-    n = valid.sum()
-    if n == 0:
+    v = np.broadcast_to(valid, rad.shape)  # per radius channel: the pixels of its object
+    n = v.sum(axis=(0, 2, 3))
+    if n.sum() == 0:
         return
-    frac = float(np.clip(mask.mean(), 1e-3, 0.5))
-    target = (rad * valid).sum(axis=(0, 2, 3)) / n
+    n_safe = np.maximum(n, 1)
+    frac = np.clip(mask.mean(axis=(0, 2, 3)), 1e-3, 0.5)  # per seg channel (object)
+    target = np.where(n > 0, (rad * v).sum(axis=(0, 2, 3)) / n_safe, (rad * v).sum() / n.sum())
+    s = mask.shape[1]
     with torch.no_grad():
         b = net.conv8.bias
         if pretrained:
@@ -217,10 +224,11 @@ def init_head(net, sampler: CropSampler, indices: np.ndarray, rng: np.random.Gen
             net.eval()
             _, pred = net.forward_logits(torch.from_numpy(img).to(b.device))
             net.train(was)
-            b[1:] += torch.from_numpy(target - (pred.cpu().numpy() * valid).sum(axis=(0, 2, 3)) / n).to(b)
+            shift = np.where(n > 0, target - (pred.cpu().numpy() * v).sum(axis=(0, 2, 3)) / n_safe, 0.0)
+            b[s:] += torch.from_numpy(shift.astype(np.float32)).to(b)
         else:
-            b[0] = float(np.log(frac / (1 - frac)))
-            b[1:] = torch.from_numpy(target).to(b)
+            b[:s] = torch.from_numpy(np.log(frac / (1 - frac)).astype(np.float32)).to(b)
+            b[s:] = torch.from_numpy(target.astype(np.float32)).to(b)
 
 
 def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], net_config, cfg: TrainConfig,
@@ -245,7 +253,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // w.size))
     device = distributed.device_of(w) if w.size > 1 else pick_device()
-    kps = np.asarray(keypoints, np.float64)[list(keypoint_ids)]
+    kps = np.asarray(keypoints, np.float64)[..., list(keypoint_ids), :]  # (k,3), or (objects,k,3)
     check_input(net_config.input)
     torch.manual_seed(cfg.seed)
     net = RCVPoseNet(net_config)
@@ -488,21 +496,27 @@ def config_from_args(a) -> tuple[TrainConfig, dict]:
 
 def train_all(work: str | Path, layout: str, cfg: TrainConfig, depth: int = 18, width: float = 0.5,
               progress: bool = True, input: str = "rgb") -> list[dict]:
-    """Train every network of the layout on WORK/cache; returns their summaries.
+    """Train every network of the layout on WORK's frames (export.workdir.work_cache); returns their
+    summaries. A work folder of several objects trains one shared network with a seg channel and 3
+    radius channels per object.
 
     input: "rgb" or "rgbn" (NetworkConfig.input, recorded in the summaries and the bundle).
     """
     from export.network import NetworkConfig
-    from export.workdir import read_object
+    from export.workdir import read_objects, work_cache
 
     work = Path(work)
-    obj = read_object(work)
-    cache = load_cache(work / "cache")
+    objs = read_objects(work)
+    if len(objs) > 1 and layout != "shared":
+        raise ValueError(f"{work}: several objects train one shared network, not {layout}")
+    keypoints = objs[0]["keypoints"] if len(objs) == 1 else np.stack([o["keypoints"] for o in objs])
+    cache = work_cache(work)
     out = []
     for name, ids in network_plan(layout):
-        nc = NetworkConfig(depth=depth, width=width, num_radius=len(ids), input=input)
-        out.append(train_network(cache, obj["keypoints"], ids, nc, cfg, work / "nets" / name,
-                                 obj["radius_scale"], progress))
+        nc = NetworkConfig(depth=depth, width=width, num_radius=len(ids) * len(objs), num_seg=len(objs),
+                           input=input)
+        out.append(train_network(cache, keypoints, ids, nc, cfg, work / "nets" / name,
+                                 objs[0]["radius_scale"], progress))
     return out
 
 

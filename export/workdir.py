@@ -7,6 +7,11 @@
     WORK/nets/NAME/        checkpoints and summaries (export.train)
     WORK/onnx/             fp32 and int8 ONNX files + reports (export.onnx_export, export.quantize)
 
+A work folder of several objects behind one network (a schema-2 bundle) holds
+WORK/objects.json instead of object.json: {"objects": [FOLDER, ...]}, each
+FOLDER (relative to WORK, or absolute) a single-object work folder with its own
+object.json, model points and cache; nets/ and onnx/ are WORK's.
+
 No pickle: JSON and .npy (allow_pickle=False) only.
 """
 from __future__ import annotations
@@ -17,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 OBJECT_JSON = "object.json"
+OBJECTS_JSON = "objects.json"
 MODEL_POINTS = "model_points.npy"
 
 
@@ -129,3 +135,54 @@ def read_object(work: str | Path) -> dict:
 
 def read_model_points(work: str | Path) -> np.ndarray:
     return np.load(Path(work) / MODEL_POINTS, allow_pickle=False).astype(np.float32)
+
+
+def define_objects(work: str | Path, folders: list[str | Path]) -> list[dict]:
+    """Write WORK/objects.json: one network for the objects of these single-object work folders
+    (each already defined; relative paths are relative to WORK). Returns their object dicts."""
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    if (work / OBJECT_JSON).exists():
+        raise ValueError(f"{work / OBJECT_JSON} exists: {work} is a single-object work folder")
+    objs = [read_object(object_folder(work, f)) for f in folders]
+    if len(objs) < 2:
+        raise ValueError(f"a multi-object work folder needs 2 or more objects, got {len(objs)}")
+    for key in ("name", "obj_id"):
+        vals = [o[key] for o in objs]
+        if len(set(vals)) != len(vals):
+            raise ValueError(f"objects' {key}s must differ, got {vals}")
+    if len({o["radius_scale"] for o in objs}) != 1:
+        raise ValueError("objects' radius_scale must be the same (one network's radius unit)")
+    (work / OBJECTS_JSON).write_text(json.dumps({"objects": [str(f) for f in folders]}, indent=2) + "\n")
+    return objs
+
+
+def object_folder(work: str | Path, folder: str | Path) -> Path:
+    f = Path(folder)
+    return f if f.is_absolute() else Path(work) / f
+
+
+def object_folders(work: str | Path) -> list[Path]:
+    """The single-object work folders of WORK: [WORK] for a single-object one, those objects.json
+    lists for a multi-object one."""
+    work = Path(work)
+    p = work / OBJECTS_JSON
+    if not p.is_file():
+        return [work]
+    return [object_folder(work, f) for f in json.loads(p.read_text())["objects"]]
+
+
+def read_objects(work: str | Path) -> list[dict]:
+    """object.json of every object of WORK, in network channel order."""
+    return [read_object(f) for f in object_folders(work)]
+
+
+def work_cache(work: str | Path):
+    """The training frames of WORK: its cache, or the objects' caches concatenated (frames marked
+    with their object: export.dataset.concat_caches)."""
+    from export.dataset import concat_caches, load_cache
+
+    folders = object_folders(work)
+    if folders == [Path(work)]:
+        return load_cache(Path(work) / "cache")
+    return concat_caches([load_cache(f / "cache") for f in folders])

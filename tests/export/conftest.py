@@ -17,7 +17,7 @@ H, W = 48, 64
 HALF = 0.03
 
 
-def synthetic_frames(n: int, seed: int = 0) -> dict[str, np.ndarray]:
+def synthetic_frames(n: int, seed: int = 0, blue: float = 230.0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
     u, v = np.meshgrid(np.arange(W), np.arange(H))
@@ -31,7 +31,7 @@ def synthetic_frames(n: int, seed: int = 0) -> dict[str, np.ndarray]:
         m = (P - t) @ R  # model coordinates, R^T (P - t)
         mask = (np.abs(m[..., 0]) < HALF) & (np.abs(m[..., 1]) < HALF)
         rgb = rng.integers(0, 255, (H, W, 3)).astype(np.float64) * 0.5
-        grad = np.stack([(m[..., 0] / HALF + 1) * 120, (m[..., 1] / HALF + 1) * 120, np.full(u.shape, 230.0)], -1)
+        grad = np.stack([(m[..., 0] / HALF + 1) * 120, (m[..., 1] / HALF + 1) * 120, np.full(u.shape, blue)], -1)
         rgb[mask] = grad[mask]
         depth = np.where(mask, z, 1.0)
         out["rgb"].append(rgb.astype(np.uint8))
@@ -43,21 +43,23 @@ def synthetic_frames(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in out.items()}
 
 
-def make_work(work: Path, n: int = 24, seed: int = 0) -> Path:
-    """object.json + model_points.npy + cache/ for the square patch."""
+def make_work(work: Path, n: int = 24, seed: int = 0, name: str = "square", obj_id: int = 7,
+              blue: float = 230.0) -> Path:
+    """object.json + model_points.npy + cache/ for the square patch (blue: its gradient's blue, which
+    tells two such objects apart)."""
     from edge.geometry import select_keypoints
 
     work.mkdir(parents=True, exist_ok=True)
     g = np.linspace(-HALF, HALF, 12)
     pts = np.array([[x, y, z] for x in g for y in g for z in (-0.005, 0.005)], np.float32)
     diameter = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    obj = {"name": "square", "obj_id": 7, "mesh": "", "scale": 1.0, "diameter": diameter, "symmetric": False,
+    obj = {"name": name, "obj_id": obj_id, "mesh": "", "scale": 1.0, "diameter": diameter, "symmetric": False,
            "keypoints": select_keypoints(pts).tolist(), "radius_unit": "dm", "radius_scale": 0.1,
            "model_points": "model_points.npy"}
     (work / "object.json").write_text(json.dumps(obj))
     np.save(work / "model_points.npy", pts, allow_pickle=False)
     (work / "cache").mkdir(exist_ok=True)
-    np.savez(work / "cache" / "shard_000000_0000.npz", **synthetic_frames(n, seed))
+    np.savez(work / "cache" / "shard_000000_0000.npz", **synthetic_frames(n, seed, blue))
     (work / "cache" / "cache_000000.json").write_text(json.dumps({"part": 0, "count": n, "width": W, "height": H, "ms_per_frame": 0.0}))
     return work
 

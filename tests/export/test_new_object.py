@@ -32,3 +32,26 @@ def test_new_object_end_to_end(tmp_path, capsys):
     assert not (tmp_path / "work" / "validation").exists()
     assert verify.main([str(out)]) == 0
     assert "OK" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys):
+    from edge.bundle import load_objects
+
+    meshes = []
+    for name, ext in (("box", (0.06, 0.04, 0.03)), ("bar", (0.09, 0.02, 0.02))):
+        meshes += ["--mesh", str(tmp_path / f"{name}.ply"), "--name", name]
+        trimesh.creation.box(extents=ext).export(str(tmp_path / f"{name}.ply"))
+    out, work = tmp_path / "bundle", tmp_path / "work"
+    rc = new_object.main([*meshes, "--obj-id", "4", "--obj-id", "9", "--out", str(out), "--work", str(work),
+                          "--frames", "6", "--epochs", "1", "--batch", "4", "--crop", "64", "--width", "0.125"])
+    assert rc == 0
+    objs = load_objects(out)
+    assert [(b.name, b.obj_id) for b in objs] == [("box", 4), ("bar", 9)]
+    assert objs[0].networks[0].file == objs[1].networks[0].file and objs[1].networks[0].radius_channels == (3, 4, 5)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["schema_version"] == 2 and [d["count"] for d in m["training"]["data"]] == [6, 6]
+    assert (work / "objects" / "bar" / "cache").is_dir() and (work / "objects.json").is_file()
+    assert "not chosen for a bundle of several objects" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # a name per mesh
+        new_object.main([*meshes[:4], "--name", "extra", "--out", str(tmp_path / "b2")])
