@@ -268,6 +268,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     history: list[dict] = []
     start = 0
     planned = False  # budgeted runs: whether the number of epochs is fixed yet
+    head = False  # init_from: whether its output layer was loaded too (load_weights)
     ck = out / "last.pt"
     if ck.exists():
         state = torch.load(ck, map_location=device, weights_only=True)
@@ -295,9 +296,10 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
             print(f"resuming {out.name} after epoch {start}/{cfg.epochs}")
 
     elif cfg.init_from:
-        load_weights(net, cfg.init_from, net_config, device)
+        head = load_weights(net, cfg.init_from, net_config, device)
         if progress:
-            print(f"{out.name}: starting from the weights of {cfg.init_from}")
+            print(f"{out.name}: starting from the weights of {cfg.init_from}"
+                  f"{'' if head else ' (backbone; a new output layer for these outputs)'}")
     train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
     cfg = resolve_sizes(cfg, cache.mask[train_idx[:: max(1, len(train_idx) // 500)]])
     if progress and start == 0:
@@ -309,7 +311,8 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     sampler = CropSampler(cache, kps, cfg.crop, radius_scale, cfg.object_fraction, cfg.augment,
                           channels=net_config.input)
     if start == 0:
-        init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]), pretrained=bool(cfg.init_from))
+        init_head(net, sampler, train_idx, np.random.default_rng([cfg.seed, 999]),
+                  pretrained=bool(cfg.init_from) and head)
     model = distributed.data_parallel(net, device) if w.size > 1 else net.forward_logits
     lo, hi = distributed.share(cfg.batch, w.size, w.rank)  # this rank's part of every step's crops
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
@@ -401,23 +404,39 @@ def _planned(cfg: TrainConfig, epochs: int) -> TrainConfig:
     return replace(cfg, epochs=epochs)
 
 
-def load_weights(net, path: str | Path, net_config, device) -> None:
-    """Start net from the weights of a checkpoint (last.pt) or state_dict (model.pt) of the same architecture.
+HEAD = "conv8."  # the output layer: one channel per object's seg and per keypoint radius
+
+
+def load_weights(net, path: str | Path, net_config, device) -> bool:
+    """Start net from the weights of a checkpoint (last.pt) or state_dict (model.pt) of the same architecture,
+    or of the same backbone with other outputs (e.g. a network of several objects): then all but the
+    output layer. Returns whether the output layer was loaded too.
 
     Only the weights: optimiser, schedule and epoch start afresh, and the
     output biases are re-initialised to this run's targets (init_head), so a
-    network trained for other keypoints (or another object) is a starting point.
+    network trained for other keypoints (or other objects) is a starting point.
     """
+    from dataclasses import replace
+
     import torch
 
     from export.network import NetworkConfig
 
     state = torch.load(path, map_location=device, weights_only=True)
     if "model" in state:
-        if state.get("net_config") is not None and NetworkConfig.from_dict(state["net_config"]) != net_config:
-            raise ValueError(f"{path} is a {state['net_config']} network, not {net_config.to_dict()}")
+        saved = state.get("net_config")
+        if saved is not None:
+            other = NetworkConfig.from_dict(saved)
+            if replace(other, num_seg=net_config.num_seg, num_radius=net_config.num_radius) != net_config:
+                raise ValueError(f"{path} is a {saved} network, not {net_config.to_dict()}")
         state = state["model"]
+    own = net.state_dict()
+    same_head = all(state[k].shape == own[k].shape for k in own if k.startswith(HEAD) and k in state)
+    if not same_head:
+        state = {k: v for k, v in state.items() if not k.startswith(HEAD)}
+        state.update({k: v for k, v in own.items() if k.startswith(HEAD)})
     net.load_state_dict(state)
+    return same_head
 
 
 def load_network(net_dir: str | Path):

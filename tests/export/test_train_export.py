@@ -182,3 +182,26 @@ def test_the_input_flag_reaches_the_network_config(new_object):
     assert config_from_args(p.parse_args(["--input", "rgb"]))[1]["input"] == "rgb"
     with pytest.raises(SystemExit):
         p.parse_args(["--input", "rgbd"])
+
+
+def test_init_from_a_network_of_other_outputs_takes_its_backbone(work):
+    """A network of two objects (2 seg + 6 radius channels) starts a one-object one: all but conv8."""
+    import torch
+
+    cache = load_cache(work / "cache")
+    kps = np.array([[0.06, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, 0.0, 0.02]])
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, lr=3e-3, val_fraction=0.125)
+    two = NetworkConfig(18, 0.125, 6, num_seg=2)
+    from export.dataset import concat_caches
+
+    train_network(concat_caches([cache, cache]), np.stack([kps, kps]), [0, 1, 2], two, cfg, work / "nets" / "two",
+                  progress=False)
+    old = torch.load(work / "nets" / "two" / "last.pt", weights_only=True)["model"]
+    cfg0 = TrainConfig(epochs=0, batch=4, crop=32, val_fraction=0.125, init_from=str(work / "nets" / "two" / "last.pt"))
+    train_network(cache, kps, [0, 1, 2], NetworkConfig(18, 0.125, 3), cfg0, work / "nets" / "one", progress=False)
+    new = torch.load(work / "nets" / "one" / "model.pt", weights_only=True)
+    assert all(torch.equal(old[k], new[k]) for k in old if not k.startswith("conv8."))
+    assert new["conv8.weight"].shape[0] == 4 and old["conv8.weight"].shape[0] == 8
+    with pytest.raises(ValueError, match="network"):  # another backbone is still refused
+        bad = TrainConfig(epochs=0, batch=4, crop=32, init_from=str(work / "nets" / "two" / "last.pt"))
+        train_network(cache, kps, [0, 1, 2], NetworkConfig(18, 0.25, 3), bad, work / "nets" / "bad", progress=False)
