@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from edge.bundle import SCHEMA_VERSION, BundleError, file_sha256, load_objects, write_manifest
 from export.dataset import MEAN, STD, cache_info, cached_object_sides, network_input_kind
-from export.dynamic_grid import dynamic_file
 
 ZOOM_MARGIN = 1.0  # zoom target: the q95 training object size x this (the network knows that size)
 
@@ -114,6 +114,8 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     for s in sorted(summaries, key=lambda s: s["keypoints"]):
         src, precision, qrep = _choice(work, s["name"], prefer)
         dst = out / f"{s['name']}.onnx"
+        from export.dynamic_grid import dynamic_file
+
         dynamic_file(src, dst)  # traced at one size (quantization needs static shapes), shipped for any
         networks.append({"file": dst.name, "sha256": file_sha256(dst), "precision": precision,
                          **({"keypoints": list(s["keypoints"])} if len(objs) == 1 else {}), "input_name": "image",
@@ -157,6 +159,26 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     write_manifest(out, m)
     load_objects(out)  # refuse to report success on a bundle the edge would refuse
     return m
+
+
+def copy_bundle(src: str | Path, out: str | Path) -> dict:
+    """Copy the verified bundle src into the new folder out, to rewrite its networks; returns its manifest."""
+    from edge.bundle import MANIFEST
+
+    src, out = Path(src), Path(out)
+    load_objects(src)
+    if out.resolve() == src.resolve() or out.exists():
+        raise ValueError(f"--out {out}: must be a new folder, not the bundle itself or an existing path")
+    shutil.copytree(src, out)
+    return json.loads((out / MANIFEST).read_text())
+
+
+def seal_bundle(out: str | Path, manifest: dict) -> None:
+    """Write manifest into out with every network's sha256 from its file, and verify the bundle."""
+    for entry in manifest["networks"]:
+        entry["sha256"] = file_sha256(Path(out) / entry["file"])
+    write_manifest(out, manifest)
+    load_objects(out)
 
 
 def main(argv: list[str]) -> int:

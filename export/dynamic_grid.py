@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -110,21 +109,11 @@ def dynamic_file(src: str | Path, out: str | Path, seed: int = 0) -> dict:
 
 def dynamic_bundle(src: str | Path, out: str | Path) -> dict:
     """Write out/: bundle src with every network made dynamic (dynamic_file), sha256s updated."""
-    from edge.bundle import MANIFEST, file_sha256, load_objects, write_manifest
+    from export.bundle_writer import copy_bundle, seal_bundle
 
-    src, out = Path(src), Path(out)
-    load_objects(src)
-    if out.resolve() == src.resolve() or out.exists():
-        raise ValueError(f"--out {out}: must be a new folder, not the bundle itself or an existing path")
-    shutil.copytree(src, out)
-    manifest = json.loads((out / MANIFEST).read_text())
-    reports = {}
-    for entry in manifest["networks"]:
-        f = out / entry["file"]
-        reports[entry["file"]] = dynamic_file(src / entry["file"], f)
-        entry["sha256"] = file_sha256(f)
-    write_manifest(out, manifest)
-    load_objects(out)
+    manifest = copy_bundle(src, out)
+    reports = {e["file"]: dynamic_file(Path(src) / e["file"], Path(out) / e["file"]) for e in manifest["networks"]}
+    seal_bundle(out, manifest)
     return reports
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import tempfile
 from pathlib import Path
 
@@ -117,16 +116,16 @@ def requantize_bundle(src: str | Path, out: str | Path, scenes: list[str | Path]
     manifest's new quantization section."""
     import onnx
 
-    from edge.bundle import MANIFEST, file_sha256, load_bundle, write_manifest
+    from edge.bundle import load_bundle
+    from export.bundle_writer import copy_bundle, seal_bundle
     from export.quantize import quantize_int8
 
     src, out = Path(src), Path(out)
     b = load_bundle(src)
-    if out.resolve() == src.resolve() or out.exists():
+    if out.resolve() == src.resolve() or out.exists():  # before the calibration frames are read
         raise ValueError(f"--out {out}: must be a new folder, not the bundle itself or an existing path")
     xs = calibration_inputs(b, [Path(s) for s in scenes], count)
-    shutil.copytree(src, out)
-    manifest = json.loads((out / MANIFEST).read_text())
+    manifest = copy_bundle(src, out)
     section = {"method": "requantized: QDQ folded to float, static QDQ again", "weights": "int7 (reduce_range)",
                "activations": "uint8", "calibration_frames": len(xs),
                "calibration_scenes": [str(s) for s in scenes], "from": str(src), "networks": {}}
@@ -137,12 +136,11 @@ def requantize_bundle(src: str | Path, out: str | Path, scenes: list[str | Path]
             folded = Path(tmp) / f"{spec.file.stem}.float.onnx"
             onnx.save(fold_qdq(onnx.load_from_string(spec.model)), str(folded))
             rep = quantize_int8(folded, out / entry["file"], xs, input_name=spec.input_name)
-            entry["sha256"] = file_sha256(out / entry["file"])
             section["networks"][Path(entry["file"]).stem] = {"shipped": "int8",
                                                              **{k: rep[k] for k in ("weights", "fp32_nodes", "bytes")}}
     manifest["quantization"] = section
     manifest.pop("confidence", None)  # chosen for the old networks: choose again (export.confidence)
-    write_manifest(out, manifest)
+    seal_bundle(out, manifest)
     load_bundle(out)
     return section
 
