@@ -42,14 +42,23 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
                    help="frames wider or taller than this (px) are refused, frame by frame")
     p.add_argument("--max-instances", type=int, default=EstimatorConfig.max_instances,
                    help="poses per object and frame: one per blob the scene supports (1: the best only)")
+    add_search_scale(p)
+
+
+def add_search_scale(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,
+                   help="first pass on this fraction (0.25-1) of the bundle's grid, to find the object; the zoom "
+                        "pass poses it (networks of any grid with a zoom pass)")
 
 
 def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
-    if a.threads < 1 or a.max_points < 3 or a.max_side < 1 or not 1 <= a.max_instances <= 255:
-        raise StartupError("--threads must be >= 1, --max-points >= 3, --max-side >= 1 and --max-instances "
-                           "in 1..255 (the wire's instance field)")
+    if (a.threads < 1 or a.max_points < 3 or a.max_side < 1 or not 1 <= a.max_instances <= 255
+            or not 0.25 <= a.search_scale <= 1):
+        raise StartupError("--threads must be >= 1, --max-points >= 3, --max-side >= 1, --max-instances "
+                           "in 1..255 (the wire's instance field) and --search-scale in 0.25..1")
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
-                           max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances, **extra)
+                           max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances,
+                           search_scale=a.search_scale, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -200,7 +209,8 @@ def run_main(argv: list[str]) -> int:
                           min_confidence=None if st["estimator.min_confidence"] == "bundle"
                           else st["estimator.min_confidence"], max_points=st["estimator.max_points"],
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
-                          candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"])
+                          candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
+                          search_scale=st["estimator.search_scale"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

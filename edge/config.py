@@ -68,6 +68,9 @@ SPEC: dict[str, Setting] = {
                                         "below this a pose is low_confidence; \"bundle\": each bundle's threshold "
                                         "chosen on held-out frames (0.98 for bundles without one)"),
     "estimator.zoom": Setting("bool", True, None, "the bundle's magnified second pass for small objects"),
+    "estimator.search_scale": Setting("float", 1.0, _range(0.25, 1),
+                                      "first pass on this fraction of the bundle's grid, to find the object "
+                                      "(networks of any grid with a zoom pass; 1 = the bundle's grid)"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),
     "estimator.radial_fit": Setting("bool", True, None, "fit the rigid model to every vote sphere after Horn"),
     "estimator.max_points": Setting("int", 2000, _range(3, 1_000_000), "voters per keypoint"),

@@ -96,6 +96,10 @@ class EstimatorConfig:
     # with a zoom pass, also pose the first pass and keep the pose the scene agrees with more
     # (demo bundle, occluded scene: 14 -> 15 of 24 frames right; unoccluded: 23 either way)
     zoom_keep_best: bool = True
+    # the first pass on a grid of this fraction of the bundle's (edge.zoom.search_spec): it only has to
+    # find the object, the zoom pass poses it at the bundle's scale. Networks of any grid with a zoom
+    # pass only (else 1.0 applies)
+    search_scale: float = 1.0
     max_side: int = 4096  # frames wider or taller than this are refused (memory), frame by frame
     min_points: int = 30  # fewer segmented pixels with depth -> not_found
     max_points: int = 2000  # voters per keypoint (evenly subsampled above this)
@@ -207,6 +211,8 @@ class Estimator:
         if not bundles:
             raise ValueError("need at least one bundle")
         self.config = config or EstimatorConfig()
+        if not 0 < self.config.search_scale <= 1:
+            raise ValueError(f"search_scale must be in (0, 1], got {self.config.search_scale}")
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
         several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
@@ -217,8 +223,13 @@ class Estimator:
         voting.warm_up()
         radial_fit.warm_up()
         for obj in self.objects:
-            s = obj.bundle.input
-            obj.networks.run(np.zeros((1, s.num_channels, s.height, s.width), np.float32))
+            b = obj.bundle
+            shapes = {(b.input.height, b.input.width)}
+            if obj.networks.dynamic and b.zoom is not None:  # the grids a frame runs on (first runs plan memory)
+                s = zoom.search_spec(b.input, self.config.search_scale)
+                shapes |= {(s.height, s.width), (zoom.grid_side(b.zoom, b.input),) * 2}
+            for h, w in shapes:
+                obj.networks.run(np.zeros((1, b.input.num_channels, h, w), np.float32), grid=(h, w))
 
     @property
     def bundles(self) -> list[Bundle]:
@@ -259,31 +270,33 @@ class Estimator:
         tm = res.timings
         tm.update({st: 0.0 for st in STAGES})
         t0 = time.perf_counter()
-        key = b.input
+        zooms = cfg.zoom and b.zoom is not None
+        scale = cfg.search_scale if zooms and obj.networks.dynamic else 1.0
+        key = zoom.search_spec(b.input, scale)  # the first pass's grid
         if key not in tensors:
-            tensors[key] = preprocess(rgb, b.input, depth_m=depth_m, K=K)
+            tensors[key] = preprocess(rgb, key, depth_m=depth_m, K=K)
         tensor = tensors[key]
         t1 = time.perf_counter()
         tm["preprocess"] = t1 - t0
-        outputs = obj.networks.run(tensor, raw.setdefault(key, {}))
+        hw = (key.resize_height, key.resize_width)
+        outputs = obj.networks.run(tensor, raw.setdefault(key, {}), grid=hw)
         t2 = time.perf_counter()
         tm["infer"] = t2 - t1
 
         # output grid: nearest depth sample per output pixel and K of that grid
-        hw = (b.input.resize_height, b.input.resize_width)
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)
         first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None)
         blobs = self._blobs(obj, *first, tm)
         h_first = None
         blob_hyps: list[_Hypothesis] = []  # the first pass's poses of single blobs (instances)
         window = None
-        if cfg.zoom and b.zoom is not None:
+        if zooms:
             seg = outputs[0].seg > b.seg_threshold
             if len(blobs) > 1:  # the scene picks a blob first, and the zoom looks closer at that one
                 h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
-            window = zoom.zoom_window(seg, depth_m.shape, b.input, b.zoom,
+            window = zoom.zoom_window(seg, depth_m.shape, key, b.zoom, scale=scale,
                                       grid=zoom.grid_side(b.zoom, b.input) if obj.networks.dynamic else None)
         if window is not None:
             zoomed_input = zoom.preprocess_window(rgb, b.input, window, depth_m=depth_m, K=K)

@@ -18,8 +18,8 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from edge.app import (StartupError, add_estimator_options, add_output_options, build_outputs, estimator_config,
-                      finish)
+from edge.app import (StartupError, add_estimator_options, add_output_options, add_search_scale, build_outputs,
+                      estimator_config, finish)
 from edge.startup import load_bundles, load_startup
 from edge import logs
 from edge.bundle import Bundle, BundleError
@@ -257,6 +257,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--separate", action="store_true",
                    help="with --objects: each copy its own network session (one pass per object, as K "
                         "schema-1 bundles), instead of one network for all (a schema-2 bundle)")
+    add_search_scale(p)
     a = p.parse_args(argv)
     prog = "rcvpose-edge bench replay"
     dirs = a.bundle or [str(DEMO_BUNDLE)]
@@ -273,8 +274,11 @@ def bench(argv: list[str]) -> int:
     obj_map = check_objects(prog, a, bundles, scenes)
     if obj_map is None:
         return int(ExitCode.REFUSED)
+    if not 0.25 <= a.search_scale <= 1:
+        print(f"{prog}: --search-scale must be in 0.25..1, got {a.search_scale}", file=sys.stderr)
+        return int(ExitCode.REFUSED)
     cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
-                          radial_fit=a.radial_fit, spinning=a.spin)
+                          radial_fit=a.radial_fit, spinning=a.spin, search_scale=a.search_scale)
     stop = StopFlag().install()
     if a.objects:
         try:

@@ -22,7 +22,7 @@ sim_inputs/duck with a partly trained demo network: ADD < 10% of the diameter
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -76,6 +76,20 @@ GRID_MULTIPLE = 32  # the network's five stride-2 stages
 GRID_MARGIN = 2.0  # zoom grid side over zoom.object_px: the magnified object and as much context again
 
 
+def search_spec(spec: InputSpec, scale: float) -> InputSpec:
+    """The first pass's grid at scale x the bundle's resize grid, padded to multiples of 32: a
+    cheaper first pass that only has to find the object, for networks of any grid (the zoom pass
+    then looks at it at the bundle's scale, zoom_window with scale)."""
+    if not 0 < scale <= 1:
+        raise ValueError(f"search scale must be in (0, 1], got {scale}")
+    if scale == 1:
+        return spec
+    rw = max(GRID_MULTIPLE, int(round(spec.resize_width * scale)))
+    rh = max(GRID_MULTIPLE, int(round(spec.resize_height * scale)))
+    up = lambda n: -(-n // GRID_MULTIPLE) * GRID_MULTIPLE  # noqa: E731
+    return replace(spec, resize_width=rw, resize_height=rh, width=up(rw), height=up(rh))
+
+
 def grid_side(zoom: ZoomSpec, spec: InputSpec) -> int:
     """Side (px) of the square zoom grid of a network that takes any grid: GRID_MARGIN x object_px,
     up to a multiple of 32, never more than the first pass's grid."""
@@ -85,19 +99,22 @@ def grid_side(zoom: ZoomSpec, spec: InputSpec) -> int:
 
 
 def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec, zoom: ZoomSpec,
-                min_zoom: float = 1.1, grid: int | None = None) -> Window | None:
+                min_zoom: float = 1.1, grid: int | None = None, scale: float = 1.0) -> Window | None:
     """The magnified window around the object of a first-pass mask, or None when no zoom is worth it.
 
-    mask: (resize_height, resize_width) bool, the first pass's segmentation.
-    z = min(zoom.object_px / side, zoom.max_zoom); None when z < min_zoom or the mask is empty.
+    mask: (resize_height, resize_width) bool, the first pass's segmentation on spec's grid, which is
+    scale x the bundle's resize grid (search_spec; 1: the bundle's own).
+    z = min(zoom.object_px / side, zoom.max_zoom), side measured on the bundle's grid; None when the
+    mask is empty, or z < min_zoom after a first pass at the bundle's scale (after a smaller search
+    pass the window is always looked at, below x1 for objects larger than object_px).
     The window is centred on the mask's bounding box and covers the same grid as the first pass,
     or a grid x grid square (grid_side) for networks that take any grid.
     """
-    side = object_side(mask)
+    side = object_side(mask) / scale
     if side == 0:
         return None
     z = min(zoom.object_px / side, zoom.max_zoom)
-    if z < min_zoom:
+    if z < min_zoom and scale == 1:
         return None
     H, W = frame_shape
     s0x, s0y = spec.resize_width / W, spec.resize_height / H
@@ -106,7 +123,7 @@ def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec,
     # box centre on the first grid -> frame coordinates (pixel centres at integers)
     gx, gy = (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0
     cx, cy = (gx + 0.5) / s0x - 0.5, (gy + 0.5) / s0y - 0.5
-    sx, sy = z * s0x, z * s0y
+    sx, sy = z * s0x / scale, z * s0y / scale
     return Window(sx, sy, (w - 1) / 2.0 - sx * cx, (h - 1) / 2.0 - sy * cy, h, w, float(z))
 
 

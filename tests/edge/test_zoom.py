@@ -209,3 +209,52 @@ def test_a_network_of_any_grid_zooms_through_a_small_grid(tmp_path, coded, monke
     assert rd.n_points == rs.n_points
     assert np.allclose(rd.t, rs.t, atol=1e-4) and metrics.add(rd.R, rd.t, box.R, box.t, dynamic.model_points) < \
         0.005 * dynamic.diameter
+
+
+def test_search_spec_and_the_window_after_a_smaller_first_pass():
+    from edge.zoom import search_spec
+
+    s = search_spec(SPEC, 0.5)
+    assert (s.resize_width, s.resize_height, s.width, s.height) == (160, 120, 160, 128)
+    assert search_spec(SPEC, 1.0) is SPEC
+    with pytest.raises(ValueError, match="search scale"):
+        search_spec(SPEC, 0.0)
+    # the same object seen on the half grid: the same window as on the whole one
+    m_full = _mask(100, 100, 26)
+    m_half = np.zeros((120, 160), bool)
+    m_half[50:63, 50:56] = True  # 13 px tall: 26 on the bundle's grid
+    full = zoom_window(m_full, (480, 640), SPEC, ZOOM, grid=128)
+    half = zoom_window(m_half, (480, 640), s, ZOOM, grid=128, scale=0.5)
+    assert half.zoom == pytest.approx(full.zoom) == pytest.approx(2.0)
+    assert half.sx == pytest.approx(full.sx) and (half.h, half.w) == (128, 128)
+    # a large object: never skipped after a search pass, looked at below x1
+    big = np.zeros((120, 160), bool)
+    big[10:50, 10:50] = True  # 80 px on the bundle's grid
+    w = zoom_window(big, (480, 640), s, ZOOM, grid=128, scale=0.5)
+    assert w is not None and w.zoom == pytest.approx(52 / 80)
+    assert zoom_window(_mask(100, 100, 80), (480, 640), SPEC, ZOOM, grid=128) is None
+
+
+def test_a_half_grid_first_pass_finds_the_object_and_the_zoom_poses_it(tmp_path, coded, monkeypatch):
+    from edge import infer
+
+    box, rgb, depth = coded
+    b = load_bundle(synth.make_decoder_bundle(tmp_path / "d", box, zoom={"object_px": 52, "max_zoom": 2.0},
+                                              dynamic=True))
+    shapes = []
+    run = infer.NetworkSession.run
+    monkeypatch.setattr(infer.NetworkSession, "run", lambda self, x, *a, **k: shapes.append(x.shape[2:]) or
+                        run(self, x, *a, **k))
+    full = Estimator([b], EstimatorConfig(threads=1)).estimate(rgb, depth, K)[0]
+    shapes.clear()
+    half = Estimator([b], EstimatorConfig(threads=1, search_scale=0.5)).estimate(rgb, depth, K)[0]
+    assert shapes == [(128, 160), (128, 128)]
+    assert half.status == OK and half.zoom == pytest.approx(full.zoom, rel=0.1)
+    assert metrics.add(half.R, half.t, box.R, box.t, b.model_points) < 0.005 * b.diameter
+    with pytest.raises(ValueError, match="search_scale"):
+        Estimator([b], EstimatorConfig(search_scale=1.5))
+    # a network of one grid size ignores it
+    static = load_bundle(synth.make_decoder_bundle(tmp_path / "s", box, zoom={"object_px": 52, "max_zoom": 2.0}))
+    shapes.clear()
+    Estimator([static], EstimatorConfig(threads=1, search_scale=0.5)).estimate(rgb, depth, K)
+    assert shapes == [(256, 320), (256, 320)]
