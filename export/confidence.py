@@ -64,54 +64,64 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
     return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames)
 
 
-def pose_outcomes(bundle_dir: Path, scenes: list[Path]) -> tuple[np.ndarray, np.ndarray]:
-    """Confidence (N,) and right (N,) of every pose the estimator returns on the scenes (edge.loop +
-    edge.scoring, as replay scores; every pose counted, whatever its status)."""
-    from edge.bundle import load_bundle
+def pose_outcomes(bundle, scenes: list[Path]) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence (N,) and right (N,) of every pose the estimator returns on the scenes for one
+    bundle object (edge.bundle.Bundle; edge.loop + edge.scoring, as replay scores; every pose
+    counted, whatever its status)."""
     from edge.estimator import Estimator, EstimatorConfig
     from edge.replay import replay
 
-    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(min_confidence=0.0))
+    est = Estimator([bundle], EstimatorConfig(min_confidence=0.0))
     ts = [t for t in replay(scenes, est, []).targets if t.confidence is not None]
     return np.array([t.confidence for t in ts], np.float64), np.array([t.correct for t in ts], bool)
 
 
 def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION_FRAMES,
-              precision: float = PRECISION, keep_scenes: bool = False) -> dict:
-    """Render the validation scenes, choose tau*, write the manifest's confidence section; returns it."""
-    from edge.bundle import MANIFEST, load_bundle, write_manifest
+              precision: float = PRECISION, keep_scenes: bool = False) -> list[dict]:
+    """Render the validation scenes of each object, choose its tau*, write the manifest's confidence
+    section (schema 2: each objects[k]'s); returns the sections, in object order."""
+    from edge.bundle import MANIFEST, load_objects, write_manifest
+    from export.workdir import object_folders
 
     bundle_dir, work = Path(bundle_dir), Path(work)
-    load_bundle(bundle_dir)  # refuse a bad bundle before rendering anything
-    folder = work / "validation"
-    if folder.exists():
-        shutil.rmtree(folder)
-    scenes = render_validation(work, folder, frames)
-    c, right = pose_outcomes(bundle_dir, scenes)
-    tau, reached = choose_threshold(c, right, precision)
-    above = c >= tau
-    section = {"min_confidence": tau, "precision_target": precision, "reached": reached, "floor": FLOOR,
-               "chosen_on": {"scenes": ["unoccluded", "occluded"], "seeds": list(VALIDATION_SEEDS),
-                             "frames": 2 * frames, "poses": int(len(c)), "right": int(right.sum())},
-               "ok_at_threshold": {"right": int((right & above).sum()), "wrong": int((~right & above).sum())}}
+    objects = load_objects(bundle_dir)  # refuse a bad bundle before rendering anything
+    folders = object_folders(work)
+    if len(folders) != len(objects):
+        raise ValueError(f"{work} has {len(folders)} objects, bundle {bundle_dir} {len(objects)}")
+    root = work / "validation"
+    if root.exists():
+        shutil.rmtree(root)
+    sections = []
+    for b, folder in zip(objects, folders):
+        scenes = render_validation(folder, root if len(objects) == 1 else root / b.name, frames)
+        c, right = pose_outcomes(b, scenes)
+        tau, reached = choose_threshold(c, right, precision)
+        above = c >= tau
+        sections.append({"min_confidence": tau, "precision_target": precision, "reached": reached, "floor": FLOOR,
+                         "chosen_on": {"scenes": ["unoccluded", "occluded"], "seeds": list(VALIDATION_SEEDS),
+                                       "frames": 2 * frames, "poses": int(len(c)), "right": int(right.sum())},
+                         "ok_at_threshold": {"right": int((right & above).sum()),
+                                             "wrong": int((~right & above).sum())}})
     manifest = json.loads((bundle_dir / MANIFEST).read_text())
-    manifest["confidence"] = section
+    for k, section in enumerate(sections):
+        (manifest["objects"][k] if "objects" in manifest else manifest)["confidence"] = section
     write_manifest(bundle_dir, manifest)
-    load_bundle(bundle_dir)
+    load_objects(bundle_dir)
     if not keep_scenes:
-        shutil.rmtree(folder)
-    return section
+        shutil.rmtree(root)
+    return sections
 
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="rcvpose-export confidence", description=__doc__.splitlines()[0])
     p.add_argument("--bundle", required=True, help="bundle folder (its manifest gets the confidence section)")
-    p.add_argument("--work", required=True, help="the bundle's work folder (its object and mesh)")
+    p.add_argument("--work", required=True, help="the bundle's work folder (its objects and meshes)")
     p.add_argument("--frames", type=int, default=VALIDATION_FRAMES, help="frames per validation scene")
     p.add_argument("--precision", type=float, default=PRECISION, help="share of ok poses that must be right")
     p.add_argument("--keep-scenes", action="store_true", help="keep WORK/validation (BOP) for a look")
     a = p.parse_args(argv)
     if not 0.5 <= a.precision <= 1.0:
         raise ValueError(f"--precision must be in [0.5, 1], got {a.precision}")
-    print(json.dumps(calibrate(a.bundle, a.work, a.frames, a.precision, a.keep_scenes)))
+    for section in calibrate(a.bundle, a.work, a.frames, a.precision, a.keep_scenes):
+        print(json.dumps(section))
     return 0

@@ -124,20 +124,15 @@ def main(argv: list[str]) -> int:
 
     print(f"[6/7] bundle -> {a.out}")
     write_bundle(work, a.out)
-    if multi:
-        print("[7/7] ok thresholds: not chosen for a bundle of several objects yet (the edge's 0.98 applies)")
-        for b in load_objects(a.out):
-            print(b.summary())
-        print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))
-        return 0
 
     from export.confidence import calibrate
 
-    print("[7/7] ok threshold on validation scenes")
-    c = calibrate(a.out, work, frames=a.validation_frames)
-    print(f"      min_confidence {c['min_confidence']:.3f} ({'' if c['reached'] else 'NOT '}reaching "
-          f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['poses']} poses: "
-          f"{c['ok_at_threshold']['right']} right, {c['ok_at_threshold']['wrong']} wrong above it)")
-    print(load_objects(a.out)[0].summary())
+    print("[7/7] ok threshold on validation scenes" + (" of each object" if multi else ""))
+    for b, c in zip(load_objects(a.out), calibrate(a.out, work, frames=a.validation_frames)):
+        print(f"      {b.name}: min_confidence {c['min_confidence']:.3f} ({'' if c['reached'] else 'NOT '}reaching "
+              f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['poses']} poses: "
+              f"{c['ok_at_threshold']['right']} right, {c['ok_at_threshold']['wrong']} wrong above it)")
+    for b in load_objects(a.out):
+        print(b.summary())
     print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))
     return 0

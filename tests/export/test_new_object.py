@@ -44,7 +44,8 @@ def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys
         trimesh.creation.box(extents=ext).export(str(tmp_path / f"{name}.ply"))
     out, work = tmp_path / "bundle", tmp_path / "work"
     rc = new_object.main([*meshes, "--obj-id", "4", "--obj-id", "9", "--out", str(out), "--work", str(work),
-                          "--frames", "6", "--epochs", "1", "--batch", "4", "--crop", "64", "--width", "0.125"])
+                          "--frames", "6", "--epochs", "1", "--batch", "4", "--crop", "64", "--width", "0.125",
+                          "--validation-frames", "2"])
     assert rc == 0
     objs = load_objects(out)
     assert [(b.name, b.obj_id) for b in objs] == [("box", 4), ("bar", 9)]
@@ -52,6 +53,9 @@ def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys
     m = json.loads((out / "manifest.json").read_text())
     assert m["schema_version"] == 2 and [d["count"] for d in m["training"]["data"]] == [6, 6]
     assert (work / "objects" / "bar" / "cache").is_dir() and (work / "objects.json").is_file()
-    assert "not chosen for a bundle of several objects" in capsys.readouterr().out
+    for o in m["objects"]:  # an ok threshold per object, each on its own validation scenes
+        assert o["confidence"]["chosen_on"]["frames"] == 4 and 0.9 <= o["confidence"]["min_confidence"] <= 1.0
+    assert [b.min_confidence for b in objs] == [o["confidence"]["min_confidence"] for o in m["objects"]]
+    assert "ok threshold on validation scenes of each object" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # a name per mesh
         new_object.main([*meshes[:4], "--name", "extra", "--out", str(tmp_path / "b2")])
