@@ -62,7 +62,8 @@ class TrainConfig:
 
 
 def epochs_for_budget(minutes: float, epoch_s: float, done: int = 1) -> int:
-    """Total epochs that fit a budget of `minutes` when one epoch takes epoch_s seconds (>= done)."""
+    """Total epochs that fit a budget of `minutes` when an epoch takes epoch_s seconds (>= done, the
+    epochs already run)."""
     return max(done, int(minutes * 60.0 / max(epoch_s, 1e-3)))
 
 
@@ -318,6 +319,7 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     lo, hi = distributed.share(cfg.batch, w.size, w.rank)  # this rank's part of every step's crops
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
     t_run = time.time()
+    sizing = cfg.minutes > 0 and not planned  # this run makes the plan (a resumed one keeps its own)
     prefetch = ThreadPoolExecutor(1, thread_name_prefix="crops")  # numpy crop cutting beside torch's threads
     epoch = start
     while epoch < cfg.epochs or (cfg.minutes > 0 and not planned):
@@ -366,8 +368,11 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
                "lr": float(opt.param_groups[0]["lr"]), **{k: v / steps for k, v in sums.items()},
                **{f"val_{k}": v for k, v in val.items()}}
         plan = None
-        if cfg.minutes > 0 and not planned:  # the first epoch (with validation) sizes the rest of the budget
-            plan = start + epochs_for_budget(cfg.minutes, time.time() - t_run)
+        if sizing and (not planned or epoch + 1 < cfg.decay_epochs()[0]):
+            # the epochs so far (with validation) size the budget, again after every epoch until the lr
+            # first falls: a first epoch slowed by other work on the machine must not cut the run short
+            done = epoch + 1 - start
+            plan = start + epochs_for_budget(cfg.minutes, (time.time() - t_run) / done, done)
         rec, plan = distributed.broadcast_json([rec, plan], w, device)  # rank 0's record and plan on every rank
         history.append(rec)
         if plan is not None:

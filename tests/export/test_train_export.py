@@ -83,6 +83,39 @@ def test_budgeted_training_keeps_its_plan_on_resume(work):
     assert len((out / "log.jsonl").read_text().splitlines()) == planned
 
 
+def test_a_slow_first_epoch_does_not_cut_the_budget_short(work, monkeypatch):
+    """The plan is made again after each epoch until the lr first falls (a fake clock: the first
+    epoch's steps take 5 s, the others 1 s; 3 minutes of budget)."""
+    from export import train
+
+    class Clock:
+        now = 1000.0
+
+        def time(self):
+            return self.now
+
+    clock = Clock()
+    cut = train.crop_batch
+
+    def slow(sampler, indices, key, first):
+        clock.now += 5.0 if key[1] == 0 else 1.0
+        return cut(sampler, indices, key, first)
+
+    monkeypatch.setattr(train, "time", clock)
+    monkeypatch.setattr(train, "crop_batch", slow)
+    cache = load_cache(work / "cache")
+    cfg = TrainConfig(epochs=1, batch=4, crop=32, lr=1e-3, val_fraction=0.125, minutes=3.0)
+    out = work / "nets" / "replan"
+    s = train_network(cache, np.array([[0.06, 0.0, 0.0]]), [0], NetworkConfig(18, 0.125, 1), cfg, out,
+                      progress=False)
+    steps = s["frames"] // 4
+    planned = torch.load(out / "last.pt", weights_only=True)["planned_epochs"]
+    assert planned == s["epochs"]
+    # sized on the first epoch alone: 180 s / (5 s x steps); on all of them: about 180 / steps
+    assert planned > 3 * epochs_for_budget(3.0, 5.0 * steps)
+    assert planned <= epochs_for_budget(3.0, 1.0 * steps)
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_training_in_fp32_and_bf16(work, precision):
     cache = load_cache(work / "cache")
