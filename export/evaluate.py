@@ -24,13 +24,16 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
                    max_instances: int = 1) -> dict:
     """Figures of one bundle on one scene folder, through edge.loop and edge.scoring (as replay
     scores). oracle: also the exact-radius figures of OracleRadius (key "oracle")."""
-    from edge.bundle import load_bundle
+    from edge.bundle import load_objects
     from edge.estimator import Estimator, EstimatorConfig
     from edge.replay import replay
 
-    b = load_bundle(bundle_dir)
-    est = Estimator([b], EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit,
-                                         max_instances=max_instances))
+    objs = load_objects(bundle_dir)  # a schema-2 bundle: every object, scored per obj_id (by_visibility)
+    b = objs[0]
+    if oracle and len(objs) > 1:
+        raise ValueError(f"{bundle_dir}: the exact-radius oracle scores single-object bundles only")
+    est = Estimator(objs, EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit,
+                                          max_instances=max_instances))
     sinks = [OracleRadius(b, est, max_points)] if oracle else []
     summary = replay([Path(scene_dir)], est, sinks, limit=limit)
     ts = summary.targets
@@ -49,7 +52,7 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
            "ok_wrong": sum(t.wrong_but_ok for t in ts),
            "statuses": statuses,
            "ms_per_frame": summary.frame_s / summary.estimated * 1000 if summary.estimated else None,
-           "precision": sorted({n.precision for n in b.networks}), "icp": icp,
+           "precision": sorted({n.precision for o in objs for n in o.networks}), "icp": icp,
            "radial_fit": radial_fit}
     out["by_visibility"] = by_visibility(ts)
     if oracle:

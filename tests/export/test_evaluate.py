@@ -47,3 +47,21 @@ def test_accuracy_by_object_and_visibility_band():
     assert d["1"]["visib >= 0.5"] == {"n": 2, "right": 1, "accuracy": 0.5}
     assert d["1"]["visib 0.3-0.5"]["accuracy"] == 1.0
     assert d["2"]["visib >= 0.5"]["n"] == 1 and d["2"]["visib < 0.3"]["right"] == 0  # unknown visib left out
+
+
+def test_a_bundle_of_several_objects_is_scored_per_object(tmp_path):
+    """A schema-2 bundle: every object estimated and scored by obj_id; the oracle is single-object only."""
+    import numpy as np
+
+    from export.evaluate import evaluate_scene
+    from tests.support import scenes, synthetic as synth
+
+    other = synth.Box(synth.EXTENT, synth.rotation(-0.3, 0.4, 1.1), np.array([-0.13, 0.03, 0.55]), obj_id=2)
+    multi = synth.make_multi_bundle(tmp_path / "two", [(scenes.BOX, "a", None), (other, "b", None)],
+                                    [scenes.BOX, other])
+    scene = scenes.write_box_scene(tmp_path / "scene", n=2)  # obj_id 1 only
+    r = evaluate_scene(multi, scene, threads=1)
+    assert r["frames"] == 2 and r["add_accuracy"] == 1.0 and list(r["by_visibility"]) == ["1"]
+    assert r["false_positives"] == 2  # object 2 posed in a scene without it, once per frame
+    with pytest.raises(ValueError, match="single-object"):
+        evaluate_scene(multi, scene, oracle=True)
