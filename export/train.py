@@ -20,7 +20,6 @@ import json
 import math
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -320,7 +319,6 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
     steps = max(1, len(train_idx) * cfg.crops_per_frame // cfg.batch)
     t_run = time.time()
     sizing = cfg.minutes > 0 and not planned  # this run makes the plan (a resumed one keeps its own)
-    prefetch = ThreadPoolExecutor(1, thread_name_prefix="crops")  # numpy crop cutting beside torch's threads
     epoch = start
     while epoch < cfg.epochs or (cfg.minutes > 0 and not planned):
         rng = np.random.default_rng([cfg.seed, epoch])
@@ -330,17 +328,10 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         t0, sums = time.time(), {"loss": 0.0, "seg": 0.0, "radius": 0.0}
         bar = tqdm(range(steps), desc=f"{out.name} epoch {epoch + 1}/{cfg.epochs}", unit="step",
                    disable=not progress, mininterval=2.0)
-
-        def crops(s: int, order=order, epoch=epoch) -> tuple[np.ndarray, ...]:
-            first = s * cfg.batch + lo
-            return crop_batch(sampler, order[first:s * cfg.batch + hi], [cfg.seed, epoch], first)
-
-        ahead = prefetch.submit(crops, 0)  # the next step's crops are cut while this one trains
         for s in bar:
-            batch = ahead.result()
-            if s + 1 < steps:
-                ahead = prefetch.submit(crops, s + 1)
-            img, mask, rad, valid = (torch.from_numpy(a).to(device) for a in batch)
+            first = s * cfg.batch + lo
+            img, mask, rad, valid = (torch.from_numpy(a).to(device) for a in
+                                     crop_batch(sampler, order[first:s * cfg.batch + hi], [cfg.seed, epoch], first))
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 logit, pred = model(img.contiguous(memory_format=fmt))
             # the loss in fp32: bf16 has 8 bits of mantissa, too few for the mm-level radius error
@@ -396,7 +387,6 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         (out / "last.pt.tmp").replace(ck)  # atomic: an interruption never leaves a torn checkpoint
         epoch += 1
 
-    prefetch.shutdown()
     last = history[-1] if history else {}
     summary = {"name": out.name, "keypoints": list(keypoint_ids), "net_config": net_config.to_dict(),
                "train_config": asdict(cfg), "device": str(device), "frames": len(train_idx),
