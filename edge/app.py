@@ -24,6 +24,7 @@ from edge import logs
 from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSink, StatusSink, Summary
 from edge.startup import load_startup, open_oak
 from edge.stop import StopFlag
+from edge.zoom import SEARCH_SCALES
 
 
 class StartupError(ValueError):
@@ -46,16 +47,24 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_search_scale(p: argparse.ArgumentParser) -> None:
+    lo, hi = SEARCH_SCALES
     p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,
-                   help="first pass on this fraction (0.25-1) of the bundle's grid, to find the object; the zoom "
-                        "pass poses it (networks of any grid with a zoom pass)")
+                   help=f"first pass on this fraction ({lo:g}-{hi:g}) of the bundle's grid, to find the object; "
+                        "the zoom pass poses it (networks of any grid with a zoom pass)")
+
+
+def check_search_scale(value: float) -> None:
+    """StartupError unless --search-scale is in edge.zoom.SEARCH_SCALES."""
+    lo, hi = SEARCH_SCALES
+    if not lo <= value <= hi:
+        raise StartupError(f"--search-scale must be in {lo:g}..{hi:g}, got {value}")
 
 
 def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
-    if (a.threads < 1 or a.max_points < 3 or a.max_side < 1 or not 1 <= a.max_instances <= 255
-            or not 0.25 <= a.search_scale <= 1):
-        raise StartupError("--threads must be >= 1, --max-points >= 3, --max-side >= 1, --max-instances "
-                           "in 1..255 (the wire's instance field) and --search-scale in 0.25..1")
+    if a.threads < 1 or a.max_points < 3 or a.max_side < 1 or not 1 <= a.max_instances <= 255:
+        raise StartupError("--threads must be >= 1, --max-points >= 3, --max-side >= 1 and --max-instances "
+                           "in 1..255 (the wire's instance field)")
+    check_search_scale(a.search_scale)
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
                            max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances,
                            search_scale=a.search_scale, **extra)

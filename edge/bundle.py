@@ -594,6 +594,12 @@ def _object(m: dict, d: dict, where: str, root: Path, real_root: Path, radius_sc
                   zoom, min_conf)
 
 
+def radius_slice(index: int, keypoints: int = NUM_KEYPOINTS) -> slice:
+    """The radius channels of object `index` of a multi-object network (docs/interfaces.md, schema 2):
+    index*k .. index*k+k-1 for k keypoints per object; its seg channel is `index`."""
+    return slice(index * keypoints, (index + 1) * keypoints)
+
+
 def _load_objects(m: dict, root: Path, real_root: Path, radius_scale: float, seg_thr: float,
                   inp: InputSpec) -> list[Bundle]:
     """Schema 2: objects[k] is seg channel k and radius channels 3k..3k+2 of the one network."""
@@ -611,8 +617,8 @@ def _load_objects(m: dict, root: Path, real_root: Path, radius_scale: float, seg
         where = f"objects[{k}]."
         if not isinstance(d, dict):
             raise _bad(f"objects[{k}]", f"must be an object, got {_show(d)}")
-        ch = NUM_KEYPOINTS * k
-        spec = replace(net, seg_channel=k, radius_channels=tuple(range(ch, ch + NUM_KEYPOINTS)))
+        rs = radius_slice(k)
+        spec = replace(net, seg_channel=k, radius_channels=tuple(range(rs.start, rs.stop)))
         out.append(_object(m, d, where, root, real_root, radius_scale, seg_thr, inp, [spec]))
     ids = [b.obj_id for b in out]
     if len(set(ids)) != len(ids):

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from edge.zoom import SEARCH_SCALES
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -68,7 +70,7 @@ SPEC: dict[str, Setting] = {
                                         "below this a pose is low_confidence; \"bundle\": each bundle's threshold "
                                         "chosen on held-out frames (0.98 for bundles without one)"),
     "estimator.zoom": Setting("bool", True, None, "the bundle's magnified second pass for small objects"),
-    "estimator.search_scale": Setting("float", 1.0, _range(0.25, 1),
+    "estimator.search_scale": Setting("float", 1.0, _range(*SEARCH_SCALES),
                                       "first pass on this fraction of the bundle's grid, to find the object "
                                       "(networks of any grid with a zoom pass; 1 = the bundle's grid)"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),

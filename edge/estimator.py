@@ -202,6 +202,12 @@ class ObjectModel:
         self.networks = BundleNetworks(bundle, threads=cfg.threads, several=several, providers=cfg.providers,
                                        pool=pool)
         self.surface = icp.model_surface(bundle.model_points)
+        # the grids every frame uses: the first pass's (search_scale for networks of any grid with a zoom
+        # pass, else the bundle's) and the zoom pass's square (None: the first pass's size)
+        zooms = cfg.zoom and bundle.zoom is not None
+        self.scale = cfg.search_scale if zooms and self.networks.dynamic else 1.0
+        self.first = zoom.search_spec(bundle.input, self.scale)
+        self.zoom_grid = zoom.grid_side(bundle.zoom, bundle.input) if zooms and self.networks.dynamic else None
 
 
 class Estimator:
@@ -211,8 +217,9 @@ class Estimator:
         if not bundles:
             raise ValueError("need at least one bundle")
         self.config = config or EstimatorConfig()
-        if not 0 < self.config.search_scale <= 1:
-            raise ValueError(f"search_scale must be in (0, 1], got {self.config.search_scale}")
+        lo, hi = zoom.SEARCH_SCALES
+        if not lo <= self.config.search_scale <= hi:
+            raise ValueError(f"search_scale must be in [{lo:g}, {hi:g}], got {self.config.search_scale}")
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
         several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
@@ -224,10 +231,9 @@ class Estimator:
         radial_fit.warm_up()
         for obj in self.objects:
             b = obj.bundle
-            shapes = {(b.input.height, b.input.width)}
-            if obj.networks.dynamic and b.zoom is not None:  # the grids a frame runs on (first runs plan memory)
-                s = zoom.search_spec(b.input, self.config.search_scale)
-                shapes |= {(s.height, s.width), (zoom.grid_side(b.zoom, b.input),) * 2}
+            shapes = {(b.input.height, b.input.width), (obj.first.height, obj.first.width)}  # first runs plan memory
+            if obj.zoom_grid:
+                shapes.add((obj.zoom_grid, obj.zoom_grid))
             for h, w in shapes:
                 obj.networks.run(np.zeros((1, b.input.num_channels, h, w), np.float32), grid=(h, w))
 
@@ -270,9 +276,7 @@ class Estimator:
         tm = res.timings
         tm.update({st: 0.0 for st in STAGES})
         t0 = time.perf_counter()
-        zooms = cfg.zoom and b.zoom is not None
-        scale = cfg.search_scale if zooms and obj.networks.dynamic else 1.0
-        key = zoom.search_spec(b.input, scale)  # the first pass's grid
+        key = obj.first  # the first pass's grid
         if key not in tensors:
             tensors[key] = preprocess(rgb, key, depth_m=depth_m, K=K)
         tensor = tensors[key]
@@ -290,14 +294,13 @@ class Estimator:
         h_first = None
         blob_hyps: list[_Hypothesis] = []  # the first pass's poses of single blobs (instances)
         window = None
-        if zooms:
+        if cfg.zoom and b.zoom is not None:
             seg = outputs[0].seg > b.seg_threshold
             if len(blobs) > 1:  # the scene picks a blob first, and the zoom looks closer at that one
                 h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
-            window = zoom.zoom_window(seg, depth_m.shape, key, b.zoom, scale=scale,
-                                      grid=zoom.grid_side(b.zoom, b.input) if obj.networks.dynamic else None)
+            window = zoom.zoom_window(seg, depth_m.shape, key, b.zoom, scale=obj.scale, grid=obj.zoom_grid)
         if window is not None:
             zoomed_input = zoom.preprocess_window(rgb, b.input, window, depth_m=depth_m, K=K)
             t2b = time.perf_counter()

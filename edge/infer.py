@@ -195,11 +195,8 @@ class BundleNetworks:
         self.bundle = bundle
         several = len(bundle.networks) > 1 if several is None else several
         self.sessions = [NetworkSession(n, bundle.input, threads, several, providers, pool) for n in bundle.networks]
-
-    @property
-    def dynamic(self) -> bool:
-        """Whether every network runs on any multiple-of-32 grid (export.dynamic_grid)."""
-        return all(s.dynamic for s in self.sessions)
+        # whether every network runs on any multiple-of-32 grid (export.dynamic_grid)
+        self.dynamic = all(s.dynamic for s in self.sessions)
 
     def run(self, tensor: np.ndarray, memo: dict | None = None, grid: tuple[int, int] | None = None) -> list[NetworkOutput]:
         return [s.run(tensor, memo, grid) for s in self.sessions]

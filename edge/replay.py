@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from edge.app import (StartupError, add_estimator_options, add_output_options, add_search_scale, build_outputs,
-                      estimator_config, finish)
+                      check_search_scale, estimator_config, finish)
 from edge.startup import load_bundles, load_startup
 from edge import logs
 from edge.bundle import Bundle, BundleError
@@ -274,8 +274,10 @@ def bench(argv: list[str]) -> int:
     obj_map = check_objects(prog, a, bundles, scenes)
     if obj_map is None:
         return int(ExitCode.REFUSED)
-    if not 0.25 <= a.search_scale <= 1:
-        print(f"{prog}: --search-scale must be in 0.25..1, got {a.search_scale}", file=sys.stderr)
+    try:
+        check_search_scale(a.search_scale)
+    except StartupError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
         return int(ExitCode.REFUSED)
     cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
                           radial_fit=a.radial_fit, spinning=a.spin, search_scale=a.search_scale)

@@ -74,14 +74,16 @@ def object_side(mask: np.ndarray) -> int:
 
 GRID_MULTIPLE = 32  # the network's five stride-2 stages
 GRID_MARGIN = 2.0  # zoom grid side over zoom.object_px: the magnified object and as much context again
+SEARCH_SCALES = (0.25, 1.0)  # first-pass grid over the bundle's: below a quarter the object is a few pixels
 
 
 def search_spec(spec: InputSpec, scale: float) -> InputSpec:
     """The first pass's grid at scale x the bundle's resize grid, padded to multiples of 32: a
     cheaper first pass that only has to find the object, for networks of any grid (the zoom pass
     then looks at it at the bundle's scale, zoom_window with scale)."""
-    if not 0 < scale <= 1:
-        raise ValueError(f"search scale must be in (0, 1], got {scale}")
+    lo, hi = SEARCH_SCALES
+    if not lo <= scale <= hi:
+        raise ValueError(f"search scale must be in [{lo:g}, {hi:g}], got {scale}")
     if scale == 1:
         return spec
     rw = max(GRID_MULTIPLE, int(round(spec.resize_width * scale)))

@@ -100,6 +100,7 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
 
     zoom_px: the manifest's zoom.object_px (None: auto_zoom_px from the training frames; 0: no zoom pass).
     """
+    from export.dynamic_grid import dynamic_file
     from export.workdir import MODEL_POINTS, object_folders, read_objects
 
     work, out = Path(work), Path(out)
@@ -114,8 +115,6 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     for s in sorted(summaries, key=lambda s: s["keypoints"]):
         src, precision, qrep = _choice(work, s["name"], prefer)
         dst = out / f"{s['name']}.onnx"
-        from export.dynamic_grid import dynamic_file
-
         dynamic_file(src, dst)  # traced at one size (quantization needs static shapes), shipped for any
         networks.append({"file": dst.name, "sha256": file_sha256(dst), "precision": precision,
                          **({"keypoints": list(s["keypoints"])} if len(objs) == 1 else {}), "input_name": "image",

@@ -31,7 +31,7 @@ from typing import Iterable
 
 import numpy as np
 
-from edge.bundle import INPUT_CHANNELS
+from edge.bundle import INPUT_CHANNELS, radius_slice
 from edge.geometry import depth_normals
 from export.targets import radius_targets, resize_sample, sample_like_edge
 
@@ -156,6 +156,12 @@ def load_cache(cache_dir: str | Path) -> Cache:
     return cache
 
 
+def per_object(keypoints: np.ndarray) -> np.ndarray:
+    """Keypoints (k,3) of one object or (O,k,3) of O objects -> (O,k,3) float64."""
+    kps = np.asarray(keypoints, np.float64)
+    return kps if kps.ndim == 3 else kps.reshape(1, -1, 3)
+
+
 def concat_caches(caches: list[Cache]) -> Cache:
     """One cache of the frames of K single-object caches, frame by frame marked with its object
     (Cache.obj = k for the frames of caches[k]): the training set of one network for K objects.
@@ -248,9 +254,8 @@ class CropSampler:
     def __init__(self, cache: Cache, keypoints: np.ndarray, crop: int = 128, radius_scale: float = 0.1,
                  object_fraction: float = 0.8, augment: bool = True, channels: str = "rgb"):
         self.channels, self.in_channels = channels, check_input(channels)
-        kps = np.asarray(keypoints, np.float64)
-        self.objects = kps.shape[0] if kps.ndim == 3 else 1
-        self.cache, self.kps = cache, kps.reshape(self.objects, -1, 3)
+        self.cache, self.kps = cache, per_object(keypoints)
+        self.objects = len(self.kps)
         self.crop, self.radius_scale = int(crop), float(radius_scale)
         self.object_fraction, self.augment = object_fraction, augment
 
@@ -290,8 +295,8 @@ class CropSampler:
             r, v = radius_targets(cache.depth_m(i)[fy0:fy1, fx0:fx1], K, m, cache.R[i], cache.t[i], self.kps[o],
                                   self.radius_scale)
             mask[o, sl[0], sl[1]] = m
-            radius[o * k:(o + 1) * k, sl[0], sl[1]] = r
-            valid[0 if n == 1 else slice(o * k, (o + 1) * k), sl[0], sl[1]] = v
+            radius[radius_slice(o, k), sl[0], sl[1]] = r
+            valid[0 if n == 1 else radius_slice(o, k), sl[0], sl[1]] = v
         return img, mask, radius, valid
 
     def batch(self, indices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, ...]:

@@ -89,7 +89,10 @@ def dynamic_file(src: str | Path, out: str | Path, seed: int = 0) -> dict:
 
     model = onnx.load(str(src))
     dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
-    new = dynamic_grid(onnx.load(str(src)))
+    try:
+        new = dynamic_grid(onnx.load(str(src)))
+    except ValueError as e:
+        raise ValueError(f"{src}: {e}") from None
     data = new.SerializeToString()
     report = {"file": str(out), "traced": dims[2:] if not is_dynamic(model) else None}
     if not is_dynamic(model):

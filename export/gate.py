@@ -16,6 +16,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from edge.bundle import radius_slice
+
 Forward = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
@@ -53,11 +55,11 @@ def compare(fp32: Forward, candidate: Forward, frames: Sequence[GateFrame],
     drift = 0.0
     for fr in frames:
         h, w = fr.mask.shape
-        o, k = fr.obj, len(fr.radius)
+        o, rs = fr.obj, radius_slice(fr.obj, len(fr.radius))
         sf, rf = fp32(fr.image)
         sq, rq = candidate(fr.image)
         sf, sq = sf[0, o, :h, :w], sq[0, o, :h, :w]
-        rf, rq = rf[0, o * k:(o + 1) * k, :h, :w], rq[0, o * k:(o + 1) * k, :h, :w]
+        rf, rq = rf[0, rs, :h, :w], rq[0, rs, :h, :w]
         v = fr.valid
         err_f += float(np.abs(rf - fr.radius)[:, v].sum())
         err_q += float(np.abs(rq - fr.radius)[:, v].sum())

@@ -85,13 +85,13 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: Sequ
 
 
 def gate_frames(work: str | Path, summary: dict, height: int, width: int, count: int = 24,
-                seed: int = 2) -> list[GateFrame]:
+                seed: int = 2, cache=None) -> list[GateFrame]:
     """The network's held-out cached frames (never trained on) with their ground truth, as its input."""
     from export.targets import radius_targets
     from export.workdir import read_objects, work_cache
 
     objs = read_objects(work)
-    cache = work_cache(work)
+    cache = work_cache(work) if cache is None else cache
     keypoint_ids = summary["keypoints"]
     pool = np.asarray(summary["held_out"], int)
     if not len(pool):
@@ -101,10 +101,10 @@ def gate_frames(work: str | Path, summary: dict, height: int, width: int, count:
     for i in pick:
         x = cached_input(cache, i, network_input_kind(summary), height, width)
         m = cache.mask[i].astype(bool)
-        obj = objs[cache.object_of(i)]
+        o = cache.object_of(i)
         r, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i],
-                              obj["keypoints"][keypoint_ids], obj["radius_scale"])
-        frames.append(GateFrame(x, m, r, v, cache.object_of(i)))
+                              objs[o]["keypoints"][keypoint_ids], objs[o]["radius_scale"])
+        frames.append(GateFrame(x, m, r, v, o))
     return frames
 
 
@@ -117,11 +117,11 @@ def cached_input(cache, i: int, channels: str, height: int, width: int) -> np.nd
 
 
 def calibration_inputs(work: str | Path, count: int, height: int, width: int, held_out=(),
-                       seed: int = 3, channels: str = "rgb") -> list[np.ndarray]:
+                       seed: int = 3, channels: str = "rgb", cache=None) -> list[np.ndarray]:
     """Cached frames outside held_out (whole frames, as the edge sees them) for calibration."""
     from export.workdir import work_cache
 
-    cache = work_cache(work)
+    cache = work_cache(work) if cache is None else cache
     train = np.setdiff1d(np.arange(len(cache)), np.asarray(list(held_out), int))
     pick = np.random.default_rng(seed).choice(train, size=min(count, len(train)), replace=False)
     return [cached_input(cache, i, channels, height, width) for i in pick]
@@ -134,17 +134,20 @@ def quantize_all(work: str | Path, height: int = 256, width: int = 320, calibrat
     The verdict's 'ship' is 'int8' when the gate passed, else 'fp32'.
     """
     from export.onnx_export import ort_forward, ort_session
+    from export.workdir import work_cache
 
     work = Path(work)
     reports = []
+    cache = None  # read once for every network (several objects: their caches concatenated)
     for fp in sorted((work / "onnx").glob("*.fp32.onnx")):
+        cache = work_cache(work) if cache is None else cache
         name = fp.name[: -len(".fp32.onnx")]
         summary = json.loads((work / "nets" / name / "summary.json").read_text())
         q = fp.with_name(f"{name}.int8.onnx")
         kind = network_input_kind(summary)
         rep = quantize_int8(fp, q, calibration_inputs(work, calibration, height, width, summary["held_out"],
-                                                      channels=kind))
-        frames = gate_frames(work, summary, height, width)
+                                                      channels=kind, cache=cache))
+        frames = gate_frames(work, summary, height, width, cache=cache)
         g = compare(ort_forward(ort_session(fp)), ort_forward(ort_session(q)), frames, thresholds)
         rep.update(name=name, gate=g, ship="int8" if g["passed"] else "fp32")
         rep["latency_ms"] = {"fp32": latency_ms(fp, height, width), "int8": latency_ms(q, height, width)}

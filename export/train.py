@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from export.dataset import Cache, CropSampler, check_input, frame_input, object_sides
+from edge.bundle import radius_slice
+from export.dataset import Cache, CropSampler, check_input, frame_input, object_sides, per_object
 from export.targets import radius_targets
 
 
@@ -160,15 +161,14 @@ def evaluate_frames(forward, cache: Cache, indices: np.ndarray, keypoints: np.nd
     seg_l1, radius_l1 (mean over object pixels with depth, radius units),
     mask_iou (predicted seg > threshold vs visible mask, summed over frames).
     """
-    kps = np.asarray(keypoints, np.float64)
-    kps = kps.reshape((-1,) + kps.shape[-2:]) if kps.ndim == 3 else kps[None]  # (objects, k, 3)
+    kps = per_object(keypoints)
     k = kps.shape[1]
     seg_err, rad_err, rad_n, inter, union = 0.0, 0.0, 0, 0, 0
     for i in indices:
         h, w = cache.mask.shape[1:]
         o = cache.object_of(i)  # a multi-object network: the frame's object's channels
         seg, rad = forward(cached_frame_tensor(cache, i, channels)[None])
-        seg, rad = seg[0, o, :h, :w], rad[0, o * k:(o + 1) * k, :h, :w]
+        seg, rad = seg[0, o, :h, :w], rad[0, radius_slice(o, k), :h, :w]
         m = cache.mask[i].astype(bool)
         tr, v = radius_targets(cache.depth_m(i), cache.K[i], m, cache.R[i], cache.t[i], kps[o], radius_scale)
         seg_err += float(np.abs(seg - m).mean())

@@ -144,15 +144,16 @@ def define_objects(work: str | Path, folders: list[str | Path]) -> list[dict]:
     work.mkdir(parents=True, exist_ok=True)
     if (work / OBJECT_JSON).exists():
         raise ValueError(f"{work / OBJECT_JSON} exists: {work} is a single-object work folder")
+    where = work / OBJECTS_JSON
     objs = [read_object(object_folder(work, f)) for f in folders]
     if len(objs) < 2:
-        raise ValueError(f"a multi-object work folder needs 2 or more objects, got {len(objs)}")
+        raise ValueError(f"{where}: objects: a multi-object work folder needs 2 or more, got {len(objs)}")
     for key in ("name", "obj_id"):
         vals = [o[key] for o in objs]
         if len(set(vals)) != len(vals):
-            raise ValueError(f"objects' {key}s must differ, got {vals}")
+            raise ValueError(f"{where}: objects' {key}s must differ, got {vals}")
     if len({o["radius_scale"] for o in objs}) != 1:
-        raise ValueError("objects' radius_scale must be the same (one network's radius unit)")
+        raise ValueError(f"{where}: objects' radius_scale must be the same (one network's radius unit)")
     (work / OBJECTS_JSON).write_text(json.dumps({"objects": [str(f) for f in folders]}, indent=2) + "\n")
     return objs
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .camera import linear_to_srgb, srgb_to_linear  # noqa: F401 - part of this module's API
+from .camera import linear_to_srgb, srgb_to_linear
 from .render import Light
 
 PATTERNS = ("noise", "checker", "stripes", "gradient", "blobs", "wood", "grid", "flat")

@@ -44,7 +44,8 @@ from typing import TYPE_CHECKING, Iterator
 import cv2
 import numpy as np
 
-from .appearance import photometric, srgb_to_linear
+from .appearance import photometric
+from .camera import srgb_to_linear
 from .depth_noise import apply_stereo_noise
 from .render import BodyVisual, Light, RenderResult
 
