@@ -24,6 +24,7 @@ from edge import logs
 from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSink, StatusSink, Summary
 from edge.startup import load_startup, open_oak
 from edge.stop import StopFlag
+from edge.register import MODES as REGISTER_MODES
 from edge.zoom import SEARCH_SCALES
 
 
@@ -47,10 +48,14 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_search_scale(p: argparse.ArgumentParser) -> None:
+    """The options that choose how a pose is searched for: --search-scale and --register."""
     lo, hi = SEARCH_SCALES
     p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,
                    help=f"first pass on this fraction ({lo:g}-{hi:g}) of the bundle's grid, to find the object; "
                         "the zoom pass poses it (networks of any grid with a zoom pass)")
+    p.add_argument("--register", choices=REGISTER_MODES, default=EstimatorConfig.register,
+                   help="register the model on the posed pixels from rotations over SO(3) and keep it when the "
+                        "scene supports it more: auto = for poses below the ok threshold (edge.register)")
 
 
 def check_search_scale(value: float) -> None:
@@ -67,7 +72,7 @@ def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
     check_search_scale(a.search_scale)
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
                            max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances,
-                           search_scale=a.search_scale, **extra)
+                           search_scale=a.search_scale, register=a.register, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -219,7 +224,7 @@ def run_main(argv: list[str]) -> int:
                           else st["estimator.min_confidence"], max_points=st["estimator.max_points"],
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
                           candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
-                          search_scale=st["estimator.search_scale"])
+                          search_scale=st["estimator.search_scale"], register=st["estimator.register"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

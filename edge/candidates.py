@@ -15,18 +15,24 @@ same depth) is split by k-means into the fewest parts no wider than the object.
 Blobs with fewer than ``min_points`` points are dropped; the rest come largest
 first.
 
-Support of a pose of one blob, both factors in 0..1:
+How well the scene supports a pose of one blob, all factors in 0..1:
 
     agreement  a = |{p in blob : d(p, posed model) <= thr}| / |blob|
     coverage   c = |{m in V : d(m, blob) <= thr}| / |V|
-    support    s = a * c
+    visible    v = |V| / |F|
+    support    s = a * c          (poses of the same blob: edge.register)
+    blob rank  s * v              (poses of different blobs, or passes)
 
-V: the posed model's points expected to be seen, i.e. whose normal faces the
-camera and which project onto a grid pixel that has depth. Agreement alone
-ranks a small blob that the model fits well above the object (a 35-65 px
-false blob scored 0.97); coverage asks how much of the surface the object
-would show the blob explains, so the small blob loses to the whole object.
-Both are fractions, so passes on different grids (first pass, zoom) compare.
+F: the posed model's points whose normal faces the camera and which project onto
+a grid pixel with depth; V: those of F the scene does not hide, i.e. whose pixel's
+depth is not in front of them by more than thr. Agreement alone ranks a small blob
+that the model fits well above the object (a 35-65 px false blob scored 0.97);
+coverage asks how much of the surface the pose would show the blob explains, and a
+model surface floating in front of the scene counts against it. An occluder hiding
+part of a right pose costs it nothing in coverage (else a wrong pose that shows the
+visible patch on a side nothing hides beats it), but it does in v: between blobs,
+the object seen whole beats a corner of one peeking from behind a board. All are
+fractions, so passes on different grids (first pass, zoom) compare.
 """
 from __future__ import annotations
 
@@ -137,35 +143,78 @@ def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_pa
 
 
 def coverage(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
-             depth: np.ndarray, distance: float, sensor: str = "none") -> float:
-    """Fraction of the posed model's expected visible points with a scene point within the inlier distance.
+             depth: np.ndarray, distance: float, sensor: str = "none") -> tuple[float, float]:
+    """Coverage c and visible fraction v (module docstring) of one pose of a blob.
 
     points: (N,3) camera-frame points of the blob; surface: the model (points, normals);
-    K, depth: the grid the blob comes from. Expected visible: normal facing the camera
-    (n_c . x_c < 0) and projecting onto a grid pixel with depth. The distance widens with
-    the sensor's depth noise at each model point's depth, as in the agreement.
+    K, depth: the grid the blob comes from. The distance widens with the sensor's depth
+    noise at each model point's depth, as in the agreement.
     """
-    if len(points) == 0:
-        return 0.0
+    c, v = coverage_many(points, surface, np.asarray(R)[None], np.asarray(t)[None], K, depth, distance, sensor)
+    return float(c[0]), float(v[0])
+
+
+def coverage_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                  depth: np.ndarray, distance: float, sensor: str = "none",
+                  model_step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Coverage and visible fraction (H,), (H,) of H poses R (H,3,3), t (H,3) of one blob at once.
+
+    model_step: every model_step-th model point only (a cheaper, coarser figure).
+    """
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
-    xc = surface.points @ R.T + t
-    nc = surface.normals @ R.T
-    seen = (np.einsum("ij,ij->i", xc, nc) < 0) & (xc[:, 2] > 1e-6)
-    xc = xc[seen]
-    if len(xc) == 0:
-        return 0.0
-    uv = np.floor(geometry.project(xc, K) + 0.5)
+    H = len(R)
+    if len(points) == 0:
+        return np.zeros(H), np.zeros(H)
+    P, N = surface.points[::model_step], surface.normals[::model_step]
+    xc = np.einsum("hij,mj->hmi", R, P) + t[:, None, :]  # (H,M,3)
+    nc = np.einsum("hij,mj->hmi", R, N)
+    z = xc[..., 2]
+    facing = (np.einsum("hmi,hmi->hm", xc, nc) < 0) & (z > 1e-6)
+    uv = np.floor(geometry.project(np.where(facing[..., None], xc, 1.0).reshape(-1, 3), K) + 0.5)
+    uv = uv.reshape(H, -1, 2)
     h, w = depth.shape
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    xc, uv = xc[inside], uv[inside].astype(np.int64)
-    xc = xc[depth[uv[:, 1], uv[:, 0]] > 0]
-    if len(xc) == 0:
-        return 0.0
-    thr = sensors.inlier_thresholds(sensor, xc[:, 2], distance)
-    d, _ = cKDTree(np.asarray(points, np.float64)).query(xc, distance_upper_bound=float(thr.max()))
-    return float(np.mean(d <= thr))
+    facing &= (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
+    u = np.where(facing, uv[..., 0], 0).astype(np.int64)
+    v = np.where(facing, uv[..., 1], 0).astype(np.int64)
+    zd = depth[v, u]
+    facing &= zd > 0
+    thr = sensors.inlier_thresholds(sensor, z, distance)
+    seen = facing & (zd >= z - thr)  # V: not hidden by a scene point in front of it
+    n_facing, n_seen = facing.sum(1), seen.sum(1)
+    visible = np.where(n_facing > 0, n_seen / np.maximum(n_facing, 1), 0.0)
+    which = np.nonzero(seen)[0]
+    if len(which) == 0:
+        return np.zeros(H), visible
+    xs, thr = xc[seen], thr[seen]
+    d, _ = cKDTree(np.asarray(points, np.float64)).query(xs, distance_upper_bound=float(thr.max()))
+    hits = np.bincount(which, weights=(d <= thr).astype(np.float64), minlength=H)
+    return np.where(n_seen > 0, hits / np.maximum(n_seen, 1), 0.0), visible
+
+
+def agreement_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray,
+                   distance: float, sensor: str = "none", coarse: bool = False) -> np.ndarray:
+    """Fraction of camera-frame points (N,3) within the inlier distance of each posed model, (H,).
+
+    R (H,3,3), t (H,3). Each point goes into the model frame, x_m = R^T (x - t), and counts when
+    its nearest model point is closer than max(distance, 3 sigma_z(z)) of the sensor's depth
+    noise at the point's depth z (edge.sensors; "none": distance). coarse: nearest model points
+    from the surface's NearestGrid (edge.icp).
+    """
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    if len(points) == 0:
+        return np.zeros(len(R))
+    pts = np.asarray(points, np.float64)
+    thr = sensors.inlier_thresholds(sensor, pts[:, 2], distance)
+    xm = np.einsum("hni,hij->hnj", pts[None] - t[:, None, :], R)  # (H,N,3)
+    d, _ = surface.nearest(xm.reshape(-1, 3), float(thr.max()), coarse)
+    return np.mean(d.reshape(len(R), -1) <= thr, axis=1)
 
 
 def support(agreement: float, covered: float) -> float:
-    """How well the scene supports a blob's pose: agreement x coverage (module docstring)."""
+    """How well the scene supports a pose of a blob: agreement x coverage (module docstring)."""
     return float(agreement) * float(covered)
+
+
+def blob_rank(agreement: float, covered: float, visible: float) -> float:
+    """How well the scene supports a pose and its blob against other blobs: support x visible fraction."""
+    return support(agreement, covered) * float(visible)

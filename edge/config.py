@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from edge.register import MODES as REGISTER_MODES
 from edge.zoom import SEARCH_SCALES
 
 if sys.version_info >= (3, 11):
@@ -73,6 +74,9 @@ SPEC: dict[str, Setting] = {
     "estimator.search_scale": Setting("float", 1.0, _range(*SEARCH_SCALES),
                                       "first pass on this fraction of the bundle's grid, to find the object "
                                       "(networks of any grid with a zoom pass; 1 = the bundle's grid)"),
+    "estimator.register": Setting("str", "auto", _one_of(*REGISTER_MODES),
+                                  "register the model on the posed pixels over SO(3), kept when the scene "
+                                  "supports it more: auto (poses below the ok threshold), always, off"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),
     "estimator.radial_fit": Setting("bool", True, None, "fit the rigid model to every vote sphere after Horn"),
     "estimator.max_points": Setting("int", 2000, _range(3, 1_000_000), "voters per keypoint"),

@@ -1,4 +1,4 @@
-"""Frame -> poses: networks -> mask -> back-project -> vote -> Horn -> radial fit -> (ICP).
+"""Frame -> poses: networks -> mask -> back-project -> vote -> Horn -> radial fit -> (registration) -> (ICP).
 
 One Estimator holds one or more bundles (one object each) and their
 onnxruntime sessions. estimate() never raises for a bad frame or a failed
@@ -14,18 +14,18 @@ and the time each stage took.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numba
 import numpy as np
 
-from edge import candidates, geometry, horn, icp, radial_fit, sensors, voting, zoom
+from edge import candidates, geometry, horn, icp, radial_fit, register, voting, zoom
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
 
 # "vote" includes masking and back-projection (a few % of it)
-STAGES = ("preprocess", "infer", "vote", "horn", "fit", "icp")
+STAGES = ("preprocess", "infer", "vote", "horn", "fit", "register", "icp")
 OK, NOT_FOUND, LOW_CONFIDENCE, ERROR = "ok", "not_found", "low_confidence", "error"
 
 
@@ -43,9 +43,13 @@ class PoseResult:
     from (0: not looked for, config candidates <= 1); candidate: the one posed, largest
     first from 0, or -1 for all segmented pixels together (the only choice with fewer
     than 2 blobs). coverage: fraction of the posed model's expected visible surface the
-    posed pixels explain; None unless candidates were compared.
+    posed pixels explain (the parts the scene hides not counted), visible: the fraction of its
+    surface facing the camera that the scene does not hide; both None unless candidates were
+    compared or a registration was tried.
     instance: which pose of this object in this frame (0 the best supported; more with
     config max_instances > 1, one per blob the scene supports, see Estimator._instances).
+    registered: the pose is the global registration of the posed pixels (edge.register),
+    which the scene supported more than the voted pose.
     """
     obj_id: int
     name: str
@@ -63,7 +67,9 @@ class PoseResult:
     n_candidates: int = 0
     candidate: int = -1
     coverage: float | None = None
+    visible: float | None = None
     instance: int = 0
+    registered: bool = False
 
     @property
     def has_pose(self) -> bool:
@@ -88,6 +94,12 @@ class EstimatorConfig:
     vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
     icp: bool = False
+    # the model registered on the posed pixels' depth from rotations all over SO(3) (edge.register),
+    # kept when the scene supports it more than the voted pose: "auto" for poses below the ok
+    # threshold, "always", or "off". A briefly trained network segments well long before its radii
+    # vote right (30-minute duck bundle: 0/24 voted, 24/24 registered on its unoccluded test scene)
+    register: str = "auto"
+    register_starts: int = 64
     # the rigid model fitted to every vote sphere after Horn (edge.radial_fit): measured on the
     # demo scenes it doubled ADD accuracy over Horn on the voted keypoints alone
     radial_fit: bool = True
@@ -106,7 +118,7 @@ class EstimatorConfig:
     # with 2 or more blobs in the mask (edge.candidates: connected on the grid, split where the
     # depth jumps by more than candidate_gap x the diameter), pose the largest `candidates` of them
     # one by one besides all pixels together, and keep the pose the scene supports best
-    # (agreement x coverage); the zoom pass centres on the blob kept. 0 or 1: all pixels only.
+    # (edge.candidates.blob_rank); the zoom pass centres on the blob kept. 0 or 1: all pixels only.
     candidates: int = 4
     candidate_gap: float = 0.25
     # blobs wider than this x the diameter are split (edge.candidates.split_wide); 0: never
@@ -151,10 +163,18 @@ class _Hypothesis:
     candidate: int = -1
     n_candidates: int = 0
     coverage: float | None = None
+    visible: float | None = None
+    registered: bool = False
 
     @property
     def support(self) -> float:
+        """Against other poses of the same pixels (edge.candidates.support)."""
         return candidates.support(self.confidence, self.coverage or 0.0)
+
+    @property
+    def rank(self) -> float:
+        """Against poses of other blobs or passes (edge.candidates.blob_rank)."""
+        return candidates.blob_rank(self.confidence, self.coverage or 0.0, self.visible or 0.0)
 
 
 class FrameInputError(ValueError):
@@ -220,6 +240,8 @@ class Estimator:
         lo, hi = zoom.SEARCH_SCALES
         if not lo <= self.config.search_scale <= hi:
             raise ValueError(f"search_scale must be in [{lo:g}, {hi:g}], got {self.config.search_scale}")
+        if self.config.register not in register.MODES:
+            raise ValueError(f"register must be one of {', '.join(register.MODES)}, got {self.config.register!r}")
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
         several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
@@ -230,6 +252,8 @@ class Estimator:
         voting.warm_up()
         radial_fit.warm_up()
         for obj in self.objects:
+            if self.config.register != "off":
+                obj.surface.grid()
             b = obj.bundle
             shapes = {(b.input.height, b.input.width), (obj.first.height, obj.first.width)}  # first runs plan memory
             if obj.zoom_grid:
@@ -328,10 +352,11 @@ class Estimator:
         if any(x.n_candidates > 1 for x in found):  # candidates were compared: the passes compare alike
             for x in found:
                 self._cover(obj, x)
-            h = max(found, key=lambda x: x.support)
+            h = max(found, key=lambda x: x.rank)
         else:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
         tm["icp"] = 0.0
+        h = self._register(obj, h, tm)
         self._fill(obj, h, depth_m, K, res)
         return self._instances(obj, h, blob_hyps, depth_m, K, tm) if cfg.max_instances > 1 else []
 
@@ -340,7 +365,8 @@ class Estimator:
         cfg = self.config
         res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
         res.zoom = h.window.zoom if h.window is not None else 1.0
-        res.n_candidates, res.candidate, res.coverage = h.n_candidates, h.candidate, h.coverage
+        res.n_candidates, res.candidate, res.coverage, res.visible = h.n_candidates, h.candidate, h.coverage, h.visible
+        res.registered = h.registered
         R, t, res.confidence = h.R, h.t, h.confidence
         if cfg.icp:
             t4 = time.perf_counter()
@@ -355,6 +381,25 @@ class Estimator:
         else:
             res.status = OK
 
+    def _register(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
+        """h, or the global registration of its pixels (edge.register) when the scene supports that
+        more (agreement x coverage); config register "auto": only for a pose below the ok threshold."""
+        cfg = self.config
+        if cfg.register == "off" or (cfg.register == "auto" and h.confidence >= obj.min_confidence):
+            return h
+        t0 = time.perf_counter()
+        try:
+            reg = register.register(h.points, obj.surface, obj.bundle.diameter, h.grid_K, h.grid_depth,
+                                    cfg.inlier_distance, cfg.sensor, hint=(h.R, h.t),
+                                    settings=register.RegisterSettings(starts=cfg.register_starts))
+            self._cover(obj, h)
+            if reg is None or reg.support <= h.support:
+                return h
+            return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible,
+                           registered=True)
+        finally:
+            tm["register"] += time.perf_counter() - t0
+
     def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
                    tm: dict) -> list[PoseResult]:
         """The further instances: the first pass's single-blob poses the scene supports (agreement
@@ -365,7 +410,7 @@ class Estimator:
         centre = b.model_points.mean(0).astype(np.float64)
         kept = [best.R @ centre + best.t]
         out: list[PoseResult] = []
-        for h in sorted(blob_hyps, key=lambda x: -x.support):
+        for h in sorted(blob_hyps, key=lambda x: -x.rank):
             if len(out) + 1 >= cfg.max_instances:
                 break
             if h.confidence < cfg.instance_min_agreement or (h.coverage or 0.0) < cfg.instance_min_coverage:
@@ -411,14 +456,14 @@ class Estimator:
         for h in found:
             h.n_candidates = len(blobs)
             self._cover(obj, h)
-        return max(found, key=lambda h: h.support), [h for h in found if h.candidate >= 0]
+        return max(found, key=lambda h: h.rank), [h for h in found if h.candidate >= 0]
 
     def _cover(self, obj: ObjectModel, h: "_Hypothesis") -> None:
-        """h.coverage, once (edge.candidates.coverage)."""
+        """h.coverage and h.visible, once (edge.candidates.coverage)."""
         if h.coverage is None:
             cfg = self.config
-            h.coverage = candidates.coverage(h.points, obj.surface, h.R, h.t, h.grid_K, h.grid_depth,
-                                             cfg.inlier_distance, cfg.sensor)
+            h.coverage, h.visible = candidates.coverage(h.points, obj.surface, h.R, h.t, h.grid_K, h.grid_depth,
+                                                        cfg.inlier_distance, cfg.sensor)
 
     def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict,
                     region: np.ndarray | None = None, candidate: int = -1) -> "_Hypothesis":
@@ -514,16 +559,7 @@ def fit_residual(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t
 
 def surface_agreement(points: np.ndarray, surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,
                       distance: float, sensor: str = "none") -> float:
-    """Fraction of camera-frame points within ``distance`` of the posed model points.
-
-    Each point goes into the model frame, x_m = R^T (x - t), and counts when
-    its nearest model point is closer than max(distance, 3 sigma_z(z)) of the
-    sensor's depth noise at the point's depth z (edge.sensors; "none": distance).
-    """
-    if len(points) == 0:
-        return 0.0
-    pts = np.asarray(points, np.float64)
-    thr = sensors.inlier_thresholds(sensor, pts[:, 2], distance)
-    xm = (pts - t) @ R
-    d, _ = surface.tree.query(xm, distance_upper_bound=float(thr.max()))
-    return float(np.mean(d <= thr))
+    """Fraction of camera-frame points within ``distance`` of the posed model points
+    (edge.candidates.agreement_many, one pose)."""
+    return float(candidates.agreement_many(points, surface, np.asarray(R)[None], np.asarray(t)[None],
+                                           distance, sensor)[0])

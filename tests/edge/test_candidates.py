@@ -29,6 +29,7 @@ def _depth(depth_mm):
 
 
 def _estimate(bundle, rgb, depth, **cfg):
+    cfg.setdefault("register", "off")  # the blobs alone (registration: tests/edge/test_register.py)
     (r,) = Estimator([bundle], EstimatorConfig(threads=1, **cfg)).estimate(rgb, depth, K)
     return r
 
@@ -89,10 +90,12 @@ def test_a_tiny_blob_that_fits_perfectly_loses_to_the_big_right_blob(tmp_path, m
     assert r.status == OK and r.candidate == 0 and r.n_candidates == 2
     assert _add(r, both) < 0.02 * both.diameter  # measured 1.4 mm
     assert r.coverage > 0.9
-    # the coverage is what decides: by agreement alone the corner would win (measured 178 mm off)
-    monkeypatch.setattr(candidates, "support", lambda agreement, covered: agreement)
+    # the visible fraction is what decides: both poses explain all the surface the scene does not
+    # hide, and by agreement alone the corner would win (measured 178 mm off)
+    assert r.visible > 0.9
+    monkeypatch.setattr(candidates, "blob_rank", lambda agreement, covered, visible: agreement)
     wrong = _estimate(both, rgb, d)
-    assert wrong.candidate == 1 and wrong.coverage < 0.5 and _add(wrong, both) > 0.5 * both.diameter
+    assert wrong.candidate == 1 and wrong.visible < 0.5 and _add(wrong, both) > 0.5 * both.diameter
 
 
 def test_candidates_under_min_points_are_skipped(tmp_path):
@@ -126,7 +129,8 @@ def test_touching_blobs_are_split_where_the_depth_jumps(tmp_path):
     old, new = _estimate(b, rgb, d, candidates=0), _estimate(b, rgb, d)
     assert _add(old, b) > 0.2 * b.diameter  # measured 38 mm
     assert new.status == OK and new.candidate == 1 and _add(new, b) < 0.02 * b.diameter  # measured 0.5 mm
-    assert 0.5 < new.coverage < 0.95  # the front box hides part of it
+    # the front box hides part of it: not expected, so not missing from the coverage
+    assert new.coverage > 0.95 and 0.5 < new.visible < 0.95
 
 
 def test_one_blob_gives_exactly_the_old_estimate(tmp_path):
@@ -193,15 +197,25 @@ def test_coverage_of_the_posed_model():
 
     pts, pix = backproject(dg, Kg, seg > 0.5)
     surface = model_surface(synth.box_points())
-    full = candidates.coverage(pts, surface, BOX.R, BOX.t, Kg, dg, 0.01)
-    assert full > 0.95
+    full, seen = candidates.coverage(pts, surface, BOX.R, BOX.t, Kg, dg, 0.01)
+    assert full > 0.95 and seen > 0.95
     left = pts[pix[:, 0] < np.median(pix[:, 0])]
-    assert 0.3 < candidates.coverage(left, surface, BOX.R, BOX.t, Kg, dg, 0.01) < 0.7
-    assert candidates.coverage(pts, surface, BOX.R, BOX.t + np.array([0, 0, 0.1]), Kg, dg, 0.01) == 0.0
-    assert candidates.coverage(pts[:0], surface, BOX.R, BOX.t, Kg, dg, 0.01) == 0.0
+    half, seen = candidates.coverage(left, surface, BOX.R, BOX.t, Kg, dg, 0.01)
+    assert 0.3 < half < 0.7 and seen > 0.95
+    # the model 10 cm behind what the camera sees: all of it hidden, nothing expected
+    assert candidates.coverage(pts, surface, BOX.R, BOX.t + np.array([0, 0, 0.1]), Kg, dg, 0.01) == (0.0, 0.0)
+    # 10 cm in front: nothing hides it, and none of it is where the scene is
+    ahead, seen = candidates.coverage(pts, surface, BOX.R, BOX.t - np.array([0, 0, 0.1]), Kg, dg, 0.01)
+    assert ahead == 0.0 and seen > 0.95
+    assert candidates.coverage(pts[:0], surface, BOX.R, BOX.t, Kg, dg, 0.01) == (0.0, 0.0)
     # nothing of the model in the grid: nothing expected, nothing covered
-    assert candidates.coverage(pts, surface, BOX.R, np.array([5.0, 0, 0.5]), Kg, dg, 0.01) == 0.0
+    assert candidates.coverage(pts, surface, BOX.R, np.array([5.0, 0, 0.5]), Kg, dg, 0.01) == (0.0, 0.0)
+    # the batch gives each pose's figures
+    Rs, ts = np.stack([BOX.R] * 2), np.stack([BOX.t, BOX.t - np.array([0, 0, 0.1])])
+    c, v = candidates.coverage_many(pts, surface, Rs, ts, Kg, dg, 0.01)
+    assert c[0] == full and c[1] == 0.0 and v[1] > 0.95
     assert candidates.support(0.9, 0.5) == pytest.approx(0.45)
+    assert candidates.blob_rank(0.9, 0.5, 0.5) == pytest.approx(0.225)
 
 
 def test_blobs_edge_cases():

@@ -114,14 +114,19 @@ def test_depth_that_disagrees_with_the_nets_is_low_confidence(estimator, shared,
     rgb, _ = scene
     moved = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT + np.array([0.0, 0.0, 0.15]))
     _, depth, _ = synth.render([moved])
-    (r,) = estimator.estimate(rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
+    d = depth.astype(np.float32) / 1000
+    (r,) = Estimator([shared], EstimatorConfig(threads=1, register="off")).estimate(rgb, d, synth.K_DEFAULT)
     assert r.status == LOW_CONFIDENCE, (r.status, r.reason)
     # the mask now covers the moved box and the background behind its old place: two blobs
     # (edge.candidates); the box's own blob agrees best, measured 0.75, all pixels together < 0.3
     assert r.confidence < 0.9 and r.has_pose and r.candidate == 0
-    (whole,) = Estimator([shared], EstimatorConfig(threads=1, candidates=0)).estimate(
-        rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
+    (whole,) = Estimator([shared], EstimatorConfig(threads=1, candidates=0, register="off")).estimate(
+        rgb, d, synth.K_DEFAULT)
     assert whole.status == LOW_CONFIDENCE and whole.confidence < 0.3 and whole.has_pose
+    # by default the model is registered on that blob's depth: the box where the depth shows it
+    (reg,) = estimator.estimate(rgb, d, synth.K_DEFAULT)
+    assert reg.registered and reg.candidate == 0 and reg.confidence > r.confidence
+    assert metrics.adi(reg.R, reg.t, moved.R, moved.t, shared.model_points) < 0.02 * shared.diameter
 
 
 def test_icp_corrects_a_biased_network(tmp_path, scene):

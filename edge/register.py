@@ -1,0 +1,121 @@
+"""Global registration: the model posed on a blob's depth points from rotations all over SO(3).
+
+A network trained briefly (or meeting a real sensor) segments the object well before its radii
+are good enough for the votes to meet: the voted pose can be several centimetres off while the
+mask still outlines the object. The blob's back-projected points are then a partial view of the
+model's surface, and the model can be fitted to them without the radii:
+
+1. Starts: the voted pose's rotation and ``starts`` rotations spread evenly over SO(3)
+   (super-Fibonacci spirals, Alexa 2022), each placed so the model's centre lies a quarter
+   diameter behind the blob's median point along the viewing ray.
+2. Every start takes a few point-to-plane ICP steps on a sample of the points (edge.icp,
+   all starts in one batch; pair threshold from half the diameter, halving each step).
+3. The ``keep`` best by support (agreement x coverage, edge.candidates, on samples) and the
+   hint are refined on more points; the best supported of them on all points is the
+   registration, unless it beats the hint's own refinement by less than a margin.
+
+The support, not the ICP residual, decides: a rotation that lays the visible patch onto the
+model's far side fits as closely, but explains less of the surface the model would show.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge import candidates, icp, voting
+
+MODES = ("off", "auto", "always")  # when the estimator registers (EstimatorConfig.register)
+
+# psi: the real root of psi^4 = psi + 4 (Alexa 2022, eq. 4); phi = sqrt(2)
+_PHI, _PSI = np.sqrt(2.0), 1.533751168755204288118041
+
+
+def rotations(n: int) -> np.ndarray:
+    """n rotations (n,3,3) spread evenly over SO(3): the super-Fibonacci spiral of unit quaternions.
+
+    Sample i (s = i + 1/2): q = (r sin a, r cos a, R sin b, R cos b), r = sqrt(s/n),
+    R = sqrt(1 - s/n), a = 2 pi s / phi, b = 2 pi s / psi.
+    """
+    s = np.arange(n) + 0.5
+    r, rr = np.sqrt(s / n), np.sqrt(1 - s / n)
+    a, b = 2 * np.pi * s / _PHI, 2 * np.pi * s / _PSI
+    x, y, z, w = r * np.sin(a), r * np.cos(a), rr * np.sin(b), rr * np.cos(b)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
+
+
+@dataclass
+class Registration:
+    R: np.ndarray  # (3,3) model-to-camera
+    t: np.ndarray  # (3,)
+    agreement: float
+    coverage: float
+    visible: float
+    from_hint: bool = False  # the hint's own refinement won (no other start beat it by the margin)
+
+    @property
+    def support(self) -> float:
+        return candidates.support(self.agreement, self.coverage)
+
+
+@dataclass(frozen=True)
+class RegisterSettings:
+    starts: int = 64  # rotations over SO(3), besides the hint
+    keep: int = 4  # starts refined after the coarse steps
+    coarse_points: int = 150  # blob points for the coarse steps and their support
+    coarse_iterations: int = 6
+    fine_points: int = 500
+    fine_iterations: int = 12
+    model_step: int = 8  # every 8th model point for the coarse coverage
+    margin: float = 0.02  # support another start needs over the hint's own refinement
+
+
+def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: np.ndarray, depth: np.ndarray,
+             distance: float, sensor: str = "none", hint: tuple[np.ndarray, np.ndarray] | None = None,
+             settings: RegisterSettings = RegisterSettings()) -> Registration | None:
+    """The best supported pose of the model on a blob (module docstring); None without points.
+
+    points: (N,3) camera-frame points of the blob (metres); K, depth: the grid they come from
+    (for the coverage); distance, sensor: the inlier distance and depth noise model of the
+    support; hint: a pose (R (3,3), t (3,)) to start from as it is, besides the spread
+    rotations (the voted pose). It is always refined, and the returned registration is the
+    hint's own refinement unless another start beats its support by more than settings.margin.
+    """
+    pts = np.asarray(points, np.float64)
+    if len(pts) < 3:
+        return None
+    st = settings
+    Rs = rotations(st.starts)
+    centre = surface.points.mean(0)
+    c = np.median(pts, axis=0)
+    behind = c + c / np.linalg.norm(c) * 0.25 * diameter
+    ts = behind[None] - Rs @ centre
+    if hint is not None:
+        Rs = np.concatenate([np.asarray(hint[0], np.float64)[None], Rs])
+        ts = np.concatenate([np.asarray(hint[1], np.float64).reshape(1, 3), ts])
+
+    coarse = pts[voting.subsample(len(pts), st.coarse_points)]
+    b = icp.refine_many(coarse, surface, Rs, ts, max_distance=0.5 * diameter, iterations=st.coarse_iterations,
+                        coarse=True)
+    s = (candidates.agreement_many(coarse, surface, b.R, b.t, distance, sensor, coarse=True)
+         * candidates.coverage_many(coarse, surface, b.R, b.t, K, depth, distance, sensor, st.model_step)[0])
+    best = np.argsort(-s, kind="stable")[:st.keep]
+    if hint is not None:  # the hint is refined whatever its coarse support, as the first
+        best = np.concatenate([[0], best[best != 0]])
+        # from its own pose: the local refinement of a pose already near
+        b.R[0], b.t[0] = Rs[0], ts[0]
+
+    fine = pts[voting.subsample(len(pts), st.fine_points)]
+    f = icp.refine_many(fine, surface, b.R[best], b.t[best], max_distance=0.1 * diameter,
+                        iterations=st.fine_iterations)
+    a = candidates.agreement_many(pts, surface, f.R, f.t, distance, sensor)
+    cov, vis = candidates.coverage_many(pts, surface, f.R, f.t, K, depth, distance, sensor)
+    sup = a * cov
+    i = int(np.argmax(sup))
+    if hint is not None and sup[i] <= sup[0] + st.margin:
+        i = 0
+    return Registration(f.R[i], f.t[i], float(a[i]), float(cov[i]), float(vis[i]),
+                        from_hint=hint is not None and i == 0)

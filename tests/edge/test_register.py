@@ -1,0 +1,128 @@
+import numpy as np
+import pytest
+
+from tests.support import synthetic as synth
+from edge import candidates, geometry, icp, metrics, register
+from edge.bundle import load_bundle
+from edge.estimator import STAGES, Estimator, EstimatorConfig
+
+K = synth.K_DEFAULT
+# an L of two boxes: no rotation maps it onto itself, so exactly one pose fits a view of it
+PARTS = [(np.array([0.08, 0.03, 0.03]), np.array([0.0, 0.0, 0.0])),
+         (np.array([0.03, 0.06, 0.03]), np.array([0.025, 0.045, 0.0]))]
+R_TRUE = synth.rotation(0.5, -0.6, 0.3)
+T_TRUE = np.array([0.02, -0.01, 0.5])
+
+
+def _model() -> np.ndarray:
+    return np.concatenate([synth.box_points(e, 12) + o for e, o in PARTS]).astype(np.float64)
+
+
+def _view(R=R_TRUE, t=T_TRUE):
+    """Camera-frame points of the L's visible surface, and the frame's depth (metres)."""
+    boxes = [synth.Box(e, R, R @ o + t) for e, o in PARTS]
+    _, depth, masks = synth.render(boxes)
+    d = depth.astype(np.float64) / 1000
+    pts, _ = geometry.backproject(d, K, masks[0] | masks[1])
+    return pts, d
+
+
+@pytest.fixture(scope="module")
+def surface():
+    return icp.model_surface(_model())
+
+
+def _diameter(points):
+    return float(np.max(np.linalg.norm(points[:, None] - points[None], axis=-1)))
+
+
+def test_rotations_are_proper_and_spread_over_so3():
+    Rs = register.rotations(64)
+    assert Rs.shape == (64, 3, 3)
+    assert np.allclose(Rs @ Rs.transpose(0, 2, 1), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(Rs), 1.0)
+    # every rotation is near one of them: the angle to the nearest, over 2000 random rotations
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(2000, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    rand = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
+    tr = np.einsum("aij,bij->ab", rand, Rs)  # trace(A^T B)
+    nearest = np.degrees(np.arccos(np.clip((tr.max(1) - 1) / 2, -1, 1)))
+    assert nearest.max() < 60  # measured 55 degrees (median 31) for 64
+    assert np.median(nearest) < 35
+
+
+def test_the_view_is_registered_from_a_wrong_start(surface):
+    pts, depth = _view()
+    d = _diameter(surface.points)
+    wrong = synth.rotation(2.5, 0.4, -1.0) @ R_TRUE
+    r = register.register(pts, surface, d, K, depth, 0.005, hint=(wrong, T_TRUE + 0.03))
+    assert not r.from_hint
+    assert metrics.add(r.R, r.t, R_TRUE, T_TRUE, surface.points) < 0.01 * d
+    assert r.agreement > 0.99 and r.coverage > 0.9 and r.visible > 0.6  # an arm of the L hides some of it
+    # the hint's own refinement from the true pose: nothing beats it by the margin
+    h = register.register(pts, surface, d, K, depth, 0.005, hint=(R_TRUE, T_TRUE))
+    assert h.from_hint and metrics.add(h.R, h.t, R_TRUE, T_TRUE, surface.points) < 0.005 * d
+    # without a hint, and without points
+    assert metrics.add(*(lambda x: (x.R, x.t))(register.register(pts, surface, d, K, depth, 0.005)),
+                       R_TRUE, T_TRUE, surface.points) < 0.01 * d
+    assert register.register(pts[:2], surface, d, K, depth, 0.005) is None
+
+
+def test_a_batch_refines_each_pose_as_alone(surface):
+    pts, _ = _view()
+    Rs = np.stack([R_TRUE, synth.rotation(0.1, 0.05, 0.0) @ R_TRUE, synth.rotation(0.0, -0.1, 0.08) @ R_TRUE])
+    ts = np.stack([T_TRUE, T_TRUE + 0.005, T_TRUE - 0.008])
+    b = icp.refine_many(pts, surface, Rs, ts, max_distance=0.02, iterations=8, tolerance=0.0)
+    for i in range(3):
+        one = icp.refine_many(pts, surface, Rs[i:i + 1], ts[i:i + 1], max_distance=0.02, iterations=8, tolerance=0.0)
+        assert np.allclose(b.R[i], one.R[0], atol=1e-9) and np.allclose(b.t[i], one.t[0], atol=1e-9)
+    assert b.moving.all() and b.iterations == 8
+    # the grid's pairs are those of the tree up to a voxel diagonal (twice a query's distance to its
+    # voxel centre)
+    g = surface.grid()
+    q = (pts - T_TRUE) @ R_TRUE
+    dg, ig = surface.nearest(q, 0.05, coarse=True)
+    dt, _ = surface.nearest(q, 0.05)
+    assert np.all(np.isfinite(dg)) and np.all(dg - dt <= np.sqrt(3) * g.voxel + 1e-12)
+    far, _ = surface.nearest(q + 1.0, 0.05, coarse=True)
+    assert np.all(np.isinf(far))
+
+
+def test_the_estimator_registers_when_the_votes_miss(tmp_path):
+    # the nets' radii are those of the box 3 cm aside, their mask is the box's: the voted pose is
+    # wrong; the depth shows the box where it is
+    box = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
+    rgb, depth, _ = synth.render([box])
+    d = depth.astype(np.float32) / 1000
+    b = load_bundle(synth.make_bundle(tmp_path / "b", [box], kp_pose=(box.R, box.t + np.array([0.03, 0.0, 0.0]))))
+    off = Estimator([b], EstimatorConfig(threads=1, register="off")).estimate(rgb, d, K)[0]
+    est = Estimator([b], EstimatorConfig(threads=1))
+    est.warm_up()
+    on = est.estimate(rgb, d, K)[0]
+    assert not off.registered and metrics.adi(off.R, off.t, box.R, box.t, b.model_points) > 0.1 * b.diameter
+    assert on.registered and on.status == "ok" and on.confidence > off.confidence
+    assert metrics.adi(on.R, on.t, box.R, box.t, b.model_points) < 0.02 * b.diameter
+    assert on.coverage is not None and on.visible is not None
+    assert "register" in STAGES and on.timings["register"] > 0
+    # auto leaves ok poses alone; always registers them too (and keeps the voted one: nothing beats it)
+    right = load_bundle(synth.make_bundle(tmp_path / "r", [box]))
+    auto = Estimator([right], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    assert auto.status == "ok" and not auto.registered and auto.timings["register"] == 0
+    always = Estimator([right], EstimatorConfig(threads=1, register="always")).estimate(rgb, d, K)[0]
+    assert always.timings["register"] > 0
+    assert metrics.adi(always.R, always.t, box.R, box.t, b.model_points) < 0.02 * b.diameter
+    with pytest.raises(ValueError, match="register must be one of off, auto, always"):
+        Estimator([right], EstimatorConfig(register="sometimes"))
+
+
+def test_support_of_the_pose_against_the_scene(surface):
+    pts, depth = _view()
+    a = candidates.agreement_many(pts, surface, np.stack([R_TRUE, R_TRUE]),
+                                  np.stack([T_TRUE, T_TRUE + np.array([0.0, 0.0, 0.05])]), 0.005)
+    assert a[0] > 0.99 and a[1] < 0.2
+    coarse = candidates.agreement_many(pts, surface, R_TRUE[None], T_TRUE[None], 0.005, coarse=True)
+    assert coarse[0] == pytest.approx(a[0], abs=0.05)
