@@ -9,6 +9,10 @@ pose the estimator returns has a confidence c_i and is right or wrong (ADD(-S) <
     tau* = max(floor, min { tau in {c_i} : #right(c >= tau) / #(c >= tau) >= precision })
 
 (precision 0.99: with fewer than 100 poses above tau, none of them may be wrong).
+The estimator registers a pose below the threshold (EstimatorConfig.register "auto",
+edge.register), so what a frame returns depends on tau: its voted pose (c_i, right_i)
+when c_i >= tau, else the pose it returns with registration always on (c'_i, right'_i).
+Both are measured once, and every tau is scored on the poses it would give.
 When no tau reaches the precision (a wrong pose scores as high as any right
 one), tau* = 1 and the manifest says the target was not reached. The figures
 go into the manifest's `confidence` section, which the edge reads
@@ -29,22 +33,42 @@ PRECISION = 0.99
 FLOOR = 0.9  # a pose with fewer of its points on the model is never trusted, whatever the frames say
 
 
-def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float = PRECISION,
-                     floor: float = FLOOR) -> tuple[float, bool]:
-    """(tau*, reached) for poses with confidences (N,) and right/wrong (N,) bool (see the module docstring)."""
+def _outcomes(confidence: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     c = np.asarray(confidence, np.float64).reshape(-1)
     r = np.asarray(right, bool).reshape(-1)
     if c.shape != r.shape:
         raise ValueError(f"confidence {c.shape} and right {r.shape} must have the same length")
+    return c, r
+
+
+def at_threshold(tau: float, confidence: np.ndarray, right: np.ndarray,
+                 below: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The (confidence, right) (N,) each frame gives with ok threshold tau: its own pose's, or
+    below[...]'s (the pose with registration on) where its confidence is under tau."""
+    c, r = _outcomes(confidence, right)
+    if below is None:
+        return c, r
+    c1, r1 = _outcomes(*below)
+    if c1.shape != c.shape:
+        raise ValueError(f"below {c1.shape} and confidence {c.shape} must have the same length")
+    keep = c >= tau
+    return np.where(keep, c, c1), np.where(keep, r, r1)
+
+
+def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float = PRECISION,
+                     floor: float = FLOOR, below: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, bool]:
+    """(tau*, reached) for poses with confidences (N,) and right/wrong (N,) bool (see the module
+    docstring); below: (confidence, right) (N,) of the same frames with registration on."""
+    c, r = _outcomes(confidence, right)
     if not len(c):
         return 1.0, False
-    levels = np.unique(c)  # ascending
-    n_above = np.array([np.count_nonzero(c >= t) for t in levels])
-    right_above = np.array([np.count_nonzero(r & (c >= t)) for t in levels])
-    ok = right_above >= precision * n_above
-    if not ok.any():
-        return 1.0, False
-    return float(max(floor, levels[np.flatnonzero(ok)[0]])), True
+    levels = np.unique(c if below is None else np.concatenate([c, _outcomes(*below)[0]]))  # ascending
+    for t in levels:
+        ct, rt = at_threshold(t, c, r, below)
+        above = ct >= t
+        if np.count_nonzero(rt & above) >= precision * np.count_nonzero(above):
+            return float(max(floor, t)), True
+    return 1.0, False
 
 
 def render_scene_pair(obj, out: Path, seeds: tuple[int, int], frames: int) -> list[Path]:
@@ -64,16 +88,17 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
     return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames)
 
 
-def pose_outcomes(bundle, scenes: list[Path]) -> tuple[np.ndarray, np.ndarray]:
-    """Confidence (N,) and right (N,) of every pose the estimator returns on the scenes for one
-    bundle object (edge.bundle.Bundle; edge.loop + edge.scoring, as replay scores; every pose
-    counted, whatever its status)."""
+def pose_outcomes(bundle, scenes: list[Path], register: str = "off") -> tuple[np.ndarray, np.ndarray]:
+    """Confidence (N,) and right (N,) of every ground-truth instance on the scenes for one bundle
+    object (edge.bundle.Bundle; edge.loop + edge.scoring, as replay scores; every pose counted,
+    whatever its status; confidence 0 and wrong where it got none), with EstimatorConfig.register."""
     from edge.estimator import Estimator, EstimatorConfig
     from edge.replay import replay
 
-    est = Estimator([bundle], EstimatorConfig(min_confidence=0.0))
-    ts = [t for t in replay(scenes, est, []).targets if t.confidence is not None]
-    return np.array([t.confidence for t in ts], np.float64), np.array([t.correct for t in ts], bool)
+    est = Estimator([bundle], EstimatorConfig(min_confidence=0.0, register=register))
+    ts = replay(scenes, est, []).targets
+    return (np.array([t.confidence or 0.0 for t in ts], np.float64),
+            np.array([t.correct and t.confidence is not None for t in ts], bool))
 
 
 def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION_FRAMES,
@@ -95,11 +120,13 @@ def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION
     for b, folder in zip(objects, folders):
         scenes = render_validation(folder, root if len(objects) == 1 else root / b.name, frames)
         c, right = pose_outcomes(b, scenes)
-        tau, reached = choose_threshold(c, right, precision)
+        below = pose_outcomes(b, scenes, register="always")
+        tau, reached = choose_threshold(c, right, precision, below=below)
+        c, right = at_threshold(tau, c, right, below)
         above = c >= tau
         sections.append({"min_confidence": tau, "precision_target": precision, "reached": reached, "floor": FLOOR,
                          "chosen_on": {"scenes": ["unoccluded", "occluded"], "seeds": list(VALIDATION_SEEDS),
-                                       "frames": 2 * frames, "poses": int(len(c)), "right": int(right.sum())},
+                                       "frames": 2 * frames, "targets": int(len(c)), "right": int(right.sum())},
                          "ok_at_threshold": {"right": int((right & above).sum()),
                                              "wrong": int((~right & above).sum())}})
     manifest = json.loads((bundle_dir / MANIFEST).read_text())

@@ -55,6 +55,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--keypoint-scale", type=float, default=0.5,
                    help="box scale of the keypoint corners (the paper's 2 puts them outside the surface; 0.5 "
                         "tolerates radius errors far better, see export.workdir.define_object)")
+    p.add_argument("--symmetry", choices=("auto", "none"), default="auto",
+                   help="auto: find the mesh's rotational symmetries (export.symmetry) and score the bundle "
+                        "with ADD-S when it has some; none: an asymmetric object (e.g. a texture breaks them)")
     add_train_args(p, new_object=True)
     a = p.parse_args(argv)
     ids = a.obj_id or list(range(1, len(a.mesh) + 1))
@@ -75,8 +78,10 @@ def main(argv: list[str]) -> int:
     for mesh, name, obj_id, folder in zip(a.mesh, a.name, ids, folders):
         print(f"[1/7] object {name!r} (obj_id {obj_id}) from {mesh} (scale {a.scale}) -> {folder}")
         obj = define_object(folder, load_mesh_object(mesh, scale=a.scale, name=name, obj_id=obj_id),
-                            keypoints=a.keypoints, keypoint_scale=a.keypoint_scale)
+                            keypoints=a.keypoints, keypoint_scale=a.keypoint_scale, symmetry=a.symmetry)
         print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
+        print(f"      symmetries: {len(obj['symmetries_discrete'])} discrete, {len(obj['symmetries_continuous'])} "
+              f"continuous ({obj['symmetry_source']})")
     if multi:
         define_objects(work, [str(f.relative_to(work)) for f in folders])
     for name, folder in zip(a.name, folders):

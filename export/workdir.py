@@ -73,7 +73,7 @@ def diameter(points: np.ndarray) -> float:
 
 
 def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 2000,
-                  keypoints: str = "corners", keypoint_scale: float = 2.0) -> dict:
+                  keypoints: str = "corners", keypoint_scale: float = 2.0, symmetry: str = "auto") -> dict:
     """Write WORK/object.json and WORK/model_points.npy for a mesh object; returns the object dict.
 
     obj: an export.sim.objects.MeshObject (name, obj_id, vertices in metres in
@@ -86,6 +86,9 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
     distance over the visible extent: with the same simulated radius errors
     (~6 mm) on sim_inputs/duck/000001, ADD<10%d was 38% with x2 corners, 67%
     with x1 and 96% with x0.5 corners.
+    symmetry: "auto" looks for the mesh's rotational symmetries (export.symmetry) when obj declares
+    none; "none" keeps the declared ones only. They are written as BOP's models_info fields (4x4
+    with mm translation, continuous axis and mm offset), and make the object symmetric (ADD-S).
     """
     from edge.geometry import select_keypoints
 
@@ -96,6 +99,16 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
     scale_m = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}[radius_unit]
     sym_d = [list(map(float, np.asarray(x).ravel())) for x in getattr(obj, "symmetries_discrete", [])]
     sym_c = list(getattr(obj, "symmetries_continuous", []))
+    source = "declared" if sym_d or sym_c else "none"
+    if symmetry == "auto" and source == "none":
+        from export import symmetry as sym
+
+        found_d, found_c = sym.find(obj.model_points(sym.SURFACE_POINTS), float(obj.diameter))
+        sym_d = [sym.bop_discrete(T) for T in found_d]
+        sym_c = [sym.bop_continuous(c) for c in found_c]
+        source = "detected (export.symmetry)" if sym_d or sym_c else "none found (export.symmetry)"
+    elif symmetry not in ("auto", "none"):
+        raise ValueError(f"symmetry must be auto or none, got {symmetry!r}")
     if not 0 < keypoint_scale <= 4:
         raise ValueError(f"keypoint_scale must be in (0, 4], got {keypoint_scale}")
     kps = select_keypoints(verts, keypoint_scale)
@@ -110,6 +123,7 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
     out = {"name": obj.name, "obj_id": int(obj.obj_id), "mesh": str(getattr(obj, "source", "")),
            "scale": float(getattr(obj, "scale", 1.0)), "diameter": float(obj.diameter),
            "symmetric": bool(sym_d or sym_c), "symmetries_discrete": sym_d, "symmetries_continuous": sym_c,
+           "symmetry_source": source,
            "keypoints": kps.tolist(), "keypoint_choice": choice, "radius_unit": radius_unit, "radius_scale": scale_m,
            "model_points": MODEL_POINTS}
     np.save(work / MODEL_POINTS, pts, allow_pickle=False)
@@ -121,7 +135,11 @@ def load_object_mesh(obj_def: dict):
     """The MeshObject of an object.json (re-loaded from its mesh file with its scale)."""
     from export.sim.objects import load_mesh_object
 
-    return load_mesh_object(obj_def["mesh"], scale=obj_def["scale"], name=obj_def["name"], obj_id=obj_def["obj_id"])
+    obj = load_mesh_object(obj_def["mesh"], scale=obj_def["scale"], name=obj_def["name"], obj_id=obj_def["obj_id"])
+    # BOP mm entries, as the rendered scenes' models_info.json carries them
+    obj.symmetries_discrete = list(obj_def.get("symmetries_discrete", []))
+    obj.symmetries_continuous = list(obj_def.get("symmetries_continuous", []))
+    return obj
 
 
 def read_object(work: str | Path) -> dict:

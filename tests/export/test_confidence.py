@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from export.confidence import FLOOR, VALIDATION_SEEDS, choose_threshold
+from export.confidence import FLOOR, VALIDATION_SEEDS, at_threshold, choose_threshold
 from export.trial import TEST_SEEDS
 
 
@@ -42,3 +42,23 @@ def test_ties_count_together():
 
 def test_validation_frames_are_not_the_test_frames():
     assert not set(VALIDATION_SEEDS) & set(TEST_SEEDS) and 0 not in VALIDATION_SEEDS
+
+
+def test_each_threshold_is_scored_on_the_poses_it_gives():
+    # frames 0-2 voted right and sure; 3-4 voted unsure (0.80, 0.85), and the registration below the
+    # threshold gives them 0.995 right and 0.97 wrong
+    c = np.array([0.999, 0.998, 0.99, 0.80, 0.85])
+    right = np.array([True, True, True, False, False])
+    below = (np.array([0.999, 0.999, 0.995, 0.995, 0.97]), np.array([True, True, True, True, False]))
+    tau, reached = choose_threshold(c, right, below=below)
+    # the levels are the confidences seen: at 0.97 frame 4's registered pose is ok and wrong; at 0.99
+    # it is not ok, frame 3's registered one is, and right
+    assert reached and tau == pytest.approx(0.99)
+    ct, rt = at_threshold(tau, c, right, below)
+    assert ct.tolist() == [0.999, 0.998, 0.99, 0.995, 0.97] and rt[ct >= tau].all() and (ct >= tau).sum() == 4
+    # had the registered wrong pose scored 0.996, no threshold below it would do; 0.999 still would
+    worse = (below[0].copy(), below[1])
+    worse[0][4] = 0.996
+    assert choose_threshold(c, right, below=worse) == (pytest.approx(0.998), True)
+    with pytest.raises(ValueError, match="same length"):
+        at_threshold(0.9, c, right, (c[:2], right[:2]))

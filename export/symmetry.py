@@ -1,0 +1,108 @@
+"""The rotational symmetries of a mesh, found by registering its surface onto itself.
+
+A rotation S about the model's centroid c is a symmetry when the surface moved by it lies on
+the surface: for points p sampled on the surface,
+
+    mean_p  d( S (p - c) + c , surface )  <=  max(tolerance x diameter, floor)
+
+(d: distance to the nearest of a dense sample of the surface; floor: what a depth sensor
+resolves, so a small object's near-symmetry counts as one). Candidates are 64 rotations
+spread over SO(3) (edge.register.rotations), each refined by point-to-plane ICP of the surface
+onto itself (edge.icp.refine_many, all at once). Those that fit, differ from the identity and
+from each other by more than ``min_angle``, are the discrete symmetries. A body of revolution
+lets ICP slide to many angles about one axis: four or more fitting rotations about one axis (and
+a quarter of all that fit) make it a continuous symmetry about that axis through c; eight or
+more about no such axis, a sphere-like shape (continuous about all three model axes).
+
+Why it matters: under a symmetry the object looks the same from poses that differ, so no
+estimator can tell them apart, and the pose is right when it is right up to one of them
+(ADD-S, edge.metrics.adi, for a bundle marked symmetric). Only rotations are looked for; a mirror
+plane (the duck) is not a symmetry of a rigid pose.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+SURFACE_POINTS = 20000  # the dense sample of the surface
+TOLERANCE = 0.01  # of the diameter, mean distance of the moved surface to the surface
+FLOOR_M = 0.001
+MIN_ANGLE_DEG = 10.0
+AXIS_COS = 0.98  # rotation axes closer than ~11 degrees are one axis
+
+
+def _angle(R: np.ndarray) -> np.ndarray:
+    """Rotation angles (...,) in radians of rotation matrices (...,3,3)."""
+    return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
+
+
+def _axis(R: np.ndarray) -> np.ndarray:
+    """Unit rotation axis (3,) of a rotation (3,3) that is not the identity."""
+    w, v = np.linalg.eig(R)
+    a = np.real(v[:, np.argmin(np.abs(w - 1))])
+    return a / np.linalg.norm(a)
+
+
+def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERANCE, floor: float = FLOOR_M,
+         queries: int = 600, starts: int = 64, min_angle_deg: float = MIN_ANGLE_DEG) -> tuple[list, list]:
+    """The symmetries of a surface sampled densely by surface_points (N,3), metres.
+
+    Returns (discrete, continuous): discrete a list of (4,4) rigid transforms of the model frame
+    (metres) other than the identity; continuous a list of {"axis": (3,), "offset": (3,) metres}
+    (BOP's models_info fields, in metres). Both empty for an object without symmetries.
+    """
+    from edge import icp, register, voting
+
+    pts = np.asarray(surface_points, np.float64)
+    c = pts.mean(0)
+    surface = icp.model_surface(pts - c)
+    q = surface.points[voting.subsample(len(pts), queries)]
+    Rs = register.rotations(starts)
+    b = icp.refine_many(q, surface, Rs, np.zeros((starts, 3)), max_distance=0.2 * diameter, iterations=30)
+    moved = np.einsum("hij,nj->hni", b.R, q) + b.t[:, None, :]
+    d, _ = surface.tree.query(moved.reshape(-1, 3))
+    limit = max(tolerance * diameter, floor)
+    fits = (d.reshape(starts, -1).mean(1) <= limit) & b.moving
+    fits &= np.linalg.norm(b.t, axis=1) <= limit  # about the centroid
+    min_angle = np.radians(min_angle_deg)
+    kept: list[np.ndarray] = []
+    for i in np.flatnonzero(fits):
+        R = b.R[i]
+        if _angle(R) < min_angle or any(_angle(R @ K.T) < min_angle for K in kept):
+            continue
+        kept.append(R)
+    axes: list[list] = []  # [axis, count]
+    for R in kept:
+        a = _axis(R)
+        for entry in axes:
+            if abs(float(a @ entry[0])) >= AXIS_COS:
+                entry[1] += 1
+                break
+        else:
+            axes.append([a, 1])
+    # an axis many of the fitting rotations share: ICP slid about it (a quarter of them: a body of
+    # revolution also fits flipped, about axes across it)
+    continuous = [{"axis": [float(x) for x in a], "offset": [float(x) for x in c]} for a, n in axes
+                  if n >= 4 and n >= 0.25 * len(kept)]
+    if not continuous and len(kept) >= 8:  # many, about no one axis: sphere-like
+        continuous = [{"axis": list(map(float, a)), "offset": [float(x) for x in c]} for a in np.eye(3)]
+    if continuous:  # the discrete ones are then samples of the continuous motion
+        return [], continuous
+    discrete = []
+    for R in kept:
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = c - R @ c  # about the centroid, in the model frame
+        discrete.append(T)
+    return discrete, []
+
+
+def bop_discrete(T: np.ndarray) -> list[float]:
+    """A (4,4) symmetry in metres as BOP's models_info symmetries_discrete entry: row-major, mm."""
+    T = np.array(T, np.float64)
+    T[:3, 3] *= 1000.0
+    return [round(float(x), 9) for x in T.ravel()]
+
+
+def bop_continuous(c: dict) -> dict:
+    """A continuous symmetry {"axis", "offset" (m)} as BOP's entry (offset in mm)."""
+    return {"axis": [round(float(x), 9) for x in c["axis"]], "offset": [round(float(x) * 1000.0, 6) for x in c["offset"]]}
