@@ -55,6 +55,8 @@ def test_flags_override_the_file(tmp_path):
     ('[run]\nbundles = []\n', "run.bundles must name at least one bundle folder"),
     ('[run\nbundles = ["a"]\n', "not valid TOML"),
     ('run = 3\n', "run must be a [section] table, got 3"),
+    ('[run]\nbundles = ["a"]\n[estimator]\nregister = "sometimes"\n',
+     "estimator.register must be one of off, auto, always"),
 ])
 def test_bad_files_are_refused_naming_the_key(tmp_path, text, message):
     p = _write(tmp_path, text)
