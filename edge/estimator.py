@@ -124,12 +124,14 @@ class EstimatorConfig:
     # blobs wider than this x the diameter are split (edge.candidates.split_wide); 0: never
     split_extent: float = 1.0
     # several instances of one object (a bin of parts): besides the best pose, report up to
-    # max_instances - 1 more, one per other blob whose own pose the scene supports (agreement
-    # >= instance_min_agreement and coverage >= instance_min_coverage) and whose centre is more
-    # than instance_separation x the diameter from every pose already kept. 1: one per object.
+    # max_instances - 1 more, one per other blob whose own pose (registered when below the ok
+    # threshold) the scene supports (agreement >= instance_min_agreement and coverage >=
+    # instance_min_coverage: parts the scene hides do not count, so a right pose covers nearly
+    # all) and whose centre is more than instance_separation x the diameter from every pose
+    # already kept. 1: one per object.
     max_instances: int = 1
     instance_min_agreement: float = 0.9
-    instance_min_coverage: float = 0.3
+    instance_min_coverage: float = 0.8
     instance_separation: float = 0.5
     # below this a pose is low_confidence; None: each bundle's own threshold (manifest
     # confidence.min_confidence, chosen on held-out frames), DEFAULT_MIN_CONFIDENCE without one
@@ -402,14 +404,16 @@ class Estimator:
 
     def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
                    tm: dict) -> list[PoseResult]:
-        """The further instances: the first pass's single-blob poses the scene supports (agreement
-        and coverage, config instance_min_*), best supported first, each more than
-        instance_separation x the diameter (model centres) from every pose kept before it.
+        """The further instances: the first pass's single-blob poses (registered when below the ok
+        threshold) the scene supports (agreement and coverage, config instance_min_*), best ranked
+        first, each more than instance_separation x the diameter (model centres) from every pose
+        kept before it.
         Their timings are in instance 0's (the stages ran once for all)."""
         cfg, b = self.config, obj.bundle
         centre = b.model_points.mean(0).astype(np.float64)
         kept = [best.R @ centre + best.t]
         out: list[PoseResult] = []
+        blob_hyps = [self._register(obj, h, tm) for h in blob_hyps]
         for h in sorted(blob_hyps, key=lambda x: -x.rank):
             if len(out) + 1 >= cfg.max_instances:
                 break

@@ -126,3 +126,19 @@ def test_support_of_the_pose_against_the_scene(surface):
     assert a[0] > 0.99 and a[1] < 0.2
     coarse = candidates.agreement_many(pts, surface, R_TRUE[None], T_TRUE[None], 0.005, coarse=True)
     assert coarse[0] == pytest.approx(a[0], abs=0.05)
+
+
+def test_an_instance_whose_radii_miss_is_registered(tmp_path):
+    from tests.edge.test_instances import BOX, COPY
+
+    boxes = [BOX, COPY]
+    # the copy's radii point at keypoints of another orientation: its voted pose is wrong
+    b = load_bundle(synth.make_bundle(tmp_path / "b", boxes, decoys={1: (synth.rotation(1.2, -0.5, 0.4), COPY.t)}))
+    rgb, depth, _ = synth.render(boxes)
+    d = depth.astype(np.float32) / 1000
+    off = Estimator([b], EstimatorConfig(threads=1, max_instances=2, register="off")).estimate(rgb, d, K)
+    on = Estimator([b], EstimatorConfig(threads=1, max_instances=2)).estimate(rgb, d, K)
+    assert len(off) == 1  # the copy's own pose is not supported: no second instance
+    assert len(on) == 2 and on[1].registered and on[1].instance == 1
+    assert metrics.adi(on[1].R, on[1].t, COPY.R, COPY.t, b.model_points) < 0.02 * b.diameter
+    assert metrics.adi(on[0].R, on[0].t, BOX.R, BOX.t, b.model_points) < 0.02 * b.diameter
