@@ -135,7 +135,7 @@ def main(argv: list[str]) -> int:
     print("[7/7] ok threshold on validation scenes" + (" of each object" if multi else ""))
     for b, c in zip(load_objects(a.out), calibrate(a.out, work, frames=a.validation_frames)):
         print(f"      {b.name}: min_confidence {c['min_confidence']:.3f} ({'' if c['reached'] else 'NOT '}reaching "
-              f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['poses']} poses: "
+              f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['targets']} instances: "
               f"{c['ok_at_threshold']['right']} right, {c['ok_at_threshold']['wrong']} wrong above it)")
     for b in load_objects(a.out):
         print(b.summary())
