@@ -135,8 +135,14 @@ class Bundle:
     model_points: np.ndarray = field(repr=False)  # (M,3) float32, metres
     zoom: ZoomSpec | None = None
     # manifest confidence.min_confidence: the ok threshold chosen on held-out frames
-    # (export.confidence); None when the bundle has none (the estimator's default applies)
+    # (export.confidence); None when the bundle has none (the estimator's default applies);
+    # inf when the target precision was not reached there (confidence.reached false)
     min_confidence: float | None = None
+
+    def _threshold(self) -> str:
+        if math.isinf(self.min_confidence):
+            return "ok threshold not reached on held-out frames (no pose is ok), "
+        return f"ok threshold {self.min_confidence:.3f}, "
 
     def summary(self) -> str:
         nets = ", ".join(f"{n.file.name}[{n.precision}] kp{list(n.keypoints)}" for n in self.networks)
@@ -146,7 +152,7 @@ class Bundle:
                 f"{'' if self.input.channels == 'rgb' else ' ' + self.input.channels} "
                 f"(resize {self.input.resize_width}x{self.input.resize_height}), "
                 f"radius unit {self.radius_scale} m, seg threshold {self.seg_threshold}, "
-                f"{'' if self.min_confidence is None else f'ok threshold {self.min_confidence:.3f}, '}"
+                f"{'' if self.min_confidence is None else self._threshold()}"
                 f"{len(self.model_points)} model points, networks: {nets}")
 
 
@@ -457,12 +463,14 @@ def _parse_seg_threshold(m: dict) -> float:
 
 
 def _parse_confidence(d: Any, where: str = "") -> float:
+    """The ok threshold; inf when the precision target was not reached on the held-out frames
+    (confidence.reached false: no confidence made ok poses right often enough, so none is ok)."""
     if not isinstance(d, dict):
         raise _bad(where + "confidence", f"must be an object {{min_confidence, ...}}, got {_show(d)}")
     thr = _get(d, "min_confidence", float, where + "confidence.")
     if not 0.0 <= thr <= 1.0:
         raise _bad(where + "confidence.min_confidence", f"must be in [0, 1], got {thr}")
-    return thr
+    return thr if _opt(d, "reached", bool, where + "confidence.", True) else math.inf
 
 
 def _parse_network(n: Any, i: int, root: Path, real_root: Path, objects: int = 0) -> NetworkSpec:

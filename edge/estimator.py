@@ -13,6 +13,7 @@ and the time each stage took.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -379,7 +380,9 @@ class Estimator:
         res.R, res.t = R, t
         if res.confidence < obj.min_confidence:
             res.status = LOW_CONFIDENCE
-            res.reason = f"{res.confidence:.0%} of scene points on the posed model (< {obj.min_confidence:.1%})"
+            res.reason = (f"{res.confidence:.0%} of scene points on the posed model "
+                          + ("(the bundle's ok threshold was not reached on held-out frames)"
+                             if math.isinf(obj.min_confidence) else f"(< {obj.min_confidence:.1%})"))
         else:
             res.status = OK
 

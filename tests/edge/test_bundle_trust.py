@@ -366,3 +366,10 @@ def test_the_bundle_threshold_applies_unless_the_config_sets_one(root):
     assert b.min_confidence == 0.93 and "ok threshold 0.930" in b.summary()
     assert ok_threshold(b, EstimatorConfig()) == 0.93
     assert ok_threshold(b, EstimatorConfig(min_confidence=0.5)) == 0.5
+    # a target precision not reached on the held-out frames: no confidence makes a pose ok
+    b = load_bundle(_edit(root, lambda m: m.__setitem__("confidence", {"min_confidence": 1.0, "reached": False})),
+                    check_onnx=False)
+    assert b.min_confidence == float("inf") and "ok threshold not reached" in b.summary()
+    assert ok_threshold(b, EstimatorConfig()) == float("inf") and ok_threshold(b, EstimatorConfig(min_confidence=0.9)) == 0.9
+    _refused(_edit(root, lambda m: m.__setitem__("confidence", {"min_confidence": 1.0, "reached": 0})),
+             "confidence.reached", check_onnx=False)

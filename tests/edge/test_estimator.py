@@ -163,3 +163,17 @@ def test_an_rgbn_bundle_is_fed_the_depth_normals(tmp_path, scene, shared):
     zb = load_bundle(tmp_path / "n")
     (r,) = Estimator([zb], EstimatorConfig(threads=1, zoom_keep_best=False)).estimate(*scene, synth.K_DEFAULT)
     assert r.status != ERROR and r.zoom > 1.1, (r.status, r.reason)
+
+
+def test_a_bundle_whose_threshold_was_not_reached_gives_no_ok_pose(tmp_path, scene):
+    import json
+
+    from edge.bundle import MANIFEST, write_manifest
+
+    root = synth.make_bundle(tmp_path / "b")
+    m = json.loads((root / MANIFEST).read_text())
+    m["confidence"] = {"min_confidence": 1.0, "reached": False}
+    write_manifest(root, m)
+    (r,) = Estimator([load_bundle(root)], EstimatorConfig(threads=1)).estimate(*scene, synth.K_DEFAULT)
+    assert r.status == LOW_CONFIDENCE and r.has_pose and "not reached on held-out frames" in r.reason
+    assert _add(r, load_bundle(root)) < 0.02 * load_bundle(root).diameter  # the pose itself is right
