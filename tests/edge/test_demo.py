@@ -13,12 +13,13 @@ from edge.replay import DEMO_BUNDLE, DEMO_SCENES
 ROOT = Path(__file__).resolve().parents[2]
 DECODER = ROOT / "firmware_bridge" / "c" / "pose_decoder"
 # fraction of frames correct under ADD at 10% of the diameter: issue 6's target for the
-# unoccluded scene (000001). The shipped INT8 bundle measures 95.8% there (23 of 24 frames).
+# unoccluded scene (000001). The shipped INT8 bundle measures 100% there with registration below
+# the ok threshold (edge.register; 95.8% voted alone).
 ACCURACY_FLOOR = 0.9
-# The occluded scene (000002): the target is 60%; the INT8 bundle measures 62.5% (15 of 24,
-# fp32 66.7%). INT8 kernels differ between CPUs and single frames sit near the 9.65 mm
-# threshold, so the guard is one frame below the target.
-OCCLUDED_FLOOR = 0.55
+# The occluded scene (000002): the target was 60%, now 70% (the one-command issue); the INT8
+# bundle measures 91.7% (22 of 24; 58.3% voted alone). INT8 kernels differ between CPUs and
+# single frames sit near the 9.65 mm threshold, so the guard leaves four frames of margin.
+OCCLUDED_FLOOR = 0.75
 
 
 def _run(args, timeout=300):
@@ -81,4 +82,4 @@ def test_shipped_bundle_occluded_floor():
     assert d["errors"] == 0 and d["targets"] == 24
     assert d["add_accuracy"] >= OCCLUDED_FLOOR, d
     # confident poses are the right ones: ok means a pose the controller may act on
-    assert d["statuses"]["ok"] >= 12  # measured 16 ok, 8 low_confidence
+    assert d["statuses"]["ok"] >= 12  # measured 18 ok, 6 low_confidence

@@ -28,7 +28,9 @@ def test_new_object_end_to_end(tmp_path, capsys):
     assert m["training"]["data"]["sensor"] == "kinect"
     c = m["confidence"]  # the ok threshold, chosen on 2 + 2 validation frames of seeds used nowhere else
     assert c["chosen_on"]["frames"] == 4 and c["chosen_on"]["seeds"] == [201, 202]
-    assert b.min_confidence == c["min_confidence"] and 0.9 <= b.min_confidence <= 1.0
+    assert 0.9 <= c["min_confidence"] <= 1.0
+    # the bundle's threshold; an unreached precision target (likely after 1 epoch) makes no pose ok
+    assert b.min_confidence == (c["min_confidence"] if c["reached"] else float("inf"))
     assert not (tmp_path / "work" / "validation").exists()
     assert verify.main([str(out)]) == 0
     assert "OK" in capsys.readouterr().out
@@ -55,7 +57,8 @@ def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys
     assert (work / "objects" / "bar" / "cache").is_dir() and (work / "objects.json").is_file()
     for o in m["objects"]:  # an ok threshold per object, each on its own validation scenes
         assert o["confidence"]["chosen_on"]["frames"] == 4 and 0.9 <= o["confidence"]["min_confidence"] <= 1.0
-    assert [b.min_confidence for b in objs] == [o["confidence"]["min_confidence"] for o in m["objects"]]
+    assert [b.min_confidence for b in objs] == [o["confidence"]["min_confidence"] if o["confidence"]["reached"]
+                                                else float("inf") for o in m["objects"]]
     assert "ok threshold on validation scenes of each object" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # a name per mesh
         new_object.main([*meshes[:4], "--name", "extra", "--out", str(tmp_path / "b2")])
