@@ -44,10 +44,10 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
                    help="frames wider or taller than this (px) are refused, frame by frame")
     p.add_argument("--max-instances", type=int, default=EstimatorConfig.max_instances,
                    help="poses per object and frame: one per blob the scene supports (1: the best only)")
-    add_search_scale(p)
+    add_search_options(p)
 
 
-def add_search_scale(p: argparse.ArgumentParser) -> None:
+def add_search_options(p: argparse.ArgumentParser) -> None:
     """The options that choose how a pose is searched for: --search-scale and --register."""
     lo, hi = SEARCH_SCALES
     p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,

@@ -53,7 +53,7 @@ import cv2
 import numpy as np
 
 from edge import files
-from edge.geometry import is_pinhole
+from edge.geometry import is_pinhole, rotation_angle_deg
 from edge.exitcodes import ExitCode
 from edge.outputs import OutputError, check_output_file
 from edge.sources.bop_scene import read_image  # header size-checked before decoding, regular files only
@@ -103,11 +103,6 @@ def project_so3(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(M)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
     return U @ D @ Vt
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle (deg) of rotation R: arccos((tr R - 1) / 2), clipped against rounding."""
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def mean_transform(Ts: Sequence[np.ndarray]) -> np.ndarray:
@@ -604,7 +599,7 @@ def consistency(mode: str, H: np.ndarray, G: np.ndarray, views: Sequence[View], 
     for v in views:
         Gi = board_in_fixed_frame(mode, H, v.T_base_flange, v.T_cam_board)
         mm.append(1000.0 * float(np.linalg.norm((Gi @ c - G @ c)[:3])))
-        deg.append(rotation_angle_deg(G[:3, :3].T @ Gi[:3, :3]))
+        deg.append(float(rotation_angle_deg(G[:3, :3].T @ Gi[:3, :3])))
     return Consistency(np.array(mm), np.array(deg))
 
 

@@ -359,9 +359,10 @@ class Estimator:
         else:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
         tm["icp"] = 0.0
-        h = self._register(obj, h, tm)
+        done: dict = {}  # hypothesis id -> its registration: the kept pose may be one of the blobs' too
+        h = self._register(obj, h, tm, done)
         self._fill(obj, h, depth_m, K, res)
-        return self._instances(obj, h, blob_hyps, depth_m, K, tm) if cfg.max_instances > 1 else []
+        return self._instances(obj, h, blob_hyps, depth_m, K, tm, done) if cfg.max_instances > 1 else []
 
     def _fill(self, obj: ObjectModel, h: "_Hypothesis", depth_m, K, res: PoseResult) -> None:
         """res from hypothesis h: its pose (ICP-refined when configured), confidence and status."""
@@ -386,9 +387,15 @@ class Estimator:
         else:
             res.status = OK
 
-    def _register(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
+    def _register(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> "_Hypothesis":
         """h, or the global registration of its pixels (edge.register) when the scene supports that
-        more (agreement x coverage); config register "auto": only for a pose below the ok threshold."""
+        more (agreement x coverage); config register "auto": only for a pose below the ok threshold.
+        done: this frame's results so far by id(h), so no hypothesis is registered twice."""
+        if id(h) not in done:  # (h, its registration): the entry keeps h alive, so ids stay unique
+            done[id(h)] = (h, self._registered(obj, h, tm))
+        return done[id(h)][1]
+
+    def _registered(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
         cfg = self.config
         if cfg.register == "off" or (cfg.register == "auto" and h.confidence >= obj.min_confidence):
             return h
@@ -406,7 +413,7 @@ class Estimator:
             tm["register"] += time.perf_counter() - t0
 
     def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
-                   tm: dict) -> list[PoseResult]:
+                   tm: dict, done: dict) -> list[PoseResult]:
         """The further instances: the first pass's single-blob poses (registered when below the ok
         threshold) the scene supports (agreement and coverage, config instance_min_*), best ranked
         first, each more than instance_separation x the diameter (model centres) from every pose
@@ -416,7 +423,7 @@ class Estimator:
         centre = b.model_points.mean(0).astype(np.float64)
         kept = [best.R @ centre + best.t]
         out: list[PoseResult] = []
-        blob_hyps = [self._register(obj, h, tm) for h in blob_hyps]
+        blob_hyps = [self._register(obj, h, tm, done) for h in blob_hyps]
         for h in sorted(blob_hyps, key=lambda x: -x.rank):
             if len(out) + 1 >= cfg.max_instances:
                 break

@@ -117,6 +117,11 @@ def backproject_image(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], -1)
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray | float:
+    """Angle (deg) of rotation R (3,3) or each of (...,3,3): arccos((tr R - 1) / 2), clipped against rounding."""
+    return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (N,3) -> pixel coordinates (N,2) [u, v]: u = fx X/Z + cx."""
     p = np.asarray(points_cam, dtype=np.float64)

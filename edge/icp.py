@@ -13,7 +13,7 @@ background and occluder pixels out. No ground truth anywhere.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -24,8 +24,9 @@ class NearestGrid:
     """The nearest model point of every voxel centre of a box around the model (model frame).
 
     A lookup is one array index instead of a tree search; the point found is the nearest to
-    the query's voxel centre, so its distance may be off by up to half a voxel diagonal. Good
-    enough for the coarse steps of many starts (edge.register); refinement uses the tree.
+    the query's voxel centre, so its distance may exceed the nearest one's by up to a voxel
+    diagonal (twice the query's distance to that centre). Good enough for the coarse steps of
+    many starts (edge.register); refinement uses the tree.
     """
     origin: np.ndarray  # (3,) corner of voxel (0,0,0), metres
     voxel: float
@@ -40,9 +41,9 @@ class NearestGrid:
         _, idx = tree.query(centres)
         return cls(lo, float(voxel), idx.reshape(tuple(shape)).astype(np.int32))
 
-    def query(self, q: np.ndarray, distance_upper_bound: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(N,3) query points -> the voxel's nearest model point index (N,) (0 outside the box) and
-        whether a pair counts (N,) bool: inside the box and within distance_upper_bound of it."""
+    def query(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,3) query points -> their voxel's nearest model point index (N,) (0 outside the box)
+        and whether each is inside the box (N,) bool."""
         ijk = np.floor((q - self.origin) / self.voxel + 0.5).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < np.array(self.index.shape)), axis=1)
         ijk[~inside] = 0
@@ -55,7 +56,7 @@ class ModelSurface:
     points: np.ndarray
     normals: np.ndarray
     tree: cKDTree
-    _grid: NearestGrid | None = None
+    _grid: NearestGrid | None = field(default=None, repr=False, compare=False)
 
     def grid(self) -> NearestGrid:
         """The NearestGrid of the model (built on first use): margin half the model's extent, a
@@ -70,7 +71,7 @@ class ModelSurface:
         """Model-frame points (N,3) -> distance to their nearest model point (N,) (inf beyond
         distance_upper_bound) and its index (N,) (0 where inf). coarse: from the NearestGrid."""
         if coarse:
-            idx, inside = self.grid().query(q, distance_upper_bound)
+            idx, inside = self.grid().query(q)
             d = np.sqrt(np.sum((q - self.points[idx]) ** 2, axis=-1))
             return np.where(inside & (d <= distance_upper_bound), d, np.inf), idx
         d, idx = self.tree.query(q, distance_upper_bound=distance_upper_bound)

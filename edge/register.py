@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge import candidates, icp, voting
+from edge import candidates, horn, icp, voting
 
 MODES = ("off", "auto", "always")  # when the estimator registers (EstimatorConfig.register)
 
@@ -41,10 +41,7 @@ def rotations(n: int) -> np.ndarray:
     r, rr = np.sqrt(s / n), np.sqrt(1 - s / n)
     a, b = 2 * np.pi * s / _PHI, 2 * np.pi * s / _PSI
     x, y, z, w = r * np.sin(a), r * np.cos(a), rr * np.sin(b), rr * np.cos(b)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
+    return horn.quaternion_to_matrix(np.stack([w, x, y, z], -1))
 
 
 @dataclass

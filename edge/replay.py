@@ -18,7 +18,7 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from edge.app import (StartupError, add_estimator_options, add_output_options, add_search_scale, build_outputs,
+from edge.app import (StartupError, add_estimator_options, add_output_options, add_search_options, build_outputs,
                       check_search_scale, estimator_config, finish)
 from edge.startup import load_bundles, load_startup
 from edge import logs
@@ -257,7 +257,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--separate", action="store_true",
                    help="with --objects: each copy its own network session (one pass per object, as K "
                         "schema-1 bundles), instead of one network for all (a schema-2 bundle)")
-    add_search_scale(p)
+    add_search_options(p)
     a = p.parse_args(argv)
     prog = "rcvpose-edge bench replay"
     dirs = a.bundle or [str(DEMO_BUNDLE)]

@@ -162,7 +162,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
     p.add_argument("--max-instances", type=int, default=1, help="poses per object and frame (edge.estimator)")
-    p.add_argument("--register", choices=("off", "auto", "always"), default="auto",
+    from edge.register import MODES
+
+    p.add_argument("--register", choices=MODES, default="auto",
                    help="registration of poses below the ok threshold (edge.register; EstimatorConfig.register)")
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")

@@ -9,7 +9,7 @@ the surface: for points p sampled on the surface,
 resolves, so a small object's near-symmetry counts as one). Candidates are 64 rotations
 spread over SO(3) (edge.register.rotations), each refined by point-to-plane ICP of the surface
 onto itself (edge.icp.refine_many, all at once). Those that fit, differ from the identity and
-from each other by more than ``min_angle``, are the discrete symmetries. A body of revolution
+from each other by more than ``min_angle_deg``, are the discrete symmetries. A body of revolution
 lets ICP slide to many angles about one axis: four or more fitting rotations about one axis (and
 a quarter of all that fit) make it a continuous symmetry about that axis through c; eight or
 more about no such axis, a sphere-like shape (continuous about all three model axes).
@@ -30,11 +30,6 @@ MIN_ANGLE_DEG = 10.0
 AXIS_COS = 0.98  # rotation axes closer than ~11 degrees are one axis
 
 
-def _angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angles (...,) in radians of rotation matrices (...,3,3)."""
-    return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
-
-
 def _axis(R: np.ndarray) -> np.ndarray:
     """Unit rotation axis (3,) of a rotation (3,3) that is not the identity."""
     w, v = np.linalg.eig(R)
@@ -51,6 +46,7 @@ def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERAN
     (BOP's models_info fields, in metres). Both empty for an object without symmetries.
     """
     from edge import icp, register, voting
+    from edge.geometry import rotation_angle_deg
 
     pts = np.asarray(surface_points, np.float64)
     c = pts.mean(0)
@@ -63,11 +59,10 @@ def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERAN
     limit = max(tolerance * diameter, floor)
     fits = (d.reshape(starts, -1).mean(1) <= limit) & b.moving
     fits &= np.linalg.norm(b.t, axis=1) <= limit  # about the centroid
-    min_angle = np.radians(min_angle_deg)
     kept: list[np.ndarray] = []
     for i in np.flatnonzero(fits):
         R = b.R[i]
-        if _angle(R) < min_angle or any(_angle(R @ K.T) < min_angle for K in kept):
+        if rotation_angle_deg(R) < min_angle_deg or any(rotation_angle_deg(R @ K.T) < min_angle_deg for K in kept):
             continue
         kept.append(R)
     axes: list[list] = []  # [axis, count]

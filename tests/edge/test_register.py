@@ -5,6 +5,8 @@ from tests.support import synthetic as synth
 from edge import candidates, geometry, icp, metrics, register
 from edge.bundle import load_bundle
 from edge.estimator import STAGES, Estimator, EstimatorConfig
+from edge.geometry import rotation_angle_deg
+from edge.horn import quaternion_to_matrix
 
 K = synth.K_DEFAULT
 # an L of two boxes: no rotation maps it onto itself, so exactly one pose fits a view of it
@@ -42,15 +44,8 @@ def test_rotations_are_proper_and_spread_over_so3():
     assert np.allclose(Rs @ Rs.transpose(0, 2, 1), np.eye(3), atol=1e-12)
     assert np.allclose(np.linalg.det(Rs), 1.0)
     # every rotation is near one of them: the angle to the nearest, over 2000 random rotations
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(2000, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    rand = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
-    tr = np.einsum("aij,bij->ab", rand, Rs)  # trace(A^T B)
-    nearest = np.degrees(np.arccos(np.clip((tr.max(1) - 1) / 2, -1, 1)))
+    rand = quaternion_to_matrix(np.random.default_rng(0).normal(size=(2000, 4)))
+    nearest = rotation_angle_deg(rand[:, None].transpose(0, 1, 3, 2) @ Rs[None]).min(1)
     assert nearest.max() < 60  # measured 55 degrees (median 31) for 64
     assert np.median(nearest) < 35
 
