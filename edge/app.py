@@ -55,7 +55,7 @@ def add_search_options(p: argparse.ArgumentParser) -> None:
                         "the zoom pass poses it (networks of any grid with a zoom pass)")
     p.add_argument("--register", choices=REGISTER_MODES, default=EstimatorConfig.register,
                    help="register the model on the posed pixels from rotations over SO(3) and keep it when the "
-                        "scene supports it more: auto = for poses below the ok threshold (edge.register)")
+                        "scene supports it more: auto = for poses that are not ok (edge.register)")
 
 
 def check_search_scale(value: float) -> None:
@@ -224,7 +224,8 @@ def run_main(argv: list[str]) -> int:
                           else st["estimator.min_confidence"], max_points=st["estimator.max_points"],
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
                           candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
-                          search_scale=st["estimator.search_scale"], register=st["estimator.register"])
+                          search_scale=st["estimator.search_scale"], register=st["estimator.register"],
+                          ok_min_coverage=st["estimator.ok_min_coverage"], ok_min_visible=st["estimator.ok_min_visible"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

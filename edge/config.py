@@ -76,7 +76,11 @@ SPEC: dict[str, Setting] = {
                                       "(networks of any grid with a zoom pass; 1 = the bundle's grid)"),
     "estimator.register": Setting("str", "auto", _one_of(*REGISTER_MODES),
                                   "register the model on the posed pixels over SO(3), kept when the scene "
-                                  "supports it more: auto (poses below the ok threshold), always, off"),
+                                  "supports it more: auto (poses that are not ok), always, off"),
+    "estimator.ok_min_coverage": Setting("float", 0.9, _range(0, 1),
+                                         "an ok pose explains at least this fraction of the surface it shows"),
+    "estimator.ok_min_visible": Setting("float", 0.4, _range(0, 1),
+                                        "an ok pose has at least this fraction of its camera-facing surface in view"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),
     "estimator.radial_fit": Setting("bool", True, None, "fit the rigid model to every vote sphere after Horn"),
     "estimator.max_points": Setting("int", 2000, _range(3, 1_000_000), "voters per keypoint"),

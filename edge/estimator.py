@@ -26,7 +26,7 @@ from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
 
 # "vote" includes masking and back-projection (a few % of it)
-STAGES = ("preprocess", "infer", "vote", "horn", "fit", "register", "icp")
+STAGES = ("preprocess", "infer", "vote", "horn", "fit", "refine", "register", "icp")
 OK, NOT_FOUND, LOW_CONFIDENCE, ERROR = "ok", "not_found", "low_confidence", "error"
 
 
@@ -45,8 +45,9 @@ class PoseResult:
     first from 0, or -1 for all segmented pixels together (the only choice with fewer
     than 2 blobs). coverage: fraction of the posed model's expected visible surface the
     posed pixels explain (the parts the scene hides not counted), visible: the fraction of its
-    surface facing the camera that the scene does not hide; both None unless candidates were
-    compared or a registration was tried.
+    surface facing the camera that the scene does not hide (edge.candidates), both of the
+    pose as reported. status ok: confidence, coverage and visible reach the bundle's threshold
+    and the config's ok_min_coverage and ok_min_visible (Estimator.distrust).
     instance: which pose of this object in this frame (0 the best supported; more with
     config max_instances > 1, one per blob the scene supports, see Estimator._instances).
     registered: the pose is the global registration of the posed pixels (edge.register),
@@ -96,11 +97,15 @@ class EstimatorConfig:
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
     icp: bool = False
     # the model registered on the posed pixels' depth from rotations all over SO(3) (edge.register),
-    # kept when the scene supports it more than the voted pose: "auto" for poses below the ok
-    # threshold, "always", or "off". A briefly trained network segments well long before its radii
+    # kept when the scene supports it more than the voted pose: "auto" for poses that are not ok
+    # (Estimator.distrust), "always", or "off". A briefly trained network segments well long before its radii
     # vote right (30-minute duck bundle: 0/24 voted, 24/24 registered on its unoccluded test scene)
     register: str = "auto"
     register_starts: int = 64
+    # each pose refined on its own segmented points (edge.register.refine, before the ok rule): the
+    # voted pose is a few mm off (demo bundle median 4.2 mm), which puts right poses near the 10%
+    # line on either side of it (4 of 4 wrong ok poses on sim_inputs/multi were 9.9-11.3 mm)
+    refine: bool = True
     # the rigid model fitted to every vote sphere after Horn (edge.radial_fit): measured on the
     # demo scenes it doubled ADD accuracy over Horn on the voted keypoints alone
     radial_fit: bool = True
@@ -137,6 +142,11 @@ class EstimatorConfig:
     # below this a pose is low_confidence; None: each bundle's own threshold (manifest
     # confidence.min_confidence, chosen on held-out frames), DEFAULT_MIN_CONFIDENCE without one
     min_confidence: float | None = None
+    # an ok pose also explains the surface it would show and shows enough of it: a small patch in
+    # view fits wrong poses as closely as the right one (agreement ~1), and those wrong poses are
+    # partial fits (coverage 0.37-0.69) or mostly hidden (visible 0.19-0.36) on the scenes measured
+    ok_min_coverage: float = 0.9
+    ok_min_visible: float = 0.4
     inlier_distance: float = 0.01  # metres, for the confidence
     sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005
@@ -379,17 +389,34 @@ class Estimator:
                 res.confidence = surface_agreement(h.points, obj.surface, R, t, cfg.inlier_distance, cfg.sensor)
             res.timings["icp"] = res.timings.get("icp", 0.0) + time.perf_counter() - t4
         res.R, res.t = R, t
-        if res.confidence < obj.min_confidence:
-            res.status = LOW_CONFIDENCE
-            res.reason = (f"{res.confidence:.0%} of scene points on the posed model "
-                          + ("(the bundle's ok threshold was not reached on held-out frames)"
-                             if math.isinf(obj.min_confidence) else f"(< {obj.min_confidence:.1%})"))
+        if res.icp_applied:
+            res.coverage, res.visible = candidates.coverage(h.points, obj.surface, R, t, h.grid_K, h.grid_depth,
+                                                            cfg.inlier_distance, cfg.sensor)
         else:
-            res.status = OK
+            self._cover(obj, h)
+            res.coverage, res.visible = h.coverage, h.visible
+        res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible)
+        res.status = LOW_CONFIDENCE if res.reason else OK
+
+    def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float) -> str:
+        """Why a pose with these figures is not ok ('' when it is): the one ok rule."""
+        cfg = self.config
+        if confidence < obj.min_confidence:
+            return (f"{confidence:.0%} of scene points on the posed model "
+                    + ("(the bundle's ok threshold was not reached on held-out frames)"
+                       if math.isinf(obj.min_confidence) else f"(< {obj.min_confidence:.1%})"))
+        if coverage < cfg.ok_min_coverage:
+            return (f"the posed pixels explain {coverage:.0%} of the surface the pose shows "
+                    f"(< {cfg.ok_min_coverage:.0%}): a partial fit")
+        if visible < cfg.ok_min_visible:
+            return (f"{visible:.0%} of the posed model's camera-facing surface is in view "
+                    f"(< {cfg.ok_min_visible:.0%}): too little seen to trust")
+        return ""
 
     def _register(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> "_Hypothesis":
-        """h, or the global registration of its pixels (edge.register) when the scene supports that
-        more (agreement x coverage); config register "auto": only for a pose below the ok threshold.
+        """h (refined on its points with config refine), or the global registration of its pixels
+        (edge.register) when the scene supports that more (agreement x coverage); config register
+        "auto": only for a pose that is not ok.
         done: this frame's results so far by id(h), so no hypothesis is registered twice."""
         if id(h) not in done:  # (h, its registration): the entry keeps h alive, so ids stay unique
             done[id(h)] = (h, self._registered(obj, h, tm))
@@ -397,14 +424,18 @@ class Estimator:
 
     def _registered(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
         cfg = self.config
-        if cfg.register == "off" or (cfg.register == "auto" and h.confidence >= obj.min_confidence):
+        if cfg.refine:
+            h = self._refined(obj, h, tm)
+        if cfg.register == "off":
+            return h
+        self._cover(obj, h)
+        if cfg.register == "auto" and not self.distrust(obj, h.confidence, h.coverage, h.visible):
             return h
         t0 = time.perf_counter()
         try:
             reg = register.register(h.points, obj.surface, obj.bundle.diameter, h.grid_K, h.grid_depth,
                                     cfg.inlier_distance, cfg.sensor, hint=(h.R, h.t),
                                     settings=register.RegisterSettings(starts=cfg.register_starts))
-            self._cover(obj, h)
             if reg is None or reg.support <= h.support:
                 return h
             return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible,
@@ -412,10 +443,18 @@ class Estimator:
         finally:
             tm["register"] += time.perf_counter() - t0
 
+    def _refined(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
+        """h refined on its points (edge.register.refine), kept unless fewer points agree with it."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        R, t = register.refine(h.points, obj.surface, obj.bundle.diameter, h.R[None], h.t[None])
+        a = surface_agreement(h.points, obj.surface, R[0], t[0], cfg.inlier_distance, cfg.sensor)
+        tm["refine"] += time.perf_counter() - t0
+        return h if a < h.confidence else replace(h, R=R[0], t=t[0], confidence=a, coverage=None, visible=None)
+
     def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
                    tm: dict, done: dict) -> list[PoseResult]:
-        """The further instances: the first pass's single-blob poses (registered when below the ok
-        threshold) the scene supports (agreement and coverage, config instance_min_*), best ranked
+        """The further instances: the first pass's single-blob poses (registered when not ok) the scene supports (agreement and coverage, config instance_min_*), best ranked
         first, each more than instance_separation x the diameter (model centres) from every pose
         kept before it.
         Their timings are in instance 0's (the stages ran once for all)."""

@@ -4,7 +4,9 @@ A controller acts on `ok` poses, so the threshold is chosen for their precision.
 On validation scenes rendered with seeds that neither the training frames
 (seed 0 and up) nor the trial's test scenes (export.trial.TEST_SEEDS) use, every
 pose the estimator returns has a confidence c_i and is right or wrong (ADD(-S) <
-10% of the diameter, edge.scoring). The threshold is
+10% of the diameter, edge.scoring). A pose that the rest of the ok rule refuses
+whatever the threshold (too little of its surface explained or in view,
+edge.estimator.Estimator.distrust) counts with c_i = 0. The threshold is
 
     tau* = max(floor, min { tau in {c_i} : #right(c >= tau) / #(c >= tau) >= precision })
 
@@ -91,13 +93,15 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
 def pose_outcomes(bundle, scenes: list[Path], register: str = "off") -> tuple[np.ndarray, np.ndarray]:
     """Confidence (N,) and right (N,) of every ground-truth instance on the scenes for one bundle
     object (edge.bundle.Bundle; edge.loop + edge.scoring, as replay scores; every pose counted,
-    whatever its status; confidence 0 and wrong where it got none), with EstimatorConfig.register."""
-    from edge.estimator import Estimator, EstimatorConfig
+    whatever its status; confidence 0 and wrong where it got none), with EstimatorConfig.register.
+    A pose the ok rule distrusts whatever the threshold (too little coverage or surface in view,
+    edge.estimator.Estimator.distrust) counts with confidence 0: no threshold makes it ok."""
+    from edge.estimator import OK, Estimator, EstimatorConfig
     from edge.replay import replay
 
     est = Estimator([bundle], EstimatorConfig(min_confidence=0.0, register=register))
     ts = replay(scenes, est, []).targets
-    return (np.array([t.confidence or 0.0 for t in ts], np.float64),
+    return (np.array([(t.confidence or 0.0) if t.status == OK else 0.0 for t in ts], np.float64),
             np.array([t.correct and t.confidence is not None for t in ts], bool))
 
 

@@ -165,7 +165,7 @@ def main(argv: list[str]) -> int:
     from edge.register import MODES
 
     p.add_argument("--register", choices=MODES, default="auto",
-                   help="registration of poses below the ok threshold (edge.register; EstimatorConfig.register)")
+                   help="registration of poses that are not ok (edge.register; EstimatorConfig.register)")
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
@@ -174,7 +174,7 @@ def main(argv: list[str]) -> int:
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "
-              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']} [{','.join(r['precision'])}{'' if r['radial_fit'] else ', no radial fit'}]")
+              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']}, {r['ok_wrong']} ok wrong [{','.join(r['precision'])}{'' if r['radial_fit'] else ', no radial fit'}]")
         for obj, bands in r["by_visibility"].items():
             print(f"  obj {obj}: " + ", ".join(f"{k} {v['right']}/{v['n']}" for k, v in bands.items())
                   + f"; false positives {r['false_positives']}")

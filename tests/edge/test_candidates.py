@@ -47,7 +47,8 @@ def _same(a, b):
     assert a.status == b.status and a.n_points == b.n_points and a.zoom == b.zoom
     for f in ("R", "t", "keypoints", "vote_scores"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
-    assert a.confidence == b.confidence and a.candidate == b.candidate == -1 and b.coverage is None
+    assert a.confidence == b.confidence and a.candidate == b.candidate == -1
+    assert (a.coverage, a.visible) == (b.coverage, b.visible)
 
 
 def test_a_false_blob_with_other_radii_misleads_all_pixels_but_not_the_candidates(tmp_path):

@@ -44,7 +44,7 @@ def test_recovers_the_known_pose(estimator, shared, scene):
 def test_per_keypoint_networks_and_icp(tmp_path, scene):
     b = load_bundle(synth.make_bundle(tmp_path / "pk", shared=False))
     # without the radial fit, so that ICP has something left to improve on these exact maps
-    est = Estimator([b], EstimatorConfig(threads=1, icp=True, radial_fit=False))
+    est = Estimator([b], EstimatorConfig(threads=1, icp=True, radial_fit=False, refine=False))
     (r,) = est.estimate(*scene, synth.K_DEFAULT)
     assert r.status == OK and r.icp_applied
     assert _add(r, b) < 0.01 * b.diameter
@@ -110,21 +110,24 @@ def test_no_depth_on_the_object_is_not_found(estimator, scene):
     assert r.status == NOT_FOUND and "segmented pixels" in r.reason
 
 
-def test_depth_that_disagrees_with_the_nets_is_low_confidence(estimator, shared, scene):
+def test_depth_that_disagrees_with_the_nets_is_low_confidence(shared, scene):
     rgb, _ = scene
     moved = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT + np.array([0.0, 0.0, 0.15]))
     _, depth, _ = synth.render([moved])
     d = depth.astype(np.float32) / 1000
-    (r,) = Estimator([shared], EstimatorConfig(threads=1, register="off")).estimate(rgb, d, synth.K_DEFAULT)
+    (r,) = Estimator([shared], EstimatorConfig(threads=1, register="off", refine=False)).estimate(rgb, d, synth.K_DEFAULT)
     assert r.status == LOW_CONFIDENCE, (r.status, r.reason)
+    (rr,) = Estimator([shared], EstimatorConfig(threads=1, register="off")).estimate(rgb, d, synth.K_DEFAULT)
+    # refined on the blob's own points (the default), the pose moves onto the box the depth shows
+    assert rr.status == OK and metrics.adi(rr.R, rr.t, moved.R, moved.t, shared.model_points) < 0.02 * shared.diameter
     # the mask now covers the moved box and the background behind its old place: two blobs
     # (edge.candidates); the box's own blob agrees best, measured 0.75, all pixels together < 0.3
     assert r.confidence < 0.9 and r.has_pose and r.candidate == 0
-    (whole,) = Estimator([shared], EstimatorConfig(threads=1, candidates=0, register="off")).estimate(
+    (whole,) = Estimator([shared], EstimatorConfig(threads=1, candidates=0, register="off", refine=False)).estimate(
         rgb, d, synth.K_DEFAULT)
     assert whole.status == LOW_CONFIDENCE and whole.confidence < 0.3 and whole.has_pose
-    # by default the model is registered on that blob's depth: the box where the depth shows it
-    (reg,) = estimator.estimate(rgb, d, synth.K_DEFAULT)
+    # without the refinement, the model is registered on that blob's depth: the box where the depth shows it
+    (reg,) = Estimator([shared], EstimatorConfig(threads=1, refine=False)).estimate(rgb, d, synth.K_DEFAULT)
     assert reg.registered and reg.candidate == 0 and reg.confidence > r.confidence
     assert metrics.adi(reg.R, reg.t, moved.R, moved.t, shared.model_points) < 0.02 * shared.diameter
 
@@ -134,12 +137,16 @@ def test_icp_corrects_a_biased_network(tmp_path, scene):
     R_b = synth.rotation(0.03, -0.02, 0.02) @ BOX.R
     t_b = BOX.t + np.array([0.004, -0.003, 0.003])
     b = load_bundle(synth.make_bundle(tmp_path / "biased", kp_pose=(R_b, t_b)))
-    (plain,) = Estimator([b], EstimatorConfig(threads=1)).estimate(*scene, synth.K_DEFAULT)
-    (refined,) = Estimator([b], EstimatorConfig(threads=1, icp=True)).estimate(*scene, synth.K_DEFAULT)
+    (plain,) = Estimator([b], EstimatorConfig(threads=1, refine=False)).estimate(*scene, synth.K_DEFAULT)
+    (refined,) = Estimator([b], EstimatorConfig(threads=1, icp=True, refine=False)).estimate(*scene, synth.K_DEFAULT)
     assert plain.status == OK and refined.status == OK and refined.icp_applied
     e_plain, e_ref = _add(plain, b), _add(refined, b)
     assert e_plain > 0.004
     assert e_ref < 0.3 * e_plain and e_ref < 0.002, (e_plain, e_ref)
+    # the default refinement on the segmented points alone does it too, before the ok rule
+    (default,) = Estimator([b], EstimatorConfig(threads=1)).estimate(*scene, synth.K_DEFAULT)
+    assert default.status == OK and not default.icp_applied and default.timings["refine"] > 0
+    assert _add(default, b) < 0.3 * e_plain and _add(default, b) < 0.002
 
 
 def test_an_rgbn_bundle_is_fed_the_depth_normals(tmp_path, scene, shared):

@@ -118,6 +118,7 @@ def test_live_loop_streams_poses_to_the_controller(bundle):
 
     rgb, depth, _ = synth.render([BOX])
     est = Estimator([bundle], EstimatorConfig(threads=1))
+    est.warm_up()  # as run does before the camera starts: else a loaded machine compiles while frames drop
     src = oak.OakSource.host_only(synth.K_DEFAULT, no_frame_timeout_s=1.0)
     stop = threading.Event()
 

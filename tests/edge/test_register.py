@@ -94,7 +94,7 @@ def test_the_estimator_registers_when_the_votes_miss(tmp_path):
     rgb, depth, _ = synth.render([box])
     d = depth.astype(np.float32) / 1000
     b = load_bundle(synth.make_bundle(tmp_path / "b", [box], kp_pose=(box.R, box.t + np.array([0.03, 0.0, 0.0]))))
-    off = Estimator([b], EstimatorConfig(threads=1, register="off")).estimate(rgb, d, K)[0]
+    off = Estimator([b], EstimatorConfig(threads=1, register="off", refine=False)).estimate(rgb, d, K)[0]
     est = Estimator([b], EstimatorConfig(threads=1))
     est.warm_up()
     on = est.estimate(rgb, d, K)[0]

@@ -105,7 +105,7 @@ def keypoints_of(extent: np.ndarray = EXTENT) -> np.ndarray:
 
 def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarray,
                resize=(160, 120), size=(FRAME_W, FRAME_H), radius_scale: float = 0.1, kp_pose=None,
-               decoys: dict | None = None):
+               decoys: dict | None = None, seg_keep=None):
     """seg (h,w) in {0,1} and radius (3,h,w) in radius units on the output grid.
 
     kp_pose: (R, t) placing the keypoints (default: the box's own pose); another
@@ -113,6 +113,7 @@ def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarra
     decoys: {box index: (R, t) or None}, more boxes the seg map also covers (a network's
     false blobs); their radii are the distances to the keypoints placed at (R, t), or
     garbage (uniform 0..0.3 m, fixed seed) for None.
+    seg_keep: (h,w) bool on the output grid, the seg map outside it is 0 (a network missing part of the object).
     """
     (w, h), (W, H) = resize, size
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -133,6 +134,8 @@ def baked_maps(boxes: list[Box], which: int, K: np.ndarray, keypoints: np.ndarra
         else:
             kp_d = keypoints @ np.asarray(pose[0]).T + np.asarray(pose[1])
             radius[:, on] = np.stack([np.linalg.norm(pts[on] - kp, axis=-1) for kp in kp_d]) / radius_scale
+    if seg_keep is not None:
+        seg[~seg_keep] = 0.0
     return seg, radius.astype(np.float32)
 
 
@@ -215,15 +218,15 @@ def _net_entry(f: Path, keypoints: list[int]) -> dict:
 
 def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
                 shared: bool = True, obj_id: int | None = None, name: str = "box", kp_pose=None,
-                decoys: dict | None = None) -> Path:
-    """Write a verified tiny bundle for boxes[which] into out; returns out (decoys: see baked_maps)."""
+                decoys: dict | None = None, seg_keep=None) -> Path:
+    """Write a verified tiny bundle for boxes[which] into out; returns out (decoys, seg_keep: see baked_maps)."""
     boxes = boxes or [Box(EXTENT, R_DEFAULT, T_DEFAULT)]
     bx = boxes[which]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pts = box_points(bx.extent)
     kps = keypoints_of(bx.extent)
-    seg, radius = baked_maps(boxes, which, K, kps, kp_pose=kp_pose, decoys=decoys)
+    seg, radius = baked_maps(boxes, which, K, kps, kp_pose=kp_pose, decoys=decoys, seg_keep=seg_keep)
     nets = []
     groups = [[0, 1, 2]] if shared else [[0], [1], [2]]
     for i, g in enumerate(groups):

@@ -1,0 +1,85 @@
+"""The ok rule (Estimator.distrust): enough scene points on the posed model, and the pose explains
+the surface it would show and shows enough of it. A patch of the object fits wrong poses as well as
+the right one, so agreement alone trusted wrong poses on occluded scenes."""
+import numpy as np
+import pytest
+
+from edge import metrics
+from edge.bundle import load_bundle
+from edge.estimator import Estimator, EstimatorConfig
+from tests.support import synthetic as synth
+
+K = synth.K_DEFAULT
+BOX = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
+
+
+def _frame(boxes):
+    rgb, depth, _ = synth.render(boxes)
+    return rgb, depth.astype(np.float32) / 1000
+
+
+def _board(dx: float) -> synth.Box:
+    """A thin board in front of BOX, hiding more of it the larger dx (0: about 56% hidden)."""
+    return synth.Box(np.array([0.2, 0.2, 0.01]), np.eye(3), np.array([-0.08 + dx, -0.01, 0.42]))
+
+
+def test_a_mostly_hidden_pose_is_not_ok_even_when_right(tmp_path):
+    boxes = [BOX, _board(0.01)]  # about 29% of the box in view
+    b = load_bundle(synth.make_bundle(tmp_path / "b", boxes, which=0))
+    rgb, d = _frame(boxes)
+    r = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9)).estimate(rgb, d, K)[0]
+    assert metrics.adi(r.R, r.t, BOX.R, BOX.t, b.model_points) < 0.05 * b.diameter  # right, though the patch in view lets the refinement slide
+    assert r.status == "low_confidence" and "camera-facing surface is in view" in r.reason
+    assert r.visible < 0.4 and r.coverage > 0.9
+    lenient = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9, ok_min_visible=0.2)).estimate(rgb, d, K)[0]
+    assert lenient.status == "ok" and lenient.reason == ""
+    # less hidden: ok
+    boxes = [BOX, _board(0.0)]
+    b = load_bundle(synth.make_bundle(tmp_path / "c", boxes, which=0))
+    r = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9)).estimate(*_frame(boxes), K)[0]
+    assert r.status == "ok" and r.visible > 0.4
+
+
+def test_a_pose_that_explains_part_of_its_surface_is_not_ok(tmp_path):
+    # the network segments the left half of the box only: every segmented point lies on the posed
+    # model (agreement ~1), but half the surface the pose shows has no segmented point near it
+    seg, _ = synth.baked_maps([BOX], 0, K, synth.keypoints_of())
+    cut = int(np.median(np.nonzero(seg > 0.5)[1]))
+    keep = np.zeros(seg.shape, bool)
+    keep[:, :cut] = True
+    b = load_bundle(synth.make_bundle(tmp_path / "b", [BOX], seg_keep=keep))
+    rgb, d = _frame([BOX])
+    for mode in ("off", "auto"):  # the registration of the half finds no pose the rule trusts either
+        r = Estimator([b], EstimatorConfig(threads=1, register=mode)).estimate(rgb, d, K)[0]
+        assert r.confidence > 0.99 and r.coverage < 0.9, mode
+        assert r.status == "low_confidence" and "a partial fit" in r.reason, mode
+        assert r.registered == (mode == "auto")
+    off = Estimator([b], EstimatorConfig(threads=1, register="off", ok_min_coverage=0.5)).estimate(rgb, d, K)[0]
+    assert off.status == "ok" and metrics.adi(off.R, off.t, BOX.R, BOX.t, b.model_points) < 0.02 * b.diameter
+    # the whole box segmented: ok, and nothing registered
+    whole = load_bundle(synth.make_bundle(tmp_path / "w", [BOX]))
+    r = Estimator([whole], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    assert r.status == "ok" and not r.registered and r.coverage > 0.95 and r.visible > 0.9
+
+
+def test_the_rule_names_the_first_figure_that_fails(tmp_path):
+    b = load_bundle(synth.make_bundle(tmp_path / "b", [BOX]))
+    est = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.95))
+    obj = est.objects[0]
+    assert est.distrust(obj, 0.96, 0.95, 0.5) == ""
+    assert "(< 95.0%)" in est.distrust(obj, 0.94, 0.1, 0.1)
+    assert "explain 85%" in est.distrust(obj, 0.96, 0.85, 0.1) and "(< 90%)" in est.distrust(obj, 0.96, 0.85, 0.1)
+    assert "30% of the posed model's camera-facing surface" in est.distrust(obj, 0.96, 0.95, 0.3)
+    obj.min_confidence = float("inf")  # the bundle's threshold was not reached: nothing is ok
+    assert "not reached" in est.distrust(obj, 1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("key", ["ok_min_coverage", "ok_min_visible"])
+def test_the_floors_are_config_keys(tmp_path, key):
+    from edge import config as C
+
+    assert C.SPEC[f"estimator.{key}"].default == getattr(EstimatorConfig(), key)
+    f = tmp_path / "cell.toml"
+    f.write_text(f"[estimator]\n{key} = 1.5\n")
+    with pytest.raises(C.ConfigError, match=f"estimator.{key}"):
+        C.resolve(f, {})
