@@ -48,7 +48,7 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_search_options(p: argparse.ArgumentParser) -> None:
-    """The options that choose how a pose is searched for: --search-scale and --register."""
+    """The options that choose how a pose is searched for: --search-scale, --register and --no-refine."""
     lo, hi = SEARCH_SCALES
     p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,
                    help=f"first pass on this fraction ({lo:g}-{hi:g}) of the bundle's grid, to find the object; "
@@ -56,6 +56,8 @@ def add_search_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--register", choices=REGISTER_MODES, default=EstimatorConfig.register,
                    help="register the model on the posed pixels from rotations over SO(3) and keep it when the "
                         "scene supports it more: auto = for poses that are not ok (edge.register)")
+    p.add_argument("--no-refine", dest="refine", action="store_false",
+                   help="skip refining each pose on its own segmented points (edge.register.refine)")
 
 
 def check_search_scale(value: float) -> None:
@@ -72,7 +74,7 @@ def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
     check_search_scale(a.search_scale)
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
                            max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances,
-                           search_scale=a.search_scale, register=a.register, **extra)
+                           search_scale=a.search_scale, register=a.register, refine=a.refine, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -225,7 +227,7 @@ def run_main(argv: list[str]) -> int:
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
                           candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
                           search_scale=st["estimator.search_scale"], register=st["estimator.register"],
-                          ok_min_coverage=st["estimator.ok_min_coverage"], ok_min_visible=st["estimator.ok_min_visible"])
+                          refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"], ok_min_visible=st["estimator.ok_min_visible"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

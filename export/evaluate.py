@@ -21,7 +21,7 @@ from edge.loop import Sink
 
 def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = False, threads: int = 2,
                    limit: int = 0, radial_fit: bool = True, oracle: bool = False, max_points: int = 2000,
-                   max_instances: int = 1, register: str = "auto") -> dict:
+                   max_instances: int = 1, register: str = "auto", refine: bool = True) -> dict:
     """Figures of one bundle on one scene folder, through edge.loop and edge.scoring (as replay
     scores). oracle: also the exact-radius figures of OracleRadius (key "oracle")."""
     from edge.bundle import load_objects
@@ -33,7 +33,8 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
     if oracle and len(objs) > 1:
         raise ValueError(f"{bundle_dir}: the exact-radius oracle scores single-object bundles only")
     est = Estimator(objs, EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit,
-                                          max_instances=max_instances, register=register))
+                                          max_instances=max_instances, register=register,
+                                          refine=refine))
     sinks = [OracleRadius(b, est, max_points)] if oracle else []
     summary = replay([Path(scene_dir)], est, sinks, limit=limit)
     ts = summary.targets
@@ -166,11 +167,14 @@ def main(argv: list[str]) -> int:
 
     p.add_argument("--register", choices=MODES, default="auto",
                    help="registration of poses that are not ok (edge.register; EstimatorConfig.register)")
+    p.add_argument("--no-refine", dest="refine", action="store_false",
+                   help="skip refining each pose on its own points (edge.register.refine)")
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
     out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit, a.oracle_radius,
-                          max_instances=a.max_instances, register=a.register) for s in a.scenes]
+                          max_instances=a.max_instances, register=a.register, refine=a.refine)
+           for s in a.scenes]
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "

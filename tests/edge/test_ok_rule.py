@@ -74,7 +74,7 @@ def test_the_rule_names_the_first_figure_that_fails(tmp_path):
     assert "not reached" in est.distrust(obj, 1.0, 1.0, 1.0)
 
 
-@pytest.mark.parametrize("key", ["ok_min_coverage", "ok_min_visible"])
+@pytest.mark.parametrize("key", ["ok_min_coverage", "ok_min_visible", "refine"])
 def test_the_floors_are_config_keys(tmp_path, key):
     from edge import config as C
 
@@ -83,3 +83,14 @@ def test_the_floors_are_config_keys(tmp_path, key):
     f.write_text(f"[estimator]\n{key} = 1.5\n")
     with pytest.raises(C.ConfigError, match=f"estimator.{key}"):
         C.resolve(f, {})
+
+
+def test_no_refine_on_the_command_line():
+    import argparse
+
+    from edge.app import add_estimator_options, estimator_config
+
+    p = argparse.ArgumentParser()
+    add_estimator_options(p)
+    assert estimator_config(p.parse_args([])).refine
+    assert not estimator_config(p.parse_args(["--no-refine"])).refine
