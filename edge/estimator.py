@@ -426,9 +426,9 @@ class Estimator:
         cfg = self.config
         if cfg.refine:
             h = self._refined(obj, h, tm)
+        self._cover(obj, h)
         if cfg.register == "off":
             return h
-        self._cover(obj, h)
         if cfg.register == "auto" and not self.distrust(obj, h.confidence, h.coverage, h.visible):
             return h
         t0 = time.perf_counter()

@@ -35,12 +35,13 @@ def _gt(box, inst):
     return GroundTruth(obj_id=1, R=box.R, t=box.t, visib_fract=1.0)
 
 
-def test_two_copies_give_two_instances_each_posed_on_its_own(tmp_path):
+@pytest.mark.parametrize("register", ["auto", "off"])
+def test_two_copies_give_two_instances_each_posed_on_its_own(tmp_path, register):
     boxes = [BOX, COPY]
     b = load_bundle(synth.make_bundle(tmp_path / "b", boxes, decoys={1: (COPY.R, COPY.t)}))
-    (one,) = _estimate(b, boxes)  # the default: the best-supported pose only
+    (one,) = _estimate(b, boxes, register=register)  # the default: the best-supported pose only
     assert one.instance == 0
-    rs = _estimate(b, boxes, max_instances=4)
+    rs = _estimate(b, boxes, max_instances=4, register=register)
     assert [r.instance for r in rs] == [0, 1] and all(r.status == OK and r.obj_id == 1 for r in rs)
     errs = np.array([[_add(r, b, box) for box in boxes] for r in rs])
     assert sorted(errs.argmin(1).tolist()) == [0, 1]  # one pose per copy
