@@ -102,9 +102,8 @@ class EstimatorConfig:
     # vote right (30-minute duck bundle: 0/24 voted, 24/24 registered on its unoccluded test scene)
     register: str = "auto"
     register_starts: int = 64
-    # each pose refined on its own segmented points (edge.register.refine, before the ok rule): the
-    # voted pose is a few mm off (demo bundle median 4.2 mm), which puts right poses near the 10%
-    # line on either side of it (4 of 4 wrong ok poses on sim_inputs/multi were 9.9-11.3 mm)
+    # each pose refined on its own segmented points (edge.register.refine) before the ok rule: a
+    # voted pose a few mm off sits on either side of the 10% line, so ok would be a coin toss there
     refine: bool = True
     # the rigid model fitted to every vote sphere after Horn (edge.radial_fit): measured on the
     # demo scenes it doubled ADD accuracy over Horn on the voted keypoints alone
@@ -143,8 +142,7 @@ class EstimatorConfig:
     # confidence.min_confidence, chosen on held-out frames), DEFAULT_MIN_CONFIDENCE without one
     min_confidence: float | None = None
     # an ok pose also explains the surface it would show and shows enough of it: a small patch in
-    # view fits wrong poses as closely as the right one (agreement ~1), and those wrong poses are
-    # partial fits (coverage 0.37-0.69) or mostly hidden (visible 0.19-0.36) on the scenes measured
+    # view fits wrong poses as closely as the right one (agreement ~1)
     ok_min_coverage: float = 0.9
     ok_min_visible: float = 0.4
     inlier_distance: float = 0.01  # metres, for the confidence
@@ -454,7 +452,8 @@ class Estimator:
 
     def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
                    tm: dict, done: dict) -> list[PoseResult]:
-        """The further instances: the first pass's single-blob poses (registered when not ok) the scene supports (agreement and coverage, config instance_min_*), best ranked
+        """The further instances: the first pass's single-blob poses (refined, and registered when
+        not ok) the scene supports (agreement and coverage, config instance_min_*), best ranked
         first, each more than instance_separation x the diameter (model centres) from every pose
         kept before it.
         Their timings are in instance 0's (the stages ran once for all)."""

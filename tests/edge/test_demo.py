@@ -17,9 +17,9 @@ DECODER = ROOT / "firmware_bridge" / "c" / "pose_decoder"
 # the ok threshold (edge.register; 95.8% voted alone).
 ACCURACY_FLOOR = 0.9
 # The occluded scene (000002): the target was 60%, now 70% (the one-command issue); the INT8
-# bundle measures 91.7% (22 of 24; 58.3% voted alone). INT8 kernels differ between CPUs and
-# single frames sit near the 9.65 mm threshold, so the guard leaves four frames of margin.
-OCCLUDED_FLOOR = 0.75
+# bundle measures 95.8% (23 of 24; 58.3% voted alone, without refinement and registration).
+# INT8 kernels differ between CPUs, so the guard leaves four frames of margin.
+OCCLUDED_FLOOR = 0.79
 
 
 def _run(args, timeout=300):
