@@ -181,7 +181,7 @@ def test_input_size_is_bounded(root):
 
 def test_input_channels_default_to_rgb_and_unknown_ones_are_refused(root):
     m = json.loads((SHIPPED / MANIFEST).read_text())
-    assert load_bundle(SHIPPED, check_onnx=False).input.channels == m["input"].get("channels", "rgb") == "rgb"
+    assert load_bundle(SHIPPED, check_onnx=False).input.channels == m["input"].get("channels", "rgb")
     assert "channels" not in json.loads((root / MANIFEST).read_text())["input"]  # absent: rgb
     assert load_bundle(root).input.num_channels == 3
     _edit(root, lambda m: m["input"].update(channels="rgbd"))

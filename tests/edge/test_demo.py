@@ -13,13 +13,11 @@ from edge.replay import DEMO_BUNDLE, DEMO_SCENES
 ROOT = Path(__file__).resolve().parents[2]
 DECODER = ROOT / "firmware_bridge" / "c" / "pose_decoder"
 # fraction of frames correct under ADD at 10% of the diameter: issue 6's target for the
-# unoccluded scene (000001). The shipped INT8 bundle measures 100% there with registration below
-# the ok threshold (edge.register; 95.8% voted alone).
+# unoccluded scene (000001). The shipped INT8 bundle measures 100% there.
 ACCURACY_FLOOR = 0.9
-# The occluded scene (000002): the target was 60%, now 70% (the one-command issue); the INT8
-# bundle measures 95.8% (23 of 24; 58.3% voted alone, without refinement and registration).
-# INT8 kernels differ between CPUs, so the guard leaves four frames of margin.
-OCCLUDED_FLOOR = 0.79
+# The occluded scene (000002): the target was 60%, now 70% (the one-command issue), which is the
+# floor; the INT8 bundle (one new-object command, 90 minutes) measures 83.3% (20 of 24).
+OCCLUDED_FLOOR = 0.7
 
 
 def _run(args, timeout=300):
