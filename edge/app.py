@@ -227,7 +227,8 @@ def run_main(argv: list[str]) -> int:
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
                           candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
                           search_scale=st["estimator.search_scale"], register=st["estimator.register"],
-                          refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"], ok_min_visible=st["estimator.ok_min_visible"])
+                          refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"],
+                          ok_min_visible=st["estimator.ok_min_visible"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

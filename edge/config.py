@@ -77,7 +77,8 @@ SPEC: dict[str, Setting] = {
     "estimator.register": Setting("str", "auto", _one_of(*REGISTER_MODES),
                                   "register the model on the posed pixels over SO(3), kept when the scene "
                                   "supports it more: auto (poses that are not ok), always, off"),
-    "estimator.refine": Setting("bool", True, None, "refine each pose on its own segmented points before the ok rule"),
+    "estimator.refine": Setting("bool", True, None,
+                                "refine each pose on its own segmented points before the ok rule"),
     "estimator.ok_min_coverage": Setting("float", 0.9, _range(0, 1),
                                          "an ok pose explains at least this fraction of the surface it shows"),
     "estimator.ok_min_visible": Setting("float", 0.4, _range(0, 1),

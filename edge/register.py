@@ -120,8 +120,7 @@ def refine(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np
            settings: RegisterSettings = RegisterSettings()) -> tuple[np.ndarray, np.ndarray]:
     """The fine step alone: poses R (H,3,3), t (H,3) refined on a blob's points (N,3) by
     point-to-plane ICP (settings.fine_points of them, settings.fine_iterations steps, pair
-    threshold from a tenth of the diameter); returns (R (H,3,3), t (H,3)). A voted pose a few
-    millimetres off comes within about one (demo bundle: median ADD 4.2 -> 1.0 mm)."""
+    threshold from a tenth of the diameter); returns (R (H,3,3), t (H,3))."""
     pts = np.asarray(points, np.float64)
     fine = pts[voting.subsample(len(pts), settings.fine_points)]
     f = icp.refine_many(fine, surface, np.asarray(R, np.float64), np.asarray(t, np.float64),

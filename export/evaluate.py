@@ -178,7 +178,8 @@ def main(argv: list[str]) -> int:
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
               f"median ADD {r['add_median_mm']:.1f} mm, keypoint error {r['keypoint_error_mean_mm']} mm, "
-              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']}, {r['ok_wrong']} ok wrong [{','.join(r['precision'])}{'' if r['radial_fit'] else ', no radial fit'}]")
+              f"{r['ms_per_frame']:.0f} ms/frame, {r['statuses']}, {r['ok_wrong']} ok wrong "
+              f"[{','.join(r['precision'])}{'' if r['radial_fit'] else ', no radial fit'}]")
         for obj, bands in r["by_visibility"].items():
             print(f"  obj {obj}: " + ", ".join(f"{k} {v['right']}/{v['n']}" for k, v in bands.items())
                   + f"; false positives {r['false_positives']}")
