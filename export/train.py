@@ -466,8 +466,9 @@ def network_plan(layout: str) -> list[tuple[str, list[int]]]:
     raise ValueError(f"layout must be per_keypoint or shared, got {layout!r}")
 
 
-# What `new-object` trains by default: the recipe of the demo bundle (shared backbone, Adam at 1e-3,
-# crops sized to the object), measured in sim_inputs/duck/bundle/README.md; `train` keeps the paper's.
+# What `new-object` trains by default: the recipe of the first, hand-trained demo bundle (shared
+# backbone, Adam at 1e-3, crops sized to the object), measured in docs/training.md; the shipped demo
+# bundle is new-object's own output. `train` keeps the paper's.
 # rgbn input: measured on the duck with the same 30-minute command, held-out radius L1 0.068 dm and
 # ADD 37.5% / 4.2% (unoccluded / occluded) against 0.112 dm and 0% / 0% for rgb (docs/training.md).
 NEW_OBJECT_DEFAULTS = {"layout": "shared", "lr": 1e-3, "minutes": 30.0, "input": "rgbn"}
