@@ -11,7 +11,7 @@ edge.estimator.Estimator.distrust) counts with c_i = 0. The threshold is
     tau* = max(floor, min { tau in {c_i} : #right(c >= tau) / #(c >= tau) >= precision })
 
 (precision 0.99: with fewer than 100 poses above tau, none of them may be wrong).
-The estimator registers a pose below the threshold (EstimatorConfig.register "auto",
+The estimator registers a pose that is not ok (EstimatorConfig.register "auto",
 edge.register), so what a frame returns depends on tau: its voted pose (c_i, right_i)
 when c_i >= tau, else the pose it returns with registration always on (c'_i, right'_i).
 Both are measured once, and every tau is scored on the poses it would give.
