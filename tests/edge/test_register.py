@@ -137,3 +137,13 @@ def test_an_instance_whose_radii_miss_is_registered(tmp_path):
     assert len(on) == 2 and on[1].registered and on[1].instance == 1
     assert metrics.adi(on[1].R, on[1].t, COPY.R, COPY.t, b.model_points) < 0.02 * b.diameter
     assert metrics.adi(on[0].R, on[0].t, BOX.R, BOX.t, b.model_points) < 0.02 * b.diameter
+
+
+def test_refine_brings_a_pose_a_few_millimetres_off_home(surface):
+    pts, _ = _view()
+    R0 = synth.rotation(0.03, -0.02, 0.02) @ R_TRUE  # about 2 degrees and 6 mm off
+    t0 = T_TRUE + np.array([0.004, -0.003, 0.003])
+    R, t = register.refine(pts, surface, _diameter(_model()), np.stack([R0, R_TRUE]), np.stack([t0, T_TRUE]))
+    assert R.shape == (2, 3, 3) and t.shape == (2, 3)
+    for k in range(2):  # the far pose comes home, the right one stays
+        assert rotation_angle_deg(R[k] @ R_TRUE.T) < 0.5 and np.linalg.norm(t[k] - T_TRUE) < 0.001
