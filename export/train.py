@@ -36,6 +36,9 @@ class TrainConfig:
     batch: int = 0  # 0: auto, crop_pixels / crop^2 crops per step
     crop: int = 0  # 0: auto, from the object's size in the cached frames (see auto_crop)
     crop_pixels: int = 8 * 128 * 128  # pixels per step when batch is auto
+    # the auto crop's largest side: a crop of part of a large object still teaches its pixels'
+    # mask and radii, at 2.8x the crops per step of a 160 px one (0: no cap)
+    max_crop: int = 96
     lr: float = 1e-4  # the paper's Adam learning rate
     lr_decay_epochs: list = field(default_factory=list)  # step decay x gamma at these epochs
     gamma: float = 0.1
@@ -110,6 +113,8 @@ def resolve_sizes(cfg: TrainConfig, mask: np.ndarray) -> TrainConfig:
     from dataclasses import replace
 
     crop = cfg.crop or auto_crop(mask)
+    if not cfg.crop and cfg.max_crop:
+        crop = min(crop, cfg.max_crop)
     batch = cfg.batch or max(2, int(round(cfg.crop_pixels / crop ** 2)))
     return replace(cfg, crop=crop, batch=batch)
 

@@ -33,3 +33,11 @@ def test_resolve_sizes_keeps_pixels_per_step_and_explicit_values():
     assert cfg.crop == 64 and cfg.batch == 32  # 8 x 128^2 pixels per step
     fixed = resolve_sizes(TrainConfig(crop=96, batch=5), m)
     assert (fixed.crop, fixed.batch) == (96, 5)
+
+
+def test_the_auto_crop_of_a_large_object_is_capped():
+    m = _masks([100] * 10)  # auto_crop: 160 px
+    cfg = resolve_sizes(TrainConfig(), m)
+    assert cfg.crop == TrainConfig.max_crop == 96 and cfg.batch == round(8 * 128 ** 2 / 96 ** 2)
+    assert resolve_sizes(TrainConfig(max_crop=0), m).crop == 160
+    assert resolve_sizes(TrainConfig(crop=160), m).crop == 160  # an explicit crop is not capped
