@@ -21,7 +21,8 @@ from edge.loop import Sink
 
 def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = False, threads: int = 2,
                    limit: int = 0, radial_fit: bool = True, oracle: bool = False, max_points: int = 2000,
-                   max_instances: int = 1, register: str = "auto", refine: bool = True) -> dict:
+                   max_instances: int = 1, register: str = "auto", refine: bool = True,
+                   search_scale: float = 1.0) -> dict:
     """Figures of one bundle on one scene folder, through edge.loop and edge.scoring (as replay
     scores). oracle: also the exact-radius figures of OracleRadius (key "oracle")."""
     from edge.bundle import load_objects
@@ -34,7 +35,7 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
         raise ValueError(f"{bundle_dir}: the exact-radius oracle scores single-object bundles only")
     est = Estimator(objs, EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit,
                                           max_instances=max_instances, register=register,
-                                          refine=refine))
+                                          refine=refine, search_scale=search_scale))
     sinks = [OracleRadius(b, est, max_points)] if oracle else []
     summary = replay([Path(scene_dir)], est, sinks, limit=limit)
     ts = summary.targets
@@ -163,17 +164,15 @@ def main(argv: list[str]) -> int:
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
     p.add_argument("--max-instances", type=int, default=1, help="poses per object and frame (edge.estimator)")
-    from edge.register import MODES
+    from edge.app import add_search_options
 
-    p.add_argument("--register", choices=MODES, default="auto",
-                   help="registration of poses that are not ok (edge.register; EstimatorConfig.register)")
-    p.add_argument("--no-refine", dest="refine", action="store_false",
-                   help="skip refining each pose on its own points (edge.register.refine)")
+    add_search_options(p)  # --search-scale, --register, --no-refine: as run, replay and bench take them
     p.add_argument("--oracle-radius", action="store_true",
                    help="also: accuracy with exact radii on the predicted mask (which stage fails)")
     a = p.parse_args(argv)
     out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit, a.oracle_radius,
-                          max_instances=a.max_instances, register=a.register, refine=a.refine)
+                          max_instances=a.max_instances, register=a.register, refine=a.refine,
+                          search_scale=a.search_scale)
            for s in a.scenes]
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "
