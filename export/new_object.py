@@ -37,7 +37,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--out", required=True, help="bundle folder to write")
     p.add_argument("--obj-id", type=int, action="append",
                    help="the object's obj_id (one per --mesh; default 1, 2, ...)")
-    p.add_argument("--scale", type=float, default=1.0, help="mesh units -> metres (0.001 for mm meshes)")
+    p.add_argument("--scale", type=float, action="append",
+                   help="mesh units -> metres (0.001 for mm meshes; default 1); one for all meshes, or one per --mesh")
     p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
     p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
     p.add_argument("--render-seed", type=int, default=0)
@@ -61,9 +62,11 @@ def main(argv: list[str]) -> int:
     add_train_args(p, new_object=True)
     a = p.parse_args(argv)
     ids = a.obj_id or list(range(1, len(a.mesh) + 1))
-    if not len(a.mesh) == len(a.name) == len(ids):
-        p.error(f"one --name (and --obj-id, if any) per --mesh: {len(a.mesh)} meshes, {len(a.name)} names, "
-                f"{len(ids)} obj_ids")
+    scales = a.scale or [1.0]
+    scales = scales * len(a.mesh) if len(scales) == 1 else scales
+    if not len(a.mesh) == len(a.name) == len(ids) == len(scales):
+        p.error(f"one --name (and --obj-id and --scale, if several) per --mesh: {len(a.mesh)} meshes, "
+                f"{len(a.name)} names, {len(ids)} obj_ids, {len(scales)} scales")
     multi = len(a.mesh) > 1
     work = Path(a.work or Path("work_dirs") / "_".join(a.name))
     t0 = time.time()
@@ -75,9 +78,9 @@ def main(argv: list[str]) -> int:
 
     # one object: WORK is its folder; several: WORK/objects/NAME each, and WORK/objects.json
     folders = [work / "objects" / n if multi else work for n in a.name]
-    for mesh, name, obj_id, folder in zip(a.mesh, a.name, ids, folders):
-        print(f"[1/7] object {name!r} (obj_id {obj_id}) from {mesh} (scale {a.scale}) -> {folder}")
-        obj = define_object(folder, load_mesh_object(mesh, scale=a.scale, name=name, obj_id=obj_id),
+    for mesh, name, obj_id, scale, folder in zip(a.mesh, a.name, ids, scales, folders):
+        print(f"[1/7] object {name!r} (obj_id {obj_id}) from {mesh} (scale {scale:g}) -> {folder}")
+        obj = define_object(folder, load_mesh_object(mesh, scale=scale, name=name, obj_id=obj_id),
                             keypoints=a.keypoints, keypoint_scale=a.keypoint_scale, symmetry=a.symmetry)
         print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
         print(f"      symmetries: {len(obj['symmetries_discrete'])} discrete, {len(obj['symmetries_continuous'])} "

@@ -1,6 +1,7 @@
 """End to end: a mesh file -> rendered frames -> training -> ONNX -> INT8 + gate -> verified bundle."""
 import json
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch", reason="torch (the train extra) is not installed")
@@ -36,21 +37,32 @@ def test_new_object_end_to_end(tmp_path, capsys):
     assert "OK" in capsys.readouterr().out
 
 
+def test_new_object_refuses_a_scale_count_that_is_neither_one_nor_one_per_mesh(tmp_path, capsys):
+    args = ["--mesh", "a.ply", "--name", "a", "--mesh", "b.ply", "--name", "b", "--out", str(tmp_path / "b")]
+    with pytest.raises(SystemExit) as e:
+        new_object.main([*args, "--scale", "1", "--scale", "0.001", "--scale", "1"])
+    assert e.value.code == 2 and "2 meshes, 2 names, 2 obj_ids, 3 scales" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
 @pytest.mark.slow
 def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys):
     from edge.bundle import load_objects
 
-    meshes = []
-    for name, ext in (("box", (0.06, 0.04, 0.03)), ("bar", (0.09, 0.02, 0.02))):
+    meshes = []  # the bar's mesh is in mm: a --scale per mesh
+    for name, ext in (("box", (0.06, 0.04, 0.03)), ("bar", (90.0, 20.0, 20.0))):
         meshes += ["--mesh", str(tmp_path / f"{name}.ply"), "--name", name]
         trimesh.creation.box(extents=ext).export(str(tmp_path / f"{name}.ply"))
     out, work = tmp_path / "bundle", tmp_path / "work"
-    rc = new_object.main([*meshes, "--obj-id", "4", "--obj-id", "9", "--out", str(out), "--work", str(work),
+    rc = new_object.main([*meshes, "--obj-id", "4", "--obj-id", "9", "--scale", "1", "--scale", "0.001",
+                          "--out", str(out), "--work", str(work),
                           "--frames", "6", "--epochs", "1", "--batch", "4", "--crop", "64", "--width", "0.125",
                           "--validation-frames", "2"])
     assert rc == 0
     objs = load_objects(out)
     assert [(b.name, b.obj_id) for b in objs] == [("box", 4), ("bar", 9)]
+    diagonals = [np.linalg.norm(e) for e in ((0.06, 0.04, 0.03), (0.09, 0.02, 0.02))]
+    assert [b.diameter for b in objs] == pytest.approx(diagonals, rel=1e-3)
     assert objs[0].networks[0].file == objs[1].networks[0].file and objs[1].networks[0].radius_channels == (3, 4, 5)
     m = json.loads((out / "manifest.json").read_text())
     assert m["schema_version"] == 2 and [d["count"] for d in m["training"]["data"]] == [6, 6]
