@@ -6,7 +6,8 @@
         s.rgb, s.depth_noisy, s.mask_visib, s.R, s.t, s.K ...
 
 Each sample: the object in a uniformly random orientation (the whole view
-sphere and in-plane rotation), its bbox centre at depth 0.35-1.2 m anywhere
+sphere and in-plane rotation; an untextured mesh in random colours/textures in
+most frames, since it says nothing of the real object's looks), its bbox centre at depth 0.35-1.2 m anywhere
 in the image with the object inside the frame; a textured backdrop plane at a
 random tilt behind it (or a procedural image background with no depth);
 YCB / pybullet_data distractors in random colours/textures, some of them
@@ -24,6 +25,7 @@ Roughly half of a 640x480 sample is getCameraImage, the rest depth noise and pho
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -100,6 +102,8 @@ class SceneConfig:
     n_textures: int = 24
     n_distractor_meshes: int = 16
     margin_px: int = 2
+    # an untextured mesh says nothing of the real object's colour: random looks in this share of frames
+    untextured_looks: float = 0.75
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -149,7 +153,14 @@ class TrainingScene:
         self.white = np.full((4, 4, 3), 255, np.uint8)
         self.scene = Renderer(self.W, self.H, self.K)
         self.solo = Renderer(self.W, self.H, self.K)
-        self.body = self.scene.add(obj, t=_PARK)
+        v, f, uv, tex = render_mesh(obj)
+        self.untextured = uv is None and tex is None
+        if self.untextured:  # planar UVs, so that the random looks can be textures
+            looks = copy.copy(obj)
+            looks.render_mesh = (v, f, _planar_uv(v), None)
+            self.body = self.scene.add(looks, t=_PARK, texture=self.white)
+        else:
+            self.body = self.scene.add(obj, t=_PARK)
         self.solo_body = self.solo.add(obj, t=_PARK)
         self.backdrop = self.scene.add(_quad(4.0), t=_PARK, texture=self.textures[0])
         self.distractors: list[MeshObject] = []
@@ -198,11 +209,7 @@ class TrainingScene:
             d = self.distractors[idx]
             r_d = d.radius
             R = random_rotation(rng)
-            textured = rng.random() < 0.5
-            tex = self.textures[int(rng.integers(len(self.textures)))] if textured else self.white
-            rgba = tuple(float(x) for x in rng.uniform(0.15, 1.0, 3)) + (1.0,)
-            if textured and rng.random() < 0.7:
-                rgba = (1.0, 1.0, 1.0, 1.0)
+            rgba, tex = self._random_looks(rng)
             if j < n_occ and Z - r_obj - r_d > 0.22:
                 # between camera and object, overlapping its silhouette in the image
                 zo = rng.uniform(max(0.2, 0.5 * (Z - r_obj - r_d)), Z - r_obj - r_d)
@@ -227,6 +234,24 @@ class TrainingScene:
             if occ:
                 occluders.append(body)
         return occluders
+
+    def _random_looks(self, rng) -> tuple[tuple, np.ndarray]:
+        """(rgba, texture): a procedural texture in half the draws (mostly untinted), else a flat colour."""
+        textured = rng.random() < 0.5
+        tex = self.textures[int(rng.integers(len(self.textures)))] if textured else self.white
+        rgba = tuple(float(x) for x in rng.uniform(0.15, 1.0, 3)) + (1.0,)
+        if textured and rng.random() < 0.7:
+            rgba = (1.0, 1.0, 1.0, 1.0)
+        return rgba, tex
+
+    def _target_looks(self, index: int) -> None:
+        """An untextured target's looks for sample `index` (own stream: the other draws stay the same)."""
+        if not self.untextured:
+            return
+        rng = np.random.default_rng([self.seed, int(index), 0x100C5])
+        rgba, tex = self._random_looks(rng) if rng.random() < self.cfg.untextured_looks else (self.obj.rgba,
+                                                                                               self.white)
+        self.scene.set_appearance(self.body, rgba=rgba, texture=tex)
 
     def _backdrop(self, rng, c: np.ndarray) -> bool:
         if rng.random() >= self.cfg.backdrop_prob:
@@ -257,6 +282,7 @@ class TrainingScene:
         R, t, c = self._object_pose(rng)
         self.scene.set_pose(self.body, R, t)
         self.solo.set_pose(self.solo_body, R, t)
+        self._target_looks(index)
         self._backdrop(rng, c)
         self._place_distractors(rng, c)
         light = random_light(rng, up=(0.0, -0.5, -1.0) / np.linalg.norm([0.0, -0.5, -1.0]))
