@@ -84,3 +84,27 @@ def test_custom_K_and_config(duck_obj):
     np.testing.assert_array_equal(s.K, K)
     assert 0.5 <= (duck_obj.bbox_center @ s.R.T + s.t)[2] <= 0.6
     assert (s.depth[~s.mask] == 0).all()  # no backdrop: depth only on the object
+
+
+def test_untextured_target_takes_random_looks_and_nothing_else_changes(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    from export.sim.objects import load_mesh_object
+
+    trimesh.creation.box(extents=(0.08, 0.06, 0.05)).export(str(tmp_path / "box.ply"))
+    box = load_mesh_object(tmp_path / "box.ply", scale=1.0, name="box", obj_id=1)
+
+    def stream(looks: float):
+        cfg = SceneConfig(clutter=False, untextured_looks=looks)
+        return list(iter_training_samples(box, 12, seed=3, width=W, height=H, config=cfg, progress=False))
+
+    def chroma(s):  # max - min of the object's mean colour: ~0 for its flat grey
+        c = s.rgb[s.mask_visib].astype(float).mean(0)
+        return c.max() - c.min()
+
+    grey, looks = stream(0.0), stream(SceneConfig().untextured_looks)
+    assert max(map(chroma, grey)) < 15  # white-balance error and noise only
+    assert sum(chroma(s) > 25 for s in looks) >= 6
+    for a, b in zip(grey, looks):  # poses, masks and depth do not depend on the looks
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.mask_visib, b.mask_visib)
+        np.testing.assert_array_equal(a.depth, b.depth)
