@@ -22,7 +22,10 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-EXPORT_RESERVE_MIN = 3.0  # ONNX export, INT8 calibration + gate, bundle check, validation scenes
+# minutes kept from training: ONNX, INT8 + gate and the bundle (~1 min), then per object its validation
+# scenes and their two replays (~2.4 min on the 2-core EPYC)
+EXPORT_RESERVE_MIN = 1.0
+CALIBRATION_MIN_PER_OBJECT = 2.5
 
 
 def main(argv: list[str]) -> int:
@@ -102,10 +105,11 @@ def main(argv: list[str]) -> int:
 
     cfg, net = config_from_args(a)
     if a.minutes > 0 and not a.epochs:
-        left = a.minutes - (time.time() - t0) / 60 - EXPORT_RESERVE_MIN
+        reserve = EXPORT_RESERVE_MIN + CALIBRATION_MIN_PER_OBJECT * len(a.mesh)
+        left = a.minutes - (time.time() - t0) / 60 - reserve
         cfg = replace(cfg, minutes=max(1.0, left) / len(network_plan(a.layout)))
         print(f"[3/7] train {a.layout} {a.input} networks, {cfg.minutes:.1f} min each (budget {a.minutes:g} min, "
-              f"{(time.time() - t0) / 60:.1f} spent, {EXPORT_RESERVE_MIN:g} kept for export)")
+              f"{(time.time() - t0) / 60:.1f} spent, {reserve:g} kept for export and the ok threshold)")
     else:
         cfg = replace(cfg, minutes=0.0)
         print(f"[3/7] train {a.layout} {a.input} networks, {cfg.epochs} epochs")
