@@ -127,7 +127,7 @@ def session_options(threads: int = 2, several: bool = False):
 class NetworkOutput:
     """Maps of one network, cropped to the resize area (h, w).
 
-    seg: (h,w) float32 probability; radius: (k,h,w) float32 in radius units;
+    seg: (h,w) float32 probability (0 where another object of the same network scores higher); radius: (k,h,w) float32 in radius units;
     keypoints: which of the bundle's keypoints the radius channels predict.
     """
     seg: np.ndarray
@@ -184,7 +184,10 @@ class NetworkSession:
         if why:
             raise InferenceError(f"{self.net.file.name}: {why}")
         rc = slice(None) if self.net.radius_channels is None else list(self.net.radius_channels)
-        return NetworkOutput(seg[0, self.net.seg_channel, :h, :w], radius[0, rc, :h, :w], self.net.keypoints)
+        own = seg[0, self.net.seg_channel, :h, :w]
+        if seg.shape[1] > 1:  # objects of one network: a pixel is the object's whose channel is surest of it
+            own = np.where(own >= seg[0, :, :h, :w].max(axis=0), own, np.float32(0))
+        return NetworkOutput(own, radius[0, rc, :h, :w], self.net.keypoints)
 
 
 class BundleNetworks:

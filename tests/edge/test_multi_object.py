@@ -116,3 +116,17 @@ def test_bench_prints_fps_against_the_object_count(capsys):
     assert [r["objects"] for r in d["rows"]] == [1, 2] and all(r["fps"] > 0 for r in d["rows"])
     assert "objects  2:" in out and "one network for all" in out
     assert bench(["--objects", "0,x"]) == 2
+
+
+def test_a_pixel_two_objects_claim_goes_to_the_surer_channel(multi):
+    a, b = (o.networks.sessions[0] for o in Estimator(load_objects(multi), EstimatorConfig(threads=1)).objects)
+    h, w = a.spec.resize_height, a.spec.resize_width
+    seg = np.zeros((1, 2, h, w), np.float32)
+    seg[0, 0] = 0.9
+    seg[0, 1, :, : w // 2] = 0.95  # b is surer on the left half, a on the right
+    seg[0, 1, :, w // 2:] = 0.6
+    radius = np.arange(6, dtype=np.float32).reshape(1, 6, 1, 1) * np.ones((1, 6, h, w), np.float32)
+    sa, sb = a.crop(seg, radius), b.crop(seg, radius)
+    assert (sa.seg[:, : w // 2] == 0).all() and (sa.seg[:, w // 2:] == np.float32(0.9)).all()
+    assert (sb.seg[:, : w // 2] == np.float32(0.95)).all() and (sb.seg[:, w // 2:] == 0).all()
+    assert (sa.radius[:, 0, 0] == [0, 1, 2]).all() and (sb.radius[:, 0, 0] == [3, 4, 5]).all()
