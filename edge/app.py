@@ -25,6 +25,7 @@ from edge.sinks import FailureLog, FrameLog, OverlaySink, ResultsSink, SerialSin
 from edge.startup import load_startup, open_oak
 from edge.stop import StopFlag
 from edge.register import MODES as REGISTER_MODES
+from edge.zoom import MODES as ZOOM_MODES
 from edge.zoom import SEARCH_SCALES
 
 
@@ -48,11 +49,14 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_search_options(p: argparse.ArgumentParser) -> None:
-    """The options that choose how a pose is searched for: --search-scale, --register and --no-refine."""
+    """The options that choose how a pose is searched for: --search-scale, --zoom, --register and --no-refine."""
     lo, hi = SEARCH_SCALES
     p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,
                    help=f"first pass on this fraction ({lo:g}-{hi:g}) of the bundle's grid, to find the object; "
                         "the zoom pass poses it (networks of any grid with a zoom pass)")
+    p.add_argument("--zoom", choices=ZOOM_MODES, default=EstimatorConfig.zoom,
+                   help="the bundle's magnified second pass for small objects: auto = only when the first pass's "
+                        "pose is not ok")
     p.add_argument("--register", choices=REGISTER_MODES, default=EstimatorConfig.register,
                    help="register the model on the posed pixels from rotations over SO(3) and keep it when the "
                         "scene supports it more: auto = for poses that are not ok (edge.register)")
@@ -74,7 +78,8 @@ def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
     check_search_scale(a.search_scale)
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
                            max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances,
-                           search_scale=a.search_scale, register=a.register, refine=a.refine, **extra)
+                           search_scale=a.search_scale, zoom=a.zoom, register=a.register, refine=a.refine,
+                           **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from edge.register import MODES as REGISTER_MODES
+from edge.zoom import MODES as ZOOM_MODES
 from edge.zoom import SEARCH_SCALES
 
 if sys.version_info >= (3, 11):
@@ -70,7 +71,9 @@ SPEC: dict[str, Setting] = {
     "estimator.min_confidence": Setting("threshold", "bundle", lambda v: None if v == "bundle" else _range(0, 1)(v),
                                         "below this a pose is low_confidence; \"bundle\": each bundle's threshold "
                                         "chosen on held-out frames (0.98 for bundles without one)"),
-    "estimator.zoom": Setting("bool", True, None, "the bundle's magnified second pass for small objects"),
+    "estimator.zoom": Setting("str", "auto", _one_of(*ZOOM_MODES),
+                              "the bundle's magnified second pass for small objects: auto (when the first "
+                              "pass's pose is not ok), always, off"),
     "estimator.search_scale": Setting("float", 1.0, _range(*SEARCH_SCALES),
                                       "first pass on this fraction of the bundle's grid, to find the object "
                                       "(networks of any grid with a zoom pass; 1 = the bundle's grid)"),

@@ -109,7 +109,9 @@ class EstimatorConfig:
     # demo scenes it doubled ADD accuracy over Horn on the voted keypoints alone
     radial_fit: bool = True
     fit_iterations: int = 15
-    zoom: bool = True  # the bundle's magnified second pass for small objects (edge.zoom), when it has one
+    # the bundle's magnified second pass for small objects (edge.zoom), when it has one: "always",
+    # "auto" (only when the first pass's pose, refined, is not ok: an ok pose needs no closer look), "off"
+    zoom: str = "auto"
     # with a zoom pass, also pose the first pass and keep the pose the scene agrees with more
     # (demo bundle, occluded scene: 14 -> 15 of 24 frames right; unoccluded: 23 either way)
     zoom_keep_best: bool = True
@@ -235,7 +237,7 @@ class ObjectModel:
         self.surface = icp.model_surface(bundle.model_points)
         # the grids every frame uses: the first pass's (search_scale for networks of any grid with a zoom
         # pass, else the bundle's) and the zoom pass's square (None: the first pass's size)
-        zooms = cfg.zoom and bundle.zoom is not None
+        zooms = cfg.zoom != "off" and bundle.zoom is not None
         self.scale = cfg.search_scale if zooms and self.networks.dynamic else 1.0
         self.first = zoom.search_spec(bundle.input, self.scale)
         self.zoom_grid = zoom.grid_side(bundle.zoom, bundle.input) if zooms and self.networks.dynamic else None
@@ -253,6 +255,8 @@ class Estimator:
             raise ValueError(f"search_scale must be in [{lo:g}, {hi:g}], got {self.config.search_scale}")
         if self.config.register not in register.MODES:
             raise ValueError(f"register must be one of {', '.join(register.MODES)}, got {self.config.register!r}")
+        if self.config.zoom not in zoom.MODES:
+            raise ValueError(f"zoom must be one of {', '.join(zoom.MODES)}, got {self.config.zoom!r}")
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
         several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
@@ -329,13 +333,15 @@ class Estimator:
         h_first = None
         blob_hyps: list[_Hypothesis] = []  # the first pass's poses of single blobs (instances)
         window = None
-        if cfg.zoom and b.zoom is not None:
+        done: dict = {}  # hypothesis id -> its registration: the kept pose may be one of the blobs' too
+        if cfg.zoom != "off" and b.zoom is not None:
             seg = outputs[0].seg > b.seg_threshold
-            if len(blobs) > 1:  # the scene picks a blob first, and the zoom looks closer at that one
+            if len(blobs) > 1 or cfg.zoom == "auto":  # the scene picks a blob first, and the zoom looks closer at it
                 h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
-            window = zoom.zoom_window(seg, depth_m.shape, key, b.zoom, scale=obj.scale, grid=obj.zoom_grid)
+            if cfg.zoom == "always" or not self._trusted(obj, h_first, tm, done):
+                window = zoom.zoom_window(seg, depth_m.shape, key, b.zoom, scale=obj.scale, grid=obj.zoom_grid)
         if window is not None:
             zoomed_input = zoom.preprocess_window(rgb, b.input, window, depth_m=depth_m, K=K)
             t2b = time.perf_counter()
@@ -367,7 +373,6 @@ class Estimator:
         else:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
         tm["icp"] = 0.0
-        done: dict = {}  # hypothesis id -> its registration: the kept pose may be one of the blobs' too
         h = self._register(obj, h, tm, done)
         self._fill(obj, h, depth_m, K, res)
         return self._instances(obj, h, blob_hyps, depth_m, K, tm, done) if cfg.max_instances > 1 else []
@@ -410,6 +415,19 @@ class Estimator:
             return (f"{visible:.0%} of the posed model's camera-facing surface is in view "
                     f"(< {cfg.ok_min_visible:.0%}): too little seen to trust")
         return ""
+
+    def _trusted(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> bool:
+        """Whether h, refined (config refine), is ok by the rule; if so, and registration would not
+        run on it, its refinement is put in done for _register."""
+        if h.reason:
+            return False
+        hr = self._refined(obj, h, tm) if self.config.refine else h
+        self._cover(obj, hr)
+        if self.distrust(obj, hr.confidence, hr.coverage, hr.visible):
+            return False
+        if self.config.register != "always":
+            done[id(h)] = (h, hr)
+        return True
 
     def _register(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> "_Hypothesis":
         """h (refined on its points with config refine), or the global registration of its pixels

@@ -281,7 +281,7 @@ def bench(argv: list[str]) -> int:
         return int(ExitCode.REFUSED)
     cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
                           radial_fit=a.radial_fit, spinning=a.spin, search_scale=a.search_scale,
-                          register=a.register, refine=a.refine)
+                          zoom=a.zoom, register=a.register, refine=a.refine)
     stop = StopFlag().install()
     if a.objects:
         try:

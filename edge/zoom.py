@@ -74,6 +74,8 @@ def object_side(mask: np.ndarray) -> int:
 
 GRID_MULTIPLE = 32  # the network's five stride-2 stages
 GRID_MARGIN = 2.0  # zoom grid side over zoom.object_px: the magnified object and as much context again
+# when the zoom pass runs (EstimatorConfig.zoom): "auto" only for a first-pass pose that is not ok
+MODES = ("auto", "always", "off")
 SEARCH_SCALES = (0.25, 1.0)  # first-pass grid over the bundle's: below a quarter the object is a few pixels
 
 

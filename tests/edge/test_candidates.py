@@ -168,10 +168,13 @@ def test_the_zoom_window_centres_on_the_chosen_blob(tmp_path):
     old = _estimate(b, rgb, d, candidates=0)
     # both blobs' box is too big to zoom on, and their pose is wrong (measured 70 mm)
     assert old.zoom == 1.0 and _add(old, b, box) > 0.5 * b.diameter
-    new = _estimate(b, rgb, d)
+    new = _estimate(b, rgb, d, zoom="always")
     assert new.status == OK and new.zoom == 2.0 and _add(new, b, box) < 0.005 * b.diameter  # measured 0.03 mm
+    # zoom auto: the chosen blob's first-pass pose, refined, is ok already (measured 1.5% d), so no zoom
+    auto = _estimate(b, rgb, d)
+    assert auto.status == OK and auto.zoom == 1.0 and _add(auto, b, box) < 0.05 * b.diameter
     # and the same with ICP after it
-    icp = _estimate(b, rgb, d, icp=True)
+    icp = _estimate(b, rgb, d, zoom="always", icp=True)
     assert icp.status == OK and _add(icp, b, box) < 0.02 * b.diameter
 
 

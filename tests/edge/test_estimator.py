@@ -159,7 +159,7 @@ def test_an_rgbn_bundle_is_fed_the_depth_normals(tmp_path, scene, shared):
         assert _add(r, b) < 0.02 * b.diameter
     # its network segments only where the normals face the camera: the box's faces, not its outline
     assert 0.6 * rs[0].n_points < rs[1].n_points < rs[0].n_points
-    # the zoom pass is fed its window's normals too
+    # the zoom pass (always: the first pass is ok here) is fed its window's normals too
     import json
 
     from edge.bundle import write_manifest
@@ -168,7 +168,8 @@ def test_an_rgbn_bundle_is_fed_the_depth_normals(tmp_path, scene, shared):
     m["zoom"] = {"object_px": 40.0, "max_zoom": 2.0}
     write_manifest(tmp_path / "n", m)
     zb = load_bundle(tmp_path / "n")
-    (r,) = Estimator([zb], EstimatorConfig(threads=1, zoom_keep_best=False)).estimate(*scene, synth.K_DEFAULT)
+    cfg = EstimatorConfig(threads=1, zoom="always", zoom_keep_best=False)
+    (r,) = Estimator([zb], cfg).estimate(*scene, synth.K_DEFAULT)
     assert r.status != ERROR and r.zoom > 1.1, (r.status, r.reason)
 
 

@@ -118,8 +118,26 @@ def test_decoder_bundle_recovers_the_pose_with_and_without_zoom(tmp_path, coded)
     only = Estimator([zoomed], EstimatorConfig(threads=1, zoom_keep_best=False)).estimate(rgb, depth, K)[0]
     assert only.zoom == rz.zoom and np.allclose(only.t, rz.t)
     # and the config can switch it off
-    off = Estimator([zoomed], EstimatorConfig(threads=1, zoom=False)).estimate(rgb, depth, K)[0]
+    off = Estimator([zoomed], EstimatorConfig(threads=1, zoom="off")).estimate(rgb, depth, K)[0]
     assert off.zoom == 1.0 and off.n_points == rp.n_points
+
+
+def test_auto_zoom_looks_closer_only_at_a_pose_that_is_not_ok(tmp_path, coded):
+    box, rgb, depth = coded
+    zoomed = load_bundle(synth.make_decoder_bundle(tmp_path / "z", box, zoom={"object_px": 52, "max_zoom": 2.0}))
+    plain = Estimator([zoomed], EstimatorConfig(threads=1, zoom="off")).estimate(rgb, depth, K)[0]
+    # with an ok threshold the first pass's refined pose passes, auto keeps it and runs no zoom pass
+    trusting = dict(threads=1, min_confidence=0.5, ok_min_coverage=0.0, ok_min_visible=0.0)
+    auto = Estimator([zoomed], EstimatorConfig(zoom="auto", **trusting)).estimate(rgb, depth, K)[0]
+    always = Estimator([zoomed], EstimatorConfig(zoom="always", **trusting)).estimate(rgb, depth, K)[0]
+    assert auto.status == OK and auto.zoom == 1.0 and auto.n_points == plain.n_points
+    assert always.zoom > 1.5 and always.n_points > 3 * plain.n_points
+    assert metrics.add(auto.R, auto.t, box.R, box.t, zoomed.model_points) < 0.05 * zoomed.diameter
+    # at the bundle's threshold the first pass is not ok (20 px of edge pixels), so auto zooms
+    strict = Estimator([zoomed], EstimatorConfig(threads=1, zoom="auto")).estimate(rgb, depth, K)[0]
+    assert strict.zoom > 1.5
+    with pytest.raises(ValueError, match="zoom must be one of auto, always, off"):
+        Estimator([zoomed], EstimatorConfig(zoom=True))
 
 
 def test_zoomed_pose_goes_through_icp(tmp_path, coded):
