@@ -127,8 +127,8 @@ def session_options(threads: int = 2, several: bool = False):
 class NetworkOutput:
     """Maps of one network, cropped to the resize area (h, w).
 
-    seg: (h,w) float32 probability (0 where another object of the same network scores higher); radius: (k,h,w) float32 in radius units;
-    keypoints: which of the bundle's keypoints the radius channels predict.
+    seg: (h,w) float32 probability (0 where another object of the network scores higher);
+    radius: (k,h,w) float32 in radius units; keypoints: which of the bundle's keypoints the radius channels predict.
     """
     seg: np.ndarray
     radius: np.ndarray

@@ -251,6 +251,8 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
+    p.add_argument("--max-instances", type=int, default=EstimatorConfig.max_instances,
+                   help="poses per object and frame (several copies of one part)")
     p.add_argument("--objects", help="comma-separated object counts, e.g. 1,3,8: fps against the number of "
                                      "objects (copies of the first bundle's object under other obj_ids)")
     add_obj_map_options(p)
@@ -276,12 +278,14 @@ def bench(argv: list[str]) -> int:
         return int(ExitCode.REFUSED)
     try:
         check_search_scale(a.search_scale)
+        if not 1 <= a.max_instances <= 255:
+            raise StartupError(f"--max-instances must be in 1..255 (the wire's instance field), got {a.max_instances}")
     except StartupError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return int(ExitCode.REFUSED)
     cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
                           radial_fit=a.radial_fit, spinning=a.spin, search_scale=a.search_scale,
-                          zoom=a.zoom, register=a.register, refine=a.refine)
+                          zoom=a.zoom, register=a.register, refine=a.refine, max_instances=a.max_instances)
     stop = StopFlag().install()
     if a.objects:
         try:

@@ -116,6 +116,7 @@ def test_bench_prints_fps_against_the_object_count(capsys):
     assert [r["objects"] for r in d["rows"]] == [1, 2] and all(r["fps"] > 0 for r in d["rows"])
     assert "objects  2:" in out and "one network for all" in out
     assert bench(["--objects", "0,x"]) == 2
+    assert bench(["--max-instances", "0"]) == 2 and "--max-instances must be in 1..255" in capsys.readouterr().err
 
 
 def test_a_pixel_two_objects_claim_goes_to_the_surer_channel(multi):
