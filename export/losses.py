@@ -15,14 +15,20 @@ from __future__ import annotations
 import torch
 
 
+# Both seg terms are means over pixels of a sum over the K object channels (N,K,H,W): each object's
+# mask weighs against the radius term as in a network of its own (a mean over channels makes it
+# 1/K as strong, and the objects that colour does not give away learn their masks last).
+
+
 def seg_l1(logit: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean |sigmoid(logit) - mask| over all pixels; logit, mask (N,1,H,W)."""
-    return (torch.sigmoid(logit) - mask).abs().mean()
+    """sum_k mean |sigmoid(logit_k) - mask_k| over pixels; logit, mask (N,K,H,W)."""
+    return (torch.sigmoid(logit) - mask).abs().mean() * logit.shape[1]
 
 
 def seg_bce(logit: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean binary cross-entropy of sigmoid(logit) vs mask (does not saturate like L1 on a sigmoid)."""
-    return torch.nn.functional.binary_cross_entropy_with_logits(logit, mask)
+    """sum_k mean binary cross-entropy of sigmoid(logit_k) vs mask_k over pixels (does not saturate
+    like L1 on a sigmoid); logit, mask (N,K,H,W)."""
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit, mask) * logit.shape[1]
 
 
 def radius_l1(radius: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

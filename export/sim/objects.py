@@ -294,11 +294,16 @@ def ycb_object(name: str, obj_id: int = 0, rgba=None) -> MeshObject:
     return load_mesh_object(ycb_dir() / f"{name}.stl", scale=1.0, name=name, obj_id=obj_id, rgba=rgba)
 
 
-def distractor_catalogue() -> list[tuple[str, str]]:
-    """[(kind, ref)] of all distractors: ('ycb', name) and ('urdf', path)."""
+def distractor_catalogue(target: MeshObject | None = None) -> list[tuple[str, str]]:
+    """[(kind, ref)] of all distractors: ('ycb', name) and ('urdf', path); without the target's own
+    mesh (a copy of it labelled background would teach the network to miss it)."""
     cat = [("ycb", n) for n in ycb_names()]
     base = pybullet_data_dir()
     cat += [("urdf", str(base / u)) for u in PYBULLET_DISTRACTORS if (base / u).exists()]
+    source = str(getattr(target, "source", "") or "")
+    if source:
+        cat = [(kind, ref) for kind, ref in cat
+               if not (kind == "ycb" and Path(source).resolve() == (ycb_dir() / f"{ref}.stl").resolve())]
     return cat
 
 

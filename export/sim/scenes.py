@@ -114,7 +114,7 @@ class TableScene:
         pb.changeDynamics(self.body, -1, lateralFriction=0.8, rollingFriction=0.001, physicsClientId=cid)
         self.distractors = []
         if config.n_distractors:
-            cat = distractor_catalogue()
+            cat = distractor_catalogue(obj)  # no unlabelled copy of the target
             pick = rng.choice(len(cat), size=config.n_distractors, replace=False)
             for j, idx in enumerate(pick.tolist()):
                 d = load_distractor(*cat[idx])

@@ -166,7 +166,7 @@ class TrainingScene:
         self.distractors: list[MeshObject] = []
         self._live: list[int] = []  # distractor bodies of the current sample
         if config.clutter:
-            cat = distractor_catalogue()
+            cat = distractor_catalogue(obj)
             pick = rng.choice(len(cat), size=min(config.n_distractor_meshes, len(cat)), replace=False)
             for j in sorted(pick.tolist()):
                 d = load_distractor(*cat[j])

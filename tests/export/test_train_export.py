@@ -6,7 +6,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="torch (the train extra) is not installed")
 
 from export.dataset import load_cache  # noqa: E402
-from export.losses import radius_l1, rcvpose_loss, seg_l1  # noqa: E402
+from export.losses import radius_l1, rcvpose_loss, seg_bce, seg_l1  # noqa: E402
 from export.network import NetworkConfig  # noqa: E402
 from export.onnx_export import ParityError, export_checked, ort_forward, ort_session, parity  # noqa: E402
 from export.train import TrainConfig, epochs_for_budget, load_network, train_network, use_bf16  # noqa: E402
@@ -32,6 +32,15 @@ def test_seg_bce_option():
     assert parts["seg"] == pytest.approx(want, rel=1e-5)
     with pytest.raises(ValueError, match="seg_loss"):
         rcvpose_loss(logit, r, mask, r, mask, seg_loss="dice")
+
+
+@pytest.mark.parametrize("seg", [seg_l1, seg_bce])
+def test_an_object_channel_weighs_as_much_as_in_a_network_of_its_own(seg):
+    logit = torch.tensor([[[[0.0, 2.0]]]])
+    mask = torch.tensor([[[[1.0, 0.0]]]])
+    # a second object's channel that is already right (logit -30 where its mask is 0) adds ~nothing
+    two = seg(torch.cat([logit, torch.full_like(logit, -30.0)], 1), torch.cat([mask, torch.zeros_like(mask)], 1))
+    assert float(two) == pytest.approx(float(seg(logit, mask)), rel=1e-6)
 
 
 def test_training_loss_falls_and_resumes(work):
