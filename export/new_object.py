@@ -23,9 +23,9 @@ from dataclasses import replace
 from pathlib import Path
 
 # minutes kept from training: ONNX, INT8 + gate and the bundle (~1 min), then per object its validation
-# scenes and their two replays (~2.4 min on the 2-core EPYC)
+# scenes and their two replays (2.4-3 min on the 2-core EPYC)
 EXPORT_RESERVE_MIN = 1.0
-CALIBRATION_MIN_PER_OBJECT = 2.5
+CALIBRATION_MIN_PER_OBJECT = 3.0
 
 
 def main(argv: list[str]) -> int:
