@@ -10,7 +10,9 @@ edge.estimator.Estimator.distrust) counts with c_i = 0. The threshold is
 
     tau* = max(floor, min { tau in {c_i} : #right(c >= tau) / #(c >= tau) >= precision })
 
-(precision 0.99: with fewer than 100 poses above tau, none of them may be wrong).
+(precision 0.99: with fewer than 100 poses above tau, none of them may be wrong), with at
+least MIN_OK right poses above it: 0 wrong of 3 would be as likely at 30% wrong (p = 0.34),
+0 of 10 is not (p = 0.03).
 The estimator registers a pose that is not ok (EstimatorConfig.register "auto",
 edge.register), so what a frame returns depends on tau: its voted pose (c_i, right_i)
 when c_i >= tau, else the pose it returns with registration always on (c'_i, right'_i).
@@ -33,6 +35,7 @@ VALIDATION_SEEDS = (201, 202)  # unoccluded, occluded
 VALIDATION_FRAMES = 24
 PRECISION = 0.99
 FLOOR = 0.9  # a pose with fewer of its points on the model is never trusted, whatever the frames say
+MIN_OK = 10  # right poses above the threshold, for its precision to mean anything
 
 
 def _outcomes(confidence: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,7 +61,8 @@ def at_threshold(tau: float, confidence: np.ndarray, right: np.ndarray,
 
 
 def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float = PRECISION,
-                     floor: float = FLOOR, below: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, bool]:
+                     floor: float = FLOOR, below: tuple[np.ndarray, np.ndarray] | None = None,
+                     min_ok: int = MIN_OK) -> tuple[float, bool]:
     """(tau*, reached) for poses with confidences (N,) and right/wrong (N,) bool (see the module
     docstring); below: (confidence, right) (N,) of the same frames with registration on."""
     c, r = _outcomes(confidence, right)
@@ -68,7 +72,8 @@ def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float
     for t in levels:
         ct, rt = at_threshold(t, c, r, below)
         above = ct >= t
-        if np.count_nonzero(rt & above) >= precision * np.count_nonzero(above):
+        right = np.count_nonzero(rt & above)
+        if right >= precision * np.count_nonzero(above) and right >= min_ok:
             return float(max(floor, t)), True
     return 1.0, False
 

@@ -2,14 +2,14 @@
 import numpy as np
 import pytest
 
-from export.confidence import FLOOR, VALIDATION_SEEDS, at_threshold, choose_threshold
+from export.confidence import FLOOR, MIN_OK, VALIDATION_SEEDS, at_threshold, choose_threshold
 from export.trial import TEST_SEEDS
 
 
 def test_the_threshold_sits_just_above_every_wrong_pose():
     c = np.array([0.99, 0.97, 0.96, 0.95, 0.93, 0.92, 0.91])
     right = np.array([1, 1, 0, 1, 1, 0, 1], bool)
-    tau, reached = choose_threshold(c, right)
+    tau, reached = choose_threshold(c, right, min_ok=1)  # few poses: the count rule has its own test
     assert reached and tau == pytest.approx(0.97)  # 0.96 is wrong: nothing at or below it may be ok
     assert right[c >= tau].all()
 
@@ -22,11 +22,11 @@ def test_a_looser_precision_admits_wrong_poses_in_proportion():
     above = c >= tau
     assert reached and right[above].mean() >= 0.9 and tau == pytest.approx(c[19])  # 18 of 20 right
     # 0.95: 14 of 15 (0.93) and 18 of 20 (0.90) fall short, so only the 5 poses above the first wrong one
-    assert choose_threshold(c, right, precision=0.95)[0] == pytest.approx(c[4])
+    assert choose_threshold(c, right, precision=0.95, min_ok=1)[0] == pytest.approx(c[4])
 
 
 def test_floor_unreachable_and_empty():
-    tau, reached = choose_threshold(np.array([0.5, 0.4]), np.array([True, True]))
+    tau, reached = choose_threshold(np.array([0.5, 0.4]), np.array([True, True]), min_ok=1)
     assert reached and tau == FLOOR  # all right, but never below the floor
     assert choose_threshold(np.array([1.0, 0.99]), np.array([False, True])) == (1.0, False)
     assert choose_threshold(np.zeros(0), np.zeros(0, bool)) == (1.0, False)
@@ -36,8 +36,18 @@ def test_floor_unreachable_and_empty():
 
 def test_ties_count_together():
     # two poses at 0.98, one of them wrong: 0.98 cannot be the threshold
-    tau, reached = choose_threshold(np.array([0.99, 0.98, 0.98]), np.array([True, True, False]))
+    tau, reached = choose_threshold(np.array([0.99, 0.98, 0.98]), np.array([True, True, False]), min_ok=1)
     assert reached and tau == pytest.approx(0.99)
+
+
+def test_too_few_right_poses_above_it_reach_nothing():
+    # the three-object run's mug: 3 of 48 validation poses right and sure, the rest wrong and unsure
+    c = np.concatenate([[1.0, 0.999, 0.996], np.linspace(0.99, 0.5, 45)])
+    right = np.arange(48) < 3
+    assert choose_threshold(c, right) == (1.0, False)
+    assert choose_threshold(c, right, min_ok=3) == (pytest.approx(0.996), True)
+    right[:MIN_OK] = True  # ten right poses above every wrong one
+    assert choose_threshold(c, right) == (pytest.approx(c[MIN_OK - 1]), True)
 
 
 def test_validation_frames_are_not_the_test_frames():
@@ -50,7 +60,7 @@ def test_each_threshold_is_scored_on_the_poses_it_gives():
     c = np.array([0.999, 0.998, 0.99, 0.80, 0.85])
     right = np.array([True, True, True, False, False])
     below = (np.array([0.999, 0.999, 0.995, 0.995, 0.97]), np.array([True, True, True, True, False]))
-    tau, reached = choose_threshold(c, right, below=below)
+    tau, reached = choose_threshold(c, right, below=below, min_ok=1)
     # the levels are the confidences seen: at 0.97 frame 4's registered pose is ok and wrong; at 0.99
     # it is not ok, frame 3's registered one is, and right
     assert reached and tau == pytest.approx(0.99)
@@ -59,6 +69,6 @@ def test_each_threshold_is_scored_on_the_poses_it_gives():
     # had the registered wrong pose scored 0.996, no threshold below it would do; 0.999 still would
     worse = (below[0].copy(), below[1])
     worse[0][4] = 0.996
-    assert choose_threshold(c, right, below=worse) == (pytest.approx(0.998), True)
+    assert choose_threshold(c, right, below=worse, min_ok=1) == (pytest.approx(0.998), True)
     with pytest.raises(ValueError, match="same length"):
         at_threshold(0.9, c, right, (c[:2], right[:2]))
