@@ -343,9 +343,10 @@ class Estimator:
             if cfg.zoom == "always" or not self._trusted(obj, h_first, tm, done):
                 window = zoom.zoom_window(seg, depth_m.shape, key, b.zoom, scale=obj.scale, grid=obj.zoom_grid)
         if window is not None:
+            t2a = time.perf_counter()  # the first pass's poses before this counted in their own stages
             zoomed_input = zoom.preprocess_window(rgb, b.input, window, depth_m=depth_m, K=K)
             t2b = time.perf_counter()
-            tm["preprocess"] += t2b - t2
+            tm["preprocess"] += t2b - t2a
             zoomed = obj.networks.run(zoomed_input, grid=(window.h, window.w))
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
