@@ -36,13 +36,14 @@ fractions, so passes on different grids (first pass, zoom) compare.
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from edge import geometry, sensors
-from edge.icp import ModelSurface
+from edge.icp import ModelSurface, grid_inliers
 
 # the 4 neighbour offsets (dy, dx) that, with their mirror images, make 8-connectivity
 _NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))
@@ -154,6 +155,43 @@ def coverage(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.nda
     return float(c[0]), float(v[0])
 
 
+@nb.njit(cache=True, nogil=True)
+def _facing(R, t, P, N, K, depth):
+    """The posed model points that face the camera and project onto a grid pixel with depth.
+
+    R (H,3,3), t (H,3), P, N (M,3) model points and normals, K (3,3), depth (h,w). Returns
+    their pose (F,) int64, camera-frame position (F,3) and the depth at their pixel (F,).
+    """
+    H, M = R.shape[0], P.shape[0]
+    h, w = depth.shape
+    owner = np.empty(H * M, np.int64)
+    xs = np.empty((H * M, 3))
+    zd = np.empty(H * M)
+    f = 0
+    for k in range(H):
+        for m in range(M):
+            x0 = R[k, 0, 0] * P[m, 0] + R[k, 0, 1] * P[m, 1] + R[k, 0, 2] * P[m, 2] + t[k, 0]
+            x1 = R[k, 1, 0] * P[m, 0] + R[k, 1, 1] * P[m, 1] + R[k, 1, 2] * P[m, 2] + t[k, 1]
+            x2 = R[k, 2, 0] * P[m, 0] + R[k, 2, 1] * P[m, 1] + R[k, 2, 2] * P[m, 2] + t[k, 2]
+            n0 = R[k, 0, 0] * N[m, 0] + R[k, 0, 1] * N[m, 1] + R[k, 0, 2] * N[m, 2]
+            n1 = R[k, 1, 0] * N[m, 0] + R[k, 1, 1] * N[m, 1] + R[k, 1, 2] * N[m, 2]
+            n2 = R[k, 2, 0] * N[m, 0] + R[k, 2, 1] * N[m, 1] + R[k, 2, 2] * N[m, 2]
+            if x0 * n0 + x1 * n1 + x2 * n2 >= 0 or x2 <= 1e-6:
+                continue
+            u = np.floor(K[0, 0] * x0 / x2 + K[0, 2] + 0.5)
+            v = np.floor(K[1, 1] * x1 / x2 + K[1, 2] + 0.5)
+            if u < 0 or u >= w or v < 0 or v >= h:
+                continue
+            d = depth[int(v), int(u)]
+            if d <= 0:
+                continue
+            owner[f] = k
+            xs[f, 0], xs[f, 1], xs[f, 2] = x0, x1, x2
+            zd[f] = d
+            f += 1
+    return owner[:f], xs[:f], zd[:f]
+
+
 def coverage_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
                   depth: np.ndarray, distance: float, sensor: str = "none",
                   model_step: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -161,31 +199,21 @@ def coverage_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: n
 
     model_step: every model_step-th model point only (a cheaper, coarser figure).
     """
-    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    R, t = np.ascontiguousarray(R, np.float64), np.ascontiguousarray(t, np.float64)
     H = len(R)
     if len(points) == 0:
         return np.zeros(H), np.zeros(H)
-    P, N = surface.points[::model_step], surface.normals[::model_step]
-    xc = np.einsum("hij,mj->hmi", R, P) + t[:, None, :]  # (H,M,3)
-    nc = np.einsum("hij,mj->hmi", R, N)
-    z = xc[..., 2]
-    facing = (np.einsum("hmi,hmi->hm", xc, nc) < 0) & (z > 1e-6)
-    uv = np.floor(geometry.project(np.where(facing[..., None], xc, 1.0).reshape(-1, 3), K) + 0.5)
-    uv = uv.reshape(H, -1, 2)
-    h, w = depth.shape
-    facing &= (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
-    u = np.where(facing, uv[..., 0], 0).astype(np.int64)
-    v = np.where(facing, uv[..., 1], 0).astype(np.int64)
-    zd = depth[v, u]
-    facing &= zd > 0
-    thr = sensors.inlier_thresholds(sensor, z, distance)
-    seen = facing & (zd >= z - thr)  # V: not hidden by a scene point in front of it
-    n_facing, n_seen = facing.sum(1), seen.sum(1)
+    P = np.ascontiguousarray(surface.points[::model_step])
+    N = np.ascontiguousarray(surface.normals[::model_step])
+    which, xs, zd = _facing(R, t, P, N, np.asarray(K, np.float64), np.ascontiguousarray(depth, np.float64))
+    thr = sensors.inlier_thresholds(sensor, xs[:, 2], distance)
+    seen = zd >= xs[:, 2] - thr  # V: not hidden by a scene point in front of it
+    n_facing = np.bincount(which, minlength=H)
+    which, xs, thr = which[seen], xs[seen], thr[seen]
+    n_seen = np.bincount(which, minlength=H)
     visible = np.where(n_facing > 0, n_seen / np.maximum(n_facing, 1), 0.0)
-    which = np.nonzero(seen)[0]
     if len(which) == 0:
         return np.zeros(H), visible
-    xs, thr = xc[seen], thr[seen]
     d, _ = cKDTree(np.asarray(points, np.float64)).query(xs, distance_upper_bound=float(thr.max()))
     hits = np.bincount(which, weights=(d <= thr).astype(np.float64), minlength=H)
     return np.where(n_seen > 0, hits / np.maximum(n_seen, 1), 0.0), visible
@@ -205,8 +233,10 @@ def agreement_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: 
         return np.zeros(len(R))
     pts = np.asarray(points, np.float64)
     thr = sensors.inlier_thresholds(sensor, pts[:, 2], distance)
+    if coarse:
+        return grid_inliers(pts, thr, surface, R, t)
     xm = np.einsum("hni,hij->hnj", pts[None] - t[:, None, :], R)  # (H,N,3)
-    d, _ = surface.nearest(xm.reshape(-1, 3), float(thr.max()), coarse)
+    d, _ = surface.nearest(xm.reshape(-1, 3), float(thr.max()))
     return np.mean(d.reshape(len(R), -1) <= thr, axis=1)
 
 

@@ -269,6 +269,8 @@ class Estimator:
         for obj in self.objects:
             if self.config.register != "off":
                 obj.surface.grid()
+            if self.config.register != "off" or self.config.refine:
+                obj.surface.fine_grid(), obj.surface.neighbours()
             b = obj.bundle
             shapes = {(b.input.height, b.input.width), (obj.first.height, obj.first.width)}  # first runs plan memory
             if obj.zoom_grid:

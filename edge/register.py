@@ -68,6 +68,7 @@ class RegisterSettings:
     fine_iterations: int = 12
     model_step: int = 8  # every 8th model point for the coarse coverage
     margin: float = 0.02  # support another start needs over the hint's own refinement
+    lookup: str = "fine"  # the fine step's model points (edge.icp.refine_many)
 
 
 def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: np.ndarray, depth: np.ndarray,
@@ -96,7 +97,7 @@ def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: 
 
     coarse = pts[voting.subsample(len(pts), st.coarse_points)]
     b = icp.refine_many(coarse, surface, Rs, ts, max_distance=0.5 * diameter, iterations=st.coarse_iterations,
-                        coarse=True)
+                        lookup="coarse")
     s = (candidates.agreement_many(coarse, surface, b.R, b.t, distance, sensor, coarse=True)
          * candidates.coverage_many(coarse, surface, b.R, b.t, K, depth, distance, sensor, st.model_step)[0])
     best = np.argsort(-s, kind="stable")[:st.keep]
@@ -124,5 +125,5 @@ def refine(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np
     pts = np.asarray(points, np.float64)
     fine = pts[voting.subsample(len(pts), settings.fine_points)]
     f = icp.refine_many(fine, surface, np.asarray(R, np.float64), np.asarray(t, np.float64),
-                        max_distance=0.1 * diameter, iterations=settings.fine_iterations)
+                        max_distance=0.1 * diameter, iterations=settings.fine_iterations, lookup=settings.lookup)
     return f.R, f.t

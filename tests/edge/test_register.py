@@ -80,11 +80,38 @@ def test_a_batch_refines_each_pose_as_alone(surface):
     # voxel centre)
     g = surface.grid()
     q = (pts - T_TRUE) @ R_TRUE
-    dg, ig = surface.nearest(q, 0.05, coarse=True)
+    ig, inside = g.query(q)
+    dg = np.linalg.norm(q - surface.points[ig], axis=1)
     dt, _ = surface.nearest(q, 0.05)
-    assert np.all(np.isfinite(dg)) and np.all(dg - dt <= np.sqrt(3) * g.voxel + 1e-12)
-    far, _ = surface.nearest(q + 1.0, 0.05, coarse=True)
-    assert np.all(np.isinf(far))
+    assert inside.all() and np.all(dg - dt <= np.sqrt(3) * g.voxel + 1e-12)
+    assert not g.query(q + 1.0)[1].any()
+    # the grid's inliers, as the numpy lookup counts them
+    thr = np.full(len(pts), 0.004)
+    Rs2 = np.stack([R_TRUE, synth.rotation(0.2, 0.0, 0.0) @ R_TRUE])
+    ts2 = np.stack([T_TRUE, T_TRUE + 0.003])
+    want = []
+    for R, t in zip(Rs2, ts2):
+        qm = (pts - t) @ R
+        i, ok = g.query(qm)
+        want.append(np.mean(ok & (np.linalg.norm(qm - surface.points[i], axis=1) <= thr)))
+    assert np.array_equal(icp.grid_inliers(pts, thr, surface, Rs2, ts2), want)
+
+
+@pytest.mark.parametrize("lookup", ["coarse", "fine"])
+def test_the_grid_lookups_refine_as_the_tree(surface, lookup):
+    pts, _ = _view()
+    Rs = np.stack([synth.rotation(0.1, 0.05, 0.0) @ R_TRUE, synth.rotation(0.0, -0.1, 0.08) @ R_TRUE])
+    ts = np.stack([T_TRUE + 0.005, T_TRUE - 0.008])
+    tree = icp.refine_many(pts, surface, Rs, ts, max_distance=0.02, iterations=12)
+    grid = icp.refine_many(pts, surface, Rs, ts, max_distance=0.02, iterations=12, lookup=lookup)
+    assert grid.moving.all()
+    # each pose ends where the tree's does: the fine grid (with its neighbour search) within half a mm
+    tol = 0.002 if lookup == "coarse" else 0.0005
+    for i in range(2):
+        assert np.linalg.norm(grid.t[i] - tree.t[i]) < tol and rotation_angle_deg(grid.R[i] @ tree.R[i].T) < 0.5
+    assert np.linalg.norm(tree.t[0] - T_TRUE) < 0.0005  # the first start is near enough to reach the truth
+    with pytest.raises(ValueError, match="lookup"):
+        icp.refine_many(pts, surface, Rs, ts, max_distance=0.02, lookup="octree")
 
 
 def test_the_estimator_registers_when_the_votes_miss(tmp_path):
