@@ -267,10 +267,8 @@ class Estimator:
         voting.warm_up()
         radial_fit.warm_up()
         for obj in self.objects:
-            if self.config.register != "off":
-                obj.surface.grid()
             if self.config.register != "off" or self.config.refine:
-                obj.surface.fine_grid(), obj.surface.neighbours()
+                register.warm_up(obj.surface, obj.bundle.diameter)
             b = obj.bundle
             shapes = {(b.input.height, b.input.width), (obj.first.height, obj.first.width)}  # first runs plan memory
             if obj.zoom_grid:

@@ -127,3 +127,13 @@ def refine(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np
     f = icp.refine_many(fine, surface, np.asarray(R, np.float64), np.asarray(t, np.float64),
                         max_distance=0.1 * diameter, iterations=settings.fine_iterations, lookup=settings.lookup)
     return f.R, f.t
+
+
+def warm_up(surface: icp.ModelSurface, diameter: float) -> None:
+    """Build the model's grids and compile (or load from the cache) the numba kernels of the
+    registration, the refinement and their figures, so the first frame is not slow."""
+    t = np.array([0.0, 0.0, 2.0 * diameter + 0.1])
+    pts = surface.points[::max(1, len(surface.points) // 200)] + t
+    K = np.array([[100.0, 0.0, 8.0], [0.0, 100.0, 8.0], [0.0, 0.0, 1.0]])
+    register(pts, surface, diameter, K, np.full((16, 16), t[2]), 0.01, hint=(np.eye(3), t),
+             settings=RegisterSettings(starts=4, keep=2, coarse_iterations=2, fine_iterations=2))
