@@ -19,6 +19,7 @@ Depth on disk is the stereo-noise depth (uint16 mm, depth_scale 1.0); with
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from edge.sources.bop_scene import GroundTruth, SceneWriter
 from .camera import LINEMOD_K, default_K
 from .depth_noise import StereoNoise, to_uint16_mm
 from .objects import MeshObject, duck, load_mesh_object, write_models
-from .scenes import TableScene, TableSceneConfig
+from .scenes import NoCameraPose, TableScene, TableSceneConfig
 from .training import SceneConfig, iter_training_samples
 
 # The committed sim_inputs/duck set. Changing anything here changes its bytes: regenerate and commit.
@@ -64,13 +65,38 @@ def write_table_scene(out: Path, scene_id: int, obj: MeshObject, frames: int, se
                       config: TableSceneConfig, K: np.ndarray, width: int, height: int,
                       noise: StereoNoise = StereoNoise(), clean_depth: bool = False, progress: bool = True,
                       renderer: str = "tiny") -> Path:
-    """Render one table-top scene into out/<scene_id:06d>/ (BOP), with TinyRenderer or Cycles."""
-    from tqdm import tqdm
+    """Render one table-top scene into out/<scene_id:06d>/ (BOP), with TinyRenderer or Cycles.
 
+    A layout (the settled table: target, distractors) that no camera pose shows as the config asks
+    (a small target rolled behind a box, say) is dropped, and the scene is rendered again from
+    another layout, seeded [seed, k] for the k-th, up to LAYOUTS in all.
+    """
     if renderer not in RENDERERS:
         raise ValueError(f"unknown renderer {renderer!r} ({' or '.join(RENDERERS)})")
     scene_dir = out / f"{scene_id:06d}"
-    scene = TableScene(obj, width, height, K, seed, config, noise)
+    existed = scene_dir.exists()
+    for k in range(LAYOUTS):
+        try:  # a later layout writes every frame again, over what a failed one wrote
+            return _write_layout(scene_dir, scene_id, obj, frames, seed, k, config, K, width, height, noise,
+                                 clean_depth, progress, renderer)
+        except NoCameraPose as e:
+            if k == LAYOUTS - 1:
+                if not existed:
+                    shutil.rmtree(scene_dir, ignore_errors=True)
+                raise NoCameraPose(f"scene {scene_dir}: {LAYOUTS} layouts of seed {seed} tried, the last: {e}") from None
+    raise AssertionError("unreachable")
+
+
+LAYOUTS = 4  # layouts write_table_scene tries for one scene
+
+
+def _write_layout(scene_dir: Path, scene_id: int, obj: MeshObject, frames: int, seed: int, layout: int,
+                  config: TableSceneConfig, K: np.ndarray, width: int, height: int, noise: StereoNoise,
+                  clean_depth: bool, progress: bool, renderer: str) -> Path:
+    """write_table_scene's scene from its layout-th layout (0: the seed's own)."""
+    from tqdm import tqdm
+
+    scene = TableScene(obj, width, height, K, seed if layout == 0 else [seed, layout], config, noise)
     try:
         with SceneWriter(scene_dir, scene_id) as w:
             if renderer == "cycles":

@@ -92,10 +92,14 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
+class NoCameraPose(RuntimeError):
+    """No camera pose of a scene's layout shows its target as the config asks (TableScene.frames)."""
+
+
 class TableScene:
     """A settled table-top scene around a target object, rendered from orbiting cameras."""
 
-    def __init__(self, obj: MeshObject, width: int, height: int, K: np.ndarray, seed: int,
+    def __init__(self, obj: MeshObject, width: int, height: int, K: np.ndarray, seed: int | list[int],
                  config: TableSceneConfig = TableSceneConfig(), noise: StereoNoise = StereoNoise()):
         self.obj, self.W, self.H = obj, int(width), int(height)
         self.K = np.asarray(K, dtype=np.float64)
@@ -183,7 +187,7 @@ class TableScene:
                     continue
                 break
             else:
-                raise RuntimeError(f"no acceptable camera pose in {max_tries} tries (visib range {self.cfg.visib_range})")
+                raise NoCameraPose(f"no acceptable camera pose in {max_tries} tries (visib range {self.cfg.visib_range})")
             rgb = np.where((res.seg < 0)[..., None], self.background, res.rgb)
             rgb = photometric(rgb, rng, self.cfg.photometric_strength, self.cfg.sensor_noise)
             noisy = apply_stereo_noise(res.depth, rng, self.noise, fx=self.K[0, 0])

@@ -66,3 +66,57 @@ def test_bad_arguments():
         generate.main(["--out", "/tmp/x", "--camera", "linemod", "--width", "320", "--height", "240"])
     with pytest.raises(SystemExit):
         generate.main(["--out", "/tmp/x", "--frames", "0"])
+
+
+def _layouts_failing(monkeypatch, failing: int) -> list:
+    """TableScene.frames raises NoCameraPose on the first `failing` layouts; returns the seeds tried."""
+    from export.sim import scenes
+
+    seeds, frames = [], scenes.TableScene.frames
+    init = scenes.TableScene.__init__
+
+    def record(self, obj, width, height, K, seed, *a, **kw):
+        seeds.append(seed)
+        init(self, obj, width, height, K, seed, *a, **kw)
+
+    def maybe_fail(self, n, max_tries=200):
+        it = frames(self, n, max_tries)
+        yield next(it)  # a frame written before the layout fails, as in a real failure
+        if len(seeds) <= failing:
+            raise scenes.NoCameraPose("no acceptable camera pose in 200 tries (visib range (0.3, 0.9))")
+        yield from it
+
+    monkeypatch.setattr(scenes.TableScene, "__init__", record)
+    monkeypatch.setattr(scenes.TableScene, "frames", maybe_fail)
+    return seeds
+
+
+def test_a_layout_no_camera_shows_is_drawn_again(tmp_path, monkeypatch):
+    from export.sim.camera import default_K
+    from export.sim.scenes import TableScene, TableSceneConfig
+
+    cfg, K = TableSceneConfig(min_visib_px=20), default_K(160, 120)
+    seeds = _layouts_failing(monkeypatch, 1)
+    d = generate.write_table_scene(tmp_path, 2, duck(), 3, 7, cfg, K, 160, 120, progress=False)
+    assert seeds == [7, [7, 1]]
+    frames = list(read_scene(d))
+    assert len(frames) == 3 and sorted(p.name for p in (d / "rgb").iterdir()) == [f"{i:06d}.png" for i in range(3)]
+    # the frames are the second layout's, the first one's frame written over
+    monkeypatch.undo()
+    ts = TableScene(duck(), 160, 120, K, [7, 1], cfg)
+    try:
+        want = [f.R for f in ts.frames(3)]
+    finally:
+        ts.close()
+    assert all(np.allclose(f.gt[0].R, R, atol=1e-6) for f, R in zip(frames, want))
+
+
+def test_no_layout_shows_the_target(tmp_path, monkeypatch):
+    from export.sim.camera import default_K
+    from export.sim.scenes import NoCameraPose, TableSceneConfig
+
+    _layouts_failing(monkeypatch, 99)
+    with pytest.raises(NoCameraPose, match=r"000002: 4 layouts of seed 7 tried"):
+        generate.write_table_scene(tmp_path, 2, duck(), 2, 7, TableSceneConfig(min_visib_px=20), default_K(160, 120),
+                                   160, 120, progress=False)
+    assert not (tmp_path / "000002").exists()
