@@ -49,7 +49,8 @@ def add_estimator_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_search_options(p: argparse.ArgumentParser) -> None:
-    """The options that choose how a pose is searched for: --search-scale, --zoom, --register and --no-refine."""
+    """The options that choose how a pose is searched for and trusted: --search-scale, --zoom, --register,
+    --no-refine and --ok-unique."""
     lo, hi = SEARCH_SCALES
     p.add_argument("--search-scale", type=float, default=EstimatorConfig.search_scale,
                    help=f"first pass on this fraction ({lo:g}-{hi:g}) of the bundle's grid, to find the object; "
@@ -62,6 +63,9 @@ def add_search_options(p: argparse.ArgumentParser) -> None:
                         "scene supports it more: auto = for poses that are not ok (edge.register)")
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="skip refining each pose on its own segmented points (edge.register.refine)")
+    p.add_argument("--ok-unique", action=argparse.BooleanOptionalAction, default=EstimatorConfig.ok_unique,
+                   help="an ok pose must be the only pose the scene supports: the registration runs on ok poses "
+                        "too, and an equally supported pose 0.1 d away makes the pose low_confidence")
 
 
 def check_search_scale(value: float) -> None:
@@ -79,7 +83,7 @@ def estimator_config(a: argparse.Namespace, **extra) -> EstimatorConfig:
     return EstimatorConfig(threads=a.threads, icp=a.icp, radial_fit=a.radial_fit, max_points=a.max_points,
                            max_side=a.max_side, candidates=a.candidates, max_instances=a.max_instances,
                            search_scale=a.search_scale, zoom=a.zoom, register=a.register, refine=a.refine,
-                           **extra)
+                           ok_unique=a.ok_unique, **extra)
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -233,7 +237,8 @@ def run_main(argv: list[str]) -> int:
                           candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
                           search_scale=st["estimator.search_scale"], register=st["estimator.register"],
                           refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"],
-                          ok_min_visible=st["estimator.ok_min_visible"])
+                          ok_min_visible=st["estimator.ok_min_visible"], ok_unique=st["estimator.ok_unique"],
+                          ok_rival_margin=st["estimator.ok_rival_margin"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],

@@ -21,7 +21,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import candidates, geometry, horn, icp, radial_fit, register, voting, zoom
+from edge import candidates, geometry, horn, icp, metrics, radial_fit, register, voting, zoom
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
 
@@ -52,6 +52,9 @@ class PoseResult:
     config max_instances > 1, one per blob the scene supports, see Estimator._instances).
     registered: the pose is the global registration of the posed pixels (edge.register),
     which the scene supported more than the voted pose.
+    rival: with config ok_unique, the distance (metres, ADD(-S)) of another pose of the same
+    pixels that the scene supports within ok_rival_margin as well, which makes the pose not ok
+    (0: none found, or not looked for).
     """
     obj_id: int
     name: str
@@ -72,6 +75,7 @@ class PoseResult:
     visible: float | None = None
     instance: int = 0
     registered: bool = False
+    rival: float = 0.0
 
     @property
     def has_pose(self) -> bool:
@@ -147,6 +151,12 @@ class EstimatorConfig:
     # view fits wrong poses as closely as the right one (agreement ~1)
     ok_min_coverage: float = 0.9
     ok_min_visible: float = 0.4
+    # an ok pose is also the only answer the scene supports: the registration runs on it too, and
+    # another pose more than a tenth of the diameter away (ADD(-S)) with a support (agreement x
+    # coverage) within ok_rival_margin of its own makes it low_confidence (half an object in view
+    # can fit a whole one in another pose as well)
+    ok_unique: bool = False
+    ok_rival_margin: float = 0.05
     inlier_distance: float = 0.01  # metres, for the confidence
     sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005
@@ -178,6 +188,7 @@ class _Hypothesis:
     coverage: float | None = None
     visible: float | None = None
     registered: bool = False
+    rival: float = 0.0  # PoseResult.rival
 
     @property
     def support(self) -> float:
@@ -235,6 +246,7 @@ class ObjectModel:
         self.networks = BundleNetworks(bundle, threads=cfg.threads, several=several, providers=cfg.providers,
                                        pool=pool)
         self.surface = icp.model_surface(bundle.model_points)
+        self.rival_points = bundle.model_points[voting.subsample(len(bundle.model_points), register.RIVAL_POINTS)]
         # the grids every frame uses: the first pass's (search_scale for networks of any grid with a zoom
         # pass, else the bundle's) and the zoom pass's square (None: the first pass's size)
         zooms = cfg.zoom != "off" and bundle.zoom is not None
@@ -384,7 +396,7 @@ class Estimator:
         res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
         res.zoom = h.window.zoom if h.window is not None else 1.0
         res.n_candidates, res.candidate, res.coverage, res.visible = h.n_candidates, h.candidate, h.coverage, h.visible
-        res.registered = h.registered
+        res.registered, res.rival = h.registered, h.rival
         R, t, res.confidence = h.R, h.t, h.confidence
         if cfg.icp:
             t4 = time.perf_counter()
@@ -399,11 +411,14 @@ class Estimator:
         else:
             self._cover(obj, h)
             res.coverage, res.visible = h.coverage, h.visible
-        res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible)
+        res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival)
         res.status = LOW_CONFIDENCE if res.reason else OK
 
-    def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float) -> str:
-        """Why a pose with these figures is not ok ('' when it is): the one ok rule."""
+    def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float,
+                 rival: float = 0.0) -> str:
+        """Why a pose with these figures is not ok ('' when it is): the one ok rule.
+
+        rival: the distance (metres) of another pose the scene supports as well (PoseResult.rival)."""
         cfg = self.config
         if confidence < obj.min_confidence:
             return (f"{confidence:.0%} of scene points on the posed model "
@@ -415,6 +430,9 @@ class Estimator:
         if visible < cfg.ok_min_visible:
             return (f"{visible:.0%} of the posed model's camera-facing surface is in view "
                     f"(< {cfg.ok_min_visible:.0%}): too little seen to trust")
+        if rival > 0:
+            return (f"another pose {rival * 1000:.0f} mm away fits the scene as well "
+                    f"(support within {cfg.ok_rival_margin:g}): ambiguous")
         return ""
 
     def _trusted(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> bool:
@@ -422,6 +440,9 @@ class Estimator:
         run on it, its refinement is put in done for _register."""
         if h.reason:
             return False
+        if self.config.ok_unique and self.config.register != "off":  # the check registers: keep it for _register
+            r = self._register(obj, h, tm, done)
+            return not self.distrust(obj, r.confidence, r.coverage, r.visible, r.rival)
         hr = self._refined(obj, h, tm) if self.config.refine else h
         self._cover(obj, hr)
         if self.distrust(obj, hr.confidence, hr.coverage, hr.visible):
@@ -446,19 +467,36 @@ class Estimator:
         self._cover(obj, h)
         if cfg.register == "off":
             return h
-        if cfg.register == "auto" and not self.distrust(obj, h.confidence, h.coverage, h.visible):
+        ok = not self.distrust(obj, h.confidence, h.coverage, h.visible)
+        if ok and cfg.register == "auto" and not cfg.ok_unique:
             return h
         t0 = time.perf_counter()
         try:
-            reg = register.register(h.points, obj.surface, obj.bundle.diameter, h.grid_K, h.grid_depth,
+            b = obj.bundle
+            reg = register.register(h.points, obj.surface, b.diameter, h.grid_K, h.grid_depth,
                                     cfg.inlier_distance, cfg.sensor, hint=(h.R, h.t),
-                                    settings=register.RegisterSettings(starts=cfg.register_starts))
-            if reg is None or reg.support <= h.support:
+                                    settings=register.RegisterSettings(starts=cfg.register_starts),
+                                    symmetric=b.symmetric)
+            if reg is None:
                 return h
+            if reg.support <= h.support or (ok and cfg.register == "auto"):
+                # h stays; its rival is the registration's pose, or the registration's own rival
+                gap = metrics.add_or_adi(reg.R, reg.t, h.R, h.t, obj.rival_points, b.symmetric)
+                if reg.from_hint or gap <= register.RIVAL_DISTANCE * b.diameter:
+                    support, gap = reg.rival_support, reg.rival_distance
+                else:
+                    support = reg.support
+                return replace(h, rival=self._rival(h.support, support, gap))
             return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible,
-                           registered=True)
+                           registered=True, rival=self._rival(reg.support, reg.rival_support, reg.rival_distance))
         finally:
             tm["register"] += time.perf_counter() - t0
+
+    def _rival(self, support: float, rival_support: float, gap: float) -> float:
+        """gap (PoseResult.rival) when config ok_unique and the rival's support is within
+        ok_rival_margin of the pose's own, else 0."""
+        cfg = self.config
+        return gap if cfg.ok_unique and gap > 0 and rival_support >= support - cfg.ok_rival_margin else 0.0
 
     def _refined(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
         """h refined on its points (edge.register.refine), kept unless fewer points agree with it."""

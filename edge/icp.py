@@ -101,12 +101,24 @@ class ModelSurface:
         return d, np.where(np.isfinite(d), idx, 0)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _cell(index, origin, voxel, q0, q1, q2):
+    """The model point of the voxel holding model-frame point (q0, q1, q2) (NearestGrid.query); -1
+    outside the grid's box."""
+    nx, ny, nz = index.shape
+    gi = int(np.floor((q0 - origin[0]) / voxel + 0.5))
+    gj = int(np.floor((q1 - origin[1]) / voxel + 0.5))
+    gk = int(np.floor((q2 - origin[2]) / voxel + 0.5))
+    if gi < 0 or gj < 0 or gk < 0 or gi >= nx or gj >= ny or gk >= nz:
+        return -1
+    return index[gi, gj, gk]
+
+
 @nb.njit(cache=True, nogil=True)
 def _grid_inliers(points, thr, R, t, index, origin, voxel, mpts):
     """Fraction (H,) of camera-frame points (N,3) whose grid-nearest model point lies within
     thr (N,) of them, for each pose R (H,3,3), t (H,3) (model-to-camera)."""
     H, N = R.shape[0], points.shape[0]
-    nx, ny, nz = index.shape
     out = np.zeros(H)
     for h in range(H):
         hits = 0
@@ -115,12 +127,9 @@ def _grid_inliers(points, thr, R, t, index, origin, voxel, mpts):
             q0 = R[h, 0, 0] * p0 + R[h, 1, 0] * p1 + R[h, 2, 0] * p2  # R^T (p - t)
             q1 = R[h, 0, 1] * p0 + R[h, 1, 1] * p1 + R[h, 2, 1] * p2
             q2 = R[h, 0, 2] * p0 + R[h, 1, 2] * p1 + R[h, 2, 2] * p2
-            gi = int(np.floor((q0 - origin[0]) / voxel + 0.5))
-            gj = int(np.floor((q1 - origin[1]) / voxel + 0.5))
-            gk = int(np.floor((q2 - origin[2]) / voxel + 0.5))
-            if gi < 0 or gj < 0 or gk < 0 or gi >= nx or gj >= ny or gk >= nz:
+            j = _cell(index, origin, voxel, q0, q1, q2)
+            if j < 0:
                 continue
-            j = index[gi, gj, gk]
             e0, e1, e2 = q0 - mpts[j, 0], q1 - mpts[j, 1], q2 - mpts[j, 2]
             if e0 * e0 + e1 * e1 + e2 * e2 <= thr[i] * thr[i]:
                 hits += 1
@@ -218,7 +227,6 @@ def _grid_icp(scene, Rc, tc, index, origin, voxel, mpts, mnrm, nbrs, max_distanc
     voxel's point). Returns (moving (H,) bool, last threshold, iterations run, converged).
     """
     H, N = Rc.shape[0], scene.shape[0]
-    nx, ny, nz = index.shape
     moving = np.ones(H, np.bool_)
     thr = max_distance
     it, converged = 0, False
@@ -238,12 +246,9 @@ def _grid_icp(scene, Rc, tc, index, origin, voxel, mpts, mnrm, nbrs, max_distanc
                 q0 = Rc[h, 0, 0] * scene[i, 0] + Rc[h, 0, 1] * scene[i, 1] + Rc[h, 0, 2] * scene[i, 2] + tc[h, 0]
                 q1 = Rc[h, 1, 0] * scene[i, 0] + Rc[h, 1, 1] * scene[i, 1] + Rc[h, 1, 2] * scene[i, 2] + tc[h, 1]
                 q2 = Rc[h, 2, 0] * scene[i, 0] + Rc[h, 2, 1] * scene[i, 1] + Rc[h, 2, 2] * scene[i, 2] + tc[h, 2]
-                gi = int(np.floor((q0 - origin[0]) / voxel + 0.5))
-                gj = int(np.floor((q1 - origin[1]) / voxel + 0.5))
-                gk = int(np.floor((q2 - origin[2]) / voxel + 0.5))
-                if gi < 0 or gj < 0 or gk < 0 or gi >= nx or gj >= ny or gk >= nz:
+                j = _cell(index, origin, voxel, q0, q1, q2)
+                if j < 0:
                     continue
-                j = index[gi, gj, gk]
                 e0, e1, e2 = q0 - mpts[j, 0], q1 - mpts[j, 1], q2 - mpts[j, 2]
                 best = e0 * e0 + e1 * e1 + e2 * e2
                 for m in range(nbrs.shape[1]):  # the voxel's point's neighbours: the query's own nearest

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge import candidates, horn, icp, voting
+from edge import candidates, horn, icp, metrics, voting
 
 MODES = ("off", "auto", "always")  # when the estimator registers (EstimatorConfig.register)
 
@@ -52,10 +52,18 @@ class Registration:
     coverage: float
     visible: float
     from_hint: bool = False  # the hint's own refinement won (no other start beat it by the margin)
+    # the best supported other pose refined, farther than RIVAL_DISTANCE x the diameter from this
+    # one (ADD, or ADD-S for a symmetric object): its support (0 when none) and that distance
+    rival_support: float = 0.0
+    rival_distance: float = 0.0
 
     @property
     def support(self) -> float:
         return candidates.support(self.agreement, self.coverage)
+
+
+RIVAL_DISTANCE = 0.1  # x the diameter: a pose this far from another is a different answer (the 10% line)
+RIVAL_POINTS = 300  # model points for the distance between two poses
 
 
 @dataclass(frozen=True)
@@ -73,7 +81,7 @@ class RegisterSettings:
 
 def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: np.ndarray, depth: np.ndarray,
              distance: float, sensor: str = "none", hint: tuple[np.ndarray, np.ndarray] | None = None,
-             settings: RegisterSettings = RegisterSettings()) -> Registration | None:
+             settings: RegisterSettings = RegisterSettings(), symmetric: bool = False) -> Registration | None:
     """The best supported pose of the model on a blob (module docstring); None without points.
 
     points: (N,3) camera-frame points of the blob (metres); K, depth: the grid they come from
@@ -81,6 +89,7 @@ def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: 
     support; hint: a pose (R (3,3), t (3,)) to start from as it is, besides the spread
     rotations (the voted pose). It is always refined, and the returned registration is the
     hint's own refinement unless another start beats its support by more than settings.margin.
+    symmetric: poses are compared by ADD-S (the rival, Registration.rival_*).
     """
     pts = np.asarray(points, np.float64)
     if len(pts) < 3:
@@ -113,8 +122,25 @@ def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: 
     i = int(np.argmax(sup))
     if hint is not None and sup[i] <= sup[0] + st.margin:
         i = 0
+    rival, gap = _rival(surface, fR, ft, sup, i, RIVAL_DISTANCE * diameter, symmetric)
     return Registration(fR[i], ft[i], float(a[i]), float(cov[i]), float(vis[i]),
-                        from_hint=hint is not None and i == 0)
+                        from_hint=hint is not None and i == 0, rival_support=rival, rival_distance=gap)
+
+
+def _rival(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, sup: np.ndarray, i: int, far: float,
+           symmetric: bool) -> tuple[float, float]:
+    """The support and distance of the best supported pose of R (H,3,3), t (H,3) (supports sup (H,))
+    farther than `far` metres from pose i; (0, 0) when none is."""
+    pts = surface.points[voting.subsample(len(surface.points), RIVAL_POINTS)]
+    best, gap = 0.0, 0.0
+    for j in np.argsort(-sup, kind="stable"):
+        if j == i:
+            continue
+        d = metrics.add_or_adi(R[j], t[j], R[i], t[i], pts, symmetric)
+        if d > far:
+            best, gap = float(sup[j]), float(d)
+            break
+    return best, gap
 
 
 def refine(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np.ndarray, t: np.ndarray,

@@ -285,7 +285,8 @@ def bench(argv: list[str]) -> int:
         return int(ExitCode.REFUSED)
     cfg = EstimatorConfig(threads=a.threads, icp=a.icp, max_points=a.max_points, vote_threads=a.vote_threads,
                           radial_fit=a.radial_fit, spinning=a.spin, search_scale=a.search_scale,
-                          zoom=a.zoom, register=a.register, refine=a.refine, max_instances=a.max_instances)
+                          zoom=a.zoom, register=a.register, refine=a.refine, max_instances=a.max_instances,
+                          ok_unique=a.ok_unique)
     stop = StopFlag().install()
     if a.objects:
         try:

@@ -22,7 +22,7 @@ from edge.loop import Sink
 def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = False, threads: int = 2,
                    limit: int = 0, radial_fit: bool = True, oracle: bool = False, max_points: int = 2000,
                    max_instances: int = 1, register: str = "auto", refine: bool = True,
-                   search_scale: float = 1.0, zoom: str = "auto") -> dict:
+                   search_scale: float = 1.0, zoom: str = "auto", ok_unique: bool | None = None) -> dict:
     """Figures of one bundle on one scene folder, through edge.loop and edge.scoring (as replay
     scores). oracle: also the exact-radius figures of OracleRadius (key "oracle")."""
     from edge.bundle import load_objects
@@ -35,7 +35,8 @@ def evaluate_scene(bundle_dir: str | Path, scene_dir: str | Path, icp: bool = Fa
         raise ValueError(f"{bundle_dir}: the exact-radius oracle scores single-object bundles only")
     est = Estimator(objs, EstimatorConfig(icp=icp, threads=threads, radial_fit=radial_fit,
                                           max_instances=max_instances, register=register,
-                                          refine=refine, search_scale=search_scale, zoom=zoom))
+                                          refine=refine, search_scale=search_scale, zoom=zoom,
+                                          ok_unique=EstimatorConfig.ok_unique if ok_unique is None else ok_unique))
     sinks = [OracleRadius(b, est, max_points)] if oracle else []
     summary = replay([Path(scene_dir)], est, sinks, limit=limit)
     ts = summary.targets
@@ -172,7 +173,7 @@ def main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     out = [evaluate_scene(a.bundle, s, a.icp, a.threads, a.limit, a.radial_fit, a.oracle_radius,
                           max_instances=a.max_instances, register=a.register, refine=a.refine,
-                          search_scale=a.search_scale, zoom=a.zoom)
+                          search_scale=a.search_scale, zoom=a.zoom, ok_unique=a.ok_unique)
            for s in a.scenes]
     for r in out:
         print(f"{r['scene']}: ADD<10%d {100 * r['add_accuracy']:.1f}% of {r['frames']} frames, "

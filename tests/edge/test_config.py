@@ -109,3 +109,14 @@ def test_run_refuses_a_bad_config_before_looking_for_a_camera(tmp_path):
     p = _cli("run", "--config", _write(tmp_path, '[run]\nbundles = ["a"]\n[camera]\nfps = 0\n'))
     assert p.returncode == 2 and "camera.fps must be in [1, 120], got 0.0" in p.stderr
     assert "camera" not in p.stderr.split("camera.fps")[0]  # nothing else was tried
+
+
+def test_the_estimator_defaults_are_the_estimator_configs():
+    from edge.estimator import EstimatorConfig
+
+    e = EstimatorConfig()
+    for key, value in C.defaults().items():
+        section, _, field = key.partition(".")
+        if section == "estimator" and hasattr(e, field):
+            want = "bundle" if field == "min_confidence" and e.min_confidence is None else getattr(e, field)
+            assert value == want, key

@@ -61,6 +61,8 @@ def test_the_view_is_registered_from_a_wrong_start(surface):
     # the hint's own refinement from the true pose: nothing beats it by the margin
     h = register.register(pts, surface, d, K, depth, 0.005, hint=(R_TRUE, T_TRUE))
     assert h.from_hint and metrics.add(h.R, h.t, R_TRUE, T_TRUE, surface.points) < 0.005 * d
+    # no other pose 0.1 d away explains the L as well (the rival an ok pose is checked for)
+    assert h.rival_support < h.support - 0.1  # 0: every refined start came back to this pose
     # without a hint, and without points
     assert metrics.add(*(lambda x: (x.R, x.t))(register.register(pts, surface, d, K, depth, 0.005)),
                        R_TRUE, T_TRUE, surface.points) < 0.01 * d
