@@ -86,9 +86,9 @@ SPEC: dict[str, Setting] = {
                                          "an ok pose explains at least this fraction of the surface it shows"),
     "estimator.ok_min_visible": Setting("float", 0.4, _range(0, 1),
                                         "an ok pose has at least this fraction of its camera-facing surface in view"),
-    "estimator.ok_unique": Setting("bool", False, None,
+    "estimator.ok_unique": Setting("bool", True, None,
                                    "an ok pose is the only pose the scene supports (registration on ok poses too)"),
-    "estimator.ok_rival_margin": Setting("float", 0.05, _range(0, 1),
+    "estimator.ok_rival_margin": Setting("float", 0.04, _range(0, 1),
                                          "with ok_unique: a pose 0.1 d away whose support is within this of the "
                                          "pose's own makes it low_confidence"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),

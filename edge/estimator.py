@@ -155,8 +155,8 @@ class EstimatorConfig:
     # another pose more than a tenth of the diameter away (ADD(-S)) with a support (agreement x
     # coverage) within ok_rival_margin of its own makes it low_confidence (half an object in view
     # can fit a whole one in another pose as well)
-    ok_unique: bool = False
-    ok_rival_margin: float = 0.05
+    ok_unique: bool = True
+    ok_rival_margin: float = 0.04
     inlier_distance: float = 0.01  # metres, for the confidence
     sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005

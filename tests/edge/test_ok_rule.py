@@ -96,17 +96,16 @@ def test_no_refine_on_the_command_line():
     assert not estimator_config(p.parse_args(["--no-refine"])).refine
 
 
-def test_an_ok_pose_the_scene_supports_another_way_is_not_ok_with_ok_unique(tmp_path):
+def test_an_ok_pose_the_scene_supports_another_way_is_not_ok(tmp_path):
     # a box turned half about an axis shows the same surface: declared asymmetric, its right pose
     # has a rival as well supported, 0.1 d or more away; declared symmetric, the rival is the same pose
-    from dataclasses import replace
-
-    b = load_bundle(synth.make_bundle(tmp_path / "b", [BOX]))
+    b = load_bundle(synth.make_bundle(tmp_path / "b", [BOX], symmetric=False))
     rgb, d = _frame([BOX])
-    plain = Estimator([b], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    plain = Estimator([b], EstimatorConfig(threads=1, ok_unique=False)).estimate(rgb, d, K)[0]
     assert plain.status == "ok" and plain.rival == 0.0
-    r = Estimator([b], EstimatorConfig(threads=1, ok_unique=True)).estimate(rgb, d, K)[0]
+    r = Estimator([b], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
     assert metrics.add(r.R, r.t, BOX.R, BOX.t, b.model_points) < 0.02 * b.diameter  # the pose stays
     assert r.status == "low_confidence" and "fits the scene as well" in r.reason and r.rival > 0.1 * b.diameter
-    sym = Estimator([replace(b, symmetric=True)], EstimatorConfig(threads=1, ok_unique=True)).estimate(rgb, d, K)[0]
-    assert sym.status == "ok" and sym.rival == 0.0
+    sym = load_bundle(synth.make_bundle(tmp_path / "s", [BOX]))
+    r = Estimator([sym], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    assert r.status == "ok" and r.rival == 0.0

@@ -132,10 +132,14 @@ def test_the_estimator_registers_when_the_votes_miss(tmp_path):
     assert metrics.adi(on.R, on.t, box.R, box.t, b.model_points) < 0.02 * b.diameter
     assert on.coverage is not None and on.visible is not None
     assert "register" in STAGES and on.timings["register"] > 0
-    # auto leaves ok poses alone; always registers them too (and keeps the voted one: nothing beats it)
+    # auto leaves ok poses alone (but for the rival check of ok_unique, which keeps the pose); always
+    # registers them too (and keeps the voted one: nothing beats it)
     right = load_bundle(synth.make_bundle(tmp_path / "r", [box]))
-    auto = Estimator([right], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    auto = Estimator([right], EstimatorConfig(threads=1, ok_unique=False)).estimate(rgb, d, K)[0]
     assert auto.status == "ok" and not auto.registered and auto.timings["register"] == 0
+    unique = Estimator([right], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    assert unique.status == "ok" and not unique.registered and unique.timings["register"] > 0
+    assert np.allclose(unique.R, auto.R) and np.allclose(unique.t, auto.t)
     always = Estimator([right], EstimatorConfig(threads=1, register="always")).estimate(rgb, d, K)[0]
     assert always.timings["register"] > 0
     assert metrics.adi(always.R, always.t, box.R, box.t, b.model_points) < 0.02 * b.diameter

@@ -19,7 +19,7 @@ T0 = synth.T_DEFAULT
 
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory):
-    return load_bundle(synth.make_bundle(tmp_path_factory.mktemp("sum") / "b"))
+    return load_bundle(synth.make_bundle(tmp_path_factory.mktemp("sum") / "b", symmetric=False))  # scored by ADD
 
 
 def _ok(dt, status=OK, confidence=0.9):

@@ -190,13 +190,15 @@ def make_multi_bundle(out: Path, objects: list[tuple[Box, str, dict | None]], bo
 
 
 def tiny_manifest(name: str, obj_id: int, diameter: float, keypoints: np.ndarray, networks: list[dict],
-                  out: Path, n_points: int, resize=(160, 120), note: str = "") -> dict:
+                  out: Path, n_points: int, resize=(160, 120), note: str = "", symmetric: bool = True) -> dict:
     """The manifest of a test bundle in out (model_points.npy already there): dm radii, ImageNet
-    normalisation, input = resize padded to multiples of 32."""
+    normalisation, input = resize padded to multiples of 32. symmetric: as the test boxes are (a
+    half-turn about any of a box's axes shows the same surface, so its right pose has no rival,
+    EstimatorConfig.ok_unique)."""
     w, h = resize
     return {
         "schema_version": 1,
-        "object": {"name": name, "obj_id": int(obj_id), "diameter": float(diameter), "symmetric": False,
+        "object": {"name": name, "obj_id": int(obj_id), "diameter": float(diameter), "symmetric": bool(symmetric),
                    "symmetries_discrete": [], "symmetries_continuous": []},
         "units": {"length": "m", "radius": "dm"}, "radius_scale": 0.1,
         "keypoints": np.asarray(keypoints, np.float64).tolist(),
@@ -218,8 +220,9 @@ def _net_entry(f: Path, keypoints: list[int]) -> dict:
 
 def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np.ndarray = K_DEFAULT,
                 shared: bool = True, obj_id: int | None = None, name: str = "box", kp_pose=None,
-                decoys: dict | None = None, seg_keep=None) -> Path:
-    """Write a verified tiny bundle for boxes[which] into out; returns out (decoys, seg_keep: see baked_maps)."""
+                decoys: dict | None = None, seg_keep=None, symmetric: bool = True) -> Path:
+    """Write a verified tiny bundle for boxes[which] into out; returns out (decoys, seg_keep: see baked_maps).
+    symmetric: see tiny_manifest."""
     boxes = boxes or [Box(EXTENT, R_DEFAULT, T_DEFAULT)]
     bx = boxes[which]
     out = Path(out)
@@ -233,7 +236,8 @@ def make_bundle(out: Path, boxes: list[Box] | None = None, which: int = 0, K: np
         nets.append(_net_entry(onnx_constant_net(out / f"kp{i}.onnx", seg, radius[g]), g))
     np.save(out / "model_points.npy", pts)
     manifest = tiny_manifest(name, bx.obj_id if obj_id is None else obj_id, float(np.linalg.norm(bx.extent)), kps,
-                             nets, out, len(pts), note="test bundle: constant maps baked from a ray-cast")
+                             nets, out, len(pts), note="test bundle: constant maps baked from a ray-cast",
+                             symmetric=symmetric)
     write_manifest(out, manifest)
     return out
 
@@ -269,7 +273,8 @@ def bake_bundle_from_frame(out: Path, frame, gt_index: int, model_points: np.nda
     f = onnx_constant_net(out / "kp0.onnx", seg, radius.astype(np.float32), in_hw=(-(-h // 32) * 32, -(-w // 32) * 32))
     np.save(out / "model_points.npy", np.asarray(model_points, np.float32))
     manifest = tiny_manifest(name, obj_id, diameter, kps, [_net_entry(f, [0, 1, 2])], out, len(model_points),
-                             resize=(w, h), note=f"test bundle baked from scene {frame.scene_id} image {frame.im_id} GT")
+                             resize=(w, h), note=f"test bundle baked from scene {frame.scene_id} image {frame.im_id} GT",
+                             symmetric=False)
     write_manifest(out, manifest)
     return out
 
