@@ -78,6 +78,9 @@ def _outputs(model_bytes: bytes, x: np.ndarray) -> list[np.ndarray]:
 
     so = ort.SessionOptions()
     so.log_severity_level = 3
+    # unoptimised, so the same kernels run on both graphs: with the input's size known, onnxruntime's
+    # optimiser may pick other ones (1.32 does, 6e-8 apart), and only the rewrite is being checked here
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     sess = ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
     return sess.run(None, {sess.get_inputs()[0].name: x})
 

@@ -5,6 +5,7 @@ FB_FUZZ_SECONDS=600 FB_FUZZ_EXAMPLES=20000 pytest tests/firmware_bridge/test_fuz
 """
 import math
 import os
+import shlex
 import shutil
 import subprocess
 
@@ -139,8 +140,11 @@ def test_c_parser_libfuzzer_bounded_run(tmp_path):
     names = ("messages.json", "rejected.json", "streams.json", "quat_edge.json", "v1_messages.json", "v2_messages.json")
     raw = [p for p in corpus.iterdir() if not p.name.endswith("-bodies")]
     assert len(raw) == sum(len(load(n)["vectors"]) for n in names)  # one raw seed per vector, and body seeds
-    run = subprocess.run([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=2048",
-                          str(corpus)], capture_output=True, text=True, timeout=FUZZ_SECONDS + 120)
+    # libFuzzer's rss limit reads ru_maxrss, which a child inherits across exec from its parent (this
+    # pytest process, often > 2 GB after the export tests): a shell that forks the fuzzer starts it afresh
+    cmd = shlex.join([str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1", "-max_len=2048",
+                      str(corpus)])
+    run = subprocess.run(["sh", "-c", f"{cmd}; exit $?"], capture_output=True, text=True, timeout=FUZZ_SECONDS + 120)
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-4000:]
     assert "runtime error" not in log and "ERROR: AddressSanitizer" not in log and "deadly signal" not in log
