@@ -40,9 +40,8 @@ import numba as nb
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
-from edge import geometry, sensors
+from edge import cells, geometry, sensors
 from edge.icp import ModelSurface, grid_inliers
 
 # the 4 neighbour offsets (dy, dx) that, with their mirror images, make 8-connectivity
@@ -214,8 +213,7 @@ def coverage_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: n
     visible = np.where(n_facing > 0, n_seen / np.maximum(n_facing, 1), 0.0)
     if len(which) == 0:
         return np.zeros(H), visible
-    d, _ = cKDTree(np.asarray(points, np.float64)).query(xs, distance_upper_bound=float(thr.max()))
-    hits = np.bincount(which, weights=(d <= thr).astype(np.float64), minlength=H)
+    hits = np.bincount(which, weights=cells.within(points, xs, thr).astype(np.float64), minlength=H)
     return np.where(n_seen > 0, hits / np.maximum(n_seen, 1), 0.0), visible
 
 
@@ -236,8 +234,7 @@ def agreement_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: 
     if coarse:
         return grid_inliers(pts, thr, surface, R, t)
     xm = np.einsum("hni,hij->hnj", pts[None] - t[:, None, :], R)  # (H,N,3)
-    d, _ = surface.nearest(xm.reshape(-1, 3), float(thr.max()))
-    return np.mean(d.reshape(len(R), -1) <= thr, axis=1)
+    return np.mean(cells.within(surface.points, xm.reshape(-1, 3), np.tile(thr, len(R))).reshape(len(R), -1), axis=1)
 
 
 def support(agreement: float, covered: float) -> float:

@@ -21,7 +21,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import candidates, geometry, horn, icp, metrics, radial_fit, register, voting, zoom
+from edge import candidates, cells, geometry, horn, icp, metrics, radial_fit, register, voting, zoom
 from edge.bundle import Bundle
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
 
@@ -278,6 +278,7 @@ class Estimator:
         """Load the numba kernels and run each session once, so the first frame is not slow."""
         voting.warm_up()
         radial_fit.warm_up()
+        cells.warm_up()
         for obj in self.objects:
             if self.config.register != "off" or self.config.refine:
                 register.warm_up(obj.surface, obj.bundle.diameter)

@@ -28,7 +28,7 @@ class NearestGrid:
     the query's voxel centre, so its distance may exceed the nearest one's by up to a voxel
     diagonal (twice the query's distance to that centre). The ICP steps look pairs up here (a
     fine grid with a search of the found point's neighbours for the refinement); the figures
-    the ok rule reads (edge.candidates) come from the tree, but for the coarse starts'.
+    the ok rule reads (edge.candidates) are exact (edge.cells), but for the coarse starts'.
     """
     origin: np.ndarray  # (3,) corner of voxel (0,0,0), metres
     voxel: float
