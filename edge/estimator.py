@@ -439,7 +439,7 @@ class Estimator:
     def _trusted(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> bool:
         """Whether h, refined (config refine), is ok by the rule; if so, and registration would not
         run on it, its refinement is put in done for _register."""
-        if h.reason:
+        if h.reason or math.isinf(obj.min_confidence):  # no pose of this object can be ok: nothing to check
             return False
         if self.config.ok_unique and self.config.register != "off":  # the check registers: keep it for _register
             r = self._register(obj, h, tm, done)
