@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from edge import metrics
+from edge import metrics, register
 from tests.support import synthetic as synth
 from edge.bundle import BundleError, InputSpec, ZoomSpec, load_bundle
 from edge.estimator import OK, Estimator, EstimatorConfig
@@ -138,6 +138,23 @@ def test_auto_zoom_looks_closer_only_at_a_pose_that_is_not_ok(tmp_path, coded):
     assert strict.zoom > 1.5
     with pytest.raises(ValueError, match="zoom must be one of auto, always, off"):
         Estimator([zoomed], EstimatorConfig(zoom=True))
+
+
+def test_auto_zoom_registers_nothing_to_check_an_object_with_no_threshold(tmp_path, coded, monkeypatch):
+    # the bundle's ok threshold was not reached (inf): no pose can be ok, so auto zooms without
+    # registering the first pass's pose for the ok check, and returns the same pose
+    box, rgb, depth = coded
+    zoomed = load_bundle(synth.make_decoder_bundle(tmp_path / "z", box, zoom={"object_px": 52, "max_zoom": 2.0}))
+    calls = []
+    real = register.register
+    monkeypatch.setattr(register, "register", lambda *a, **k: calls.append(1) or real(*a, **k))
+    strict = Estimator([zoomed], EstimatorConfig(threads=1, min_confidence=1.0)).estimate(rgb, depth, K)[0]
+    n_strict = len(calls)
+    calls.clear()
+    none = Estimator([zoomed], EstimatorConfig(threads=1, min_confidence=float("inf"))).estimate(rgb, depth, K)[0]
+    assert none.status == "low_confidence" and "not reached" in none.reason
+    assert none.zoom == strict.zoom > 1.5 and np.allclose(none.t, strict.t) and np.allclose(none.R, strict.R)
+    assert len(calls) == n_strict - 1 >= 1
 
 
 def test_zoomed_pose_goes_through_icp(tmp_path, coded):
