@@ -32,8 +32,9 @@ MANIFEST = "manifest.json"
 PRECISIONS = ("fp32", "fp16", "int8")
 NUM_KEYPOINTS = 3
 # manifest input.channels -> network input channels: the colour (3), then for "rgbn" the
-# camera-frame surface normals of the depth (edge.geometry.depth_normals) on the same grid
-INPUT_CHANNELS = {"rgb": 3, "rgbn": 6}
+# camera-frame surface normals of the depth on the same grid, for "rgbns" those and the pixel's
+# metric scale (edge.geometry.depth_channels)
+INPUT_CHANNELS = {"rgb": 3, "rgbn": 6, "rgbns": 7}
 
 MAX_MANIFEST_BYTES = 1 << 20
 MAX_JSON_DEPTH = 32  # the demo manifest nests 6 deep
@@ -107,7 +108,7 @@ class InputSpec:
 
     @property
     def needs_depth(self) -> bool:
-        """Whether preprocessing needs the frame's depth and K (normals), not only its colour."""
+        """Whether preprocessing needs the frame's depth and K (edge.geometry.depth_channels), not only its colour."""
         return self.channels != "rgb"
 
 

@@ -207,3 +207,42 @@ def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_jump: float = 0.05) ->
     out[1:-1, 1:-1, 1] = ny * s
     out[1:-1, 1:-1, 2] = nz * s
     return out
+
+
+def depth_scale(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The metric size of each pixel, (H,W,1) float32: log2(z / fx / 1 mm), 0 where no depth.
+
+    A thing of diameter d at depth z spans d fx / z pixels, so colour and normals alone
+    cannot tell it from a look-alike of twice its size at twice the distance (a sphere
+    gives the same normals image at any size); with this channel a network can. Log2 of
+    millimetres per pixel: 1 at z = 0.5 m and fx = 250 px (the OAK-D at 320 x 240), one
+    unit per doubling of the distance. Pointwise, so a cut-out's values (K shifted to it)
+    equal the whole image's there.
+    """
+    d = np.asarray(depth_m)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {d.shape}")
+    fx = check_intrinsics(K)[0, 0]
+    ok = np.isfinite(d) & (d > 0)
+    z = np.where(ok, d, 1.0).astype(np.float64)
+    return np.where(ok, np.log2(z * 1e3 / fx), 0.0).astype(np.float32)[:, :, None]
+
+
+# network input kind (a bundle's input.channels) -> the depth channels after the colour
+DEPTH_CHANNELS = {"rgb": (), "rgbn": ("normals",), "rgbns": ("normals", "scale")}
+
+
+def depth_channels(depth_m: np.ndarray, K: np.ndarray, channels: str) -> np.ndarray:
+    """The channels (H,W,G) float32 an input kind puts after the colour, from a depth (H,W) metres
+    and its K: "rgbn" the normals (depth_normals, G = 3), "rgbns" the normals then the pixel
+    scale (depth_scale, G = 4), "rgb" none (G = 0). Each value depends on its pixel and its 4
+    neighbours only (cut-outs with a 1-pixel margin give the whole image's values)."""
+    if channels not in DEPTH_CHANNELS:
+        raise ValueError(f"input must be one of {', '.join(DEPTH_CHANNELS)}, got {channels!r}")
+    d = np.asarray(depth_m)
+    parts = [{"normals": depth_normals, "scale": depth_scale}[name](d, K) for name in DEPTH_CHANNELS[channels]]
+    if not parts:
+        if d.ndim != 2:
+            raise ValueError(f"depth must be (H,W), got shape {d.shape}")
+        return np.zeros(d.shape + (0,), np.float32)
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)

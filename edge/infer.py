@@ -4,8 +4,8 @@ One InferenceSession per network of a bundle (CPU provider unless told
 otherwise). Preprocessing follows the manifest exactly (docs/interfaces.md):
 bilinear resize to ``input.resize``, /255, minus mean, divided by std,
 zero-padded bottom/right to (``input.height``, ``input.width``), NCHW float32;
-``input.channels`` "rgbn" appends 3 channels, the camera-frame surface normals of
-the depth on the same grid (grid_normals). Outputs are cropped back to the resize area, so callers see maps of shape
+``input.channels`` "rgbn" and "rgbns" append the depth's channels on the same grid
+(grid_geometry: the camera-frame surface normals, and for "rgbns" each pixel's metric scale). Outputs are cropped back to the resize area, so callers see maps of shape
 (resize_height, resize_width).
 """
 from __future__ import annotations
@@ -31,18 +31,18 @@ def in_spec_order(image: np.ndarray, spec: InputSpec, order: str = "RGB") -> np.
     return image if order == spec.channel_order else image[:, :, ::-1]
 
 
-def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = None,
+def to_tensor(image: np.ndarray, spec: InputSpec, depth_in: np.ndarray | None = None,
               shape: tuple[int, int] | None = None) -> np.ndarray:
     """(h,w,3) colour in [0,255] on the resize grid -> (1,C,spec.height,spec.width) float32,
     (x/255 - mean)/std, zero-padded bottom/right; C = spec.num_channels. shape: another (height,
     width) to pad to (a zoom grid, for networks that take any grid).
 
-    normals: (h,w,3) on the same grid, channels 3..5 as they are (already in [-1, 1]);
-    required when the spec wants them ("rgbn"), refused otherwise.
+    depth_in: (h,w,C-3) depth channels on the same grid (edge.geometry.depth_channels), channels
+    3.. as they are; required when the spec wants them ("rgbn", "rgbns"), refused otherwise.
     """
-    if (normals is not None) != spec.needs_depth:
+    if (depth_in is not None) != spec.needs_depth:
         raise ValueError(f"bundle input {spec.channels!r} " +
-                         ("needs the depth normals (pass depth_m and K)" if spec.needs_depth else "takes no normals"))
+                         ("needs the depth channels (pass depth_m and K)" if spec.needs_depth else "takes no depth"))
     # (x/255 - mean)/std == x*a + b, one fused pass
     a = (1.0 / (255.0 * np.asarray(spec.std, np.float32))).astype(np.float32)
     b = (-np.asarray(spec.mean, np.float32) / np.asarray(spec.std, np.float32)).astype(np.float32)
@@ -50,15 +50,16 @@ def to_tensor(image: np.ndarray, spec: InputSpec, normals: np.ndarray | None = N
     out = np.zeros((1, spec.num_channels) + (shape or (spec.height, spec.width)), np.float32)
     chw = np.ascontiguousarray(image.transpose(2, 0, 1))
     out[0, :3, :h, :w] = chw * a[:, None, None] + b[:, None, None]
-    if normals is not None:
-        if normals.shape != (h, w, 3):
-            raise ValueError(f"normals {normals.shape} do not match the colour grid {(h, w, 3)}")
-        out[0, 3:6, :h, :w] = normals.transpose(2, 0, 1)
+    if depth_in is not None:
+        g = spec.num_channels - 3
+        if depth_in.shape != (h, w, g):
+            raise ValueError(f"depth channels {depth_in.shape} do not match the colour grid {(h, w, g)}")
+        out[0, 3:, :h, :w] = depth_in.transpose(2, 0, 1)
     return out
 
 
 def depth_for_input(spec: InputSpec, image: np.ndarray, depth_m: np.ndarray | None, K: np.ndarray | None) -> bool:
-    """Whether the bundle's input needs the frame's depth ("rgbn"); ValueError when it does and the
+    """Whether the bundle's input needs the frame's depth ("rgbn", "rgbns"); ValueError when it does and the
     depth (H,W) metres or K is missing, or the depth is not the colour's size."""
     if not spec.needs_depth:
         return False
@@ -69,20 +70,20 @@ def depth_for_input(spec: InputSpec, image: np.ndarray, depth_m: np.ndarray | No
     return True
 
 
-def grid_normals(depth_m: np.ndarray, K: np.ndarray, spec: InputSpec) -> np.ndarray:
-    """Surface normals (resize_height, resize_width, 3) of a frame's depth on the network grid.
+def grid_geometry(depth_m: np.ndarray, K: np.ndarray, spec: InputSpec) -> np.ndarray:
+    """The depth channels (resize_height, resize_width, C-3) of a frame on the network grid.
 
     The depth sample of each grid pixel is the nearest frame pixel (output_to_frame_pixels,
     as the estimator samples depth for voting) and K is scaled to the grid (scale_intrinsics):
-    geometry.depth_normals(depth_m[rows][:, cols], K'), the same as training computes on
-    frames cached at the resize size.
+    geometry.depth_channels(depth_m[rows][:, cols], K', spec.channels), the same as training
+    computes on frames cached at the resize size.
     """
     depth_m = np.asarray(depth_m)
     if depth_m.ndim != 2:
         raise ValueError(f"depth must be (H,W), got shape {depth_m.shape}")
     hw = (spec.resize_height, spec.resize_width)
     rows, cols = output_to_frame_pixels(hw, depth_m.shape)
-    return geometry.depth_normals(depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape))
+    return geometry.depth_channels(depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), spec.channels)
 
 
 def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB", depth_m: np.ndarray | None = None,
@@ -91,17 +92,17 @@ def preprocess(image: np.ndarray, spec: InputSpec, order: str = "RGB", depth_m: 
 
     image: (H,W,3) uint8 in channel order ``order`` (RGB unless told).
     depth_m (H,W) metres and K (3,3) of the frame: used when the bundle's input is
-    "rgbn" (required then), ignored for "rgb".
+    "rgbn" or "rgbns" (required then), ignored for "rgb".
     Returns (1,C,spec.height,spec.width) float32, C = spec.num_channels:
-        x[:3] = (resize(image)/255 - mean) / std, x[3:6] = grid_normals(depth_m, K) ("rgbn"),
+        x[:3] = (resize(image)/255 - mean) / std, x[3:] = grid_geometry(depth_m, K, spec),
     zero-padded bottom/right.
     """
     image = in_spec_order(image, spec, order)
     h, w = image.shape[:2]
-    normals = grid_normals(depth_m, K, spec) if depth_for_input(spec, image, depth_m, K) else None
+    depth_in = grid_geometry(depth_m, K, spec) if depth_for_input(spec, image, depth_m, K) else None
     if (w, h) != (spec.resize_width, spec.resize_height):
         image = cv2.resize(image, (spec.resize_width, spec.resize_height), interpolation=cv2.INTER_LINEAR)
-    return to_tensor(image, spec, normals)
+    return to_tensor(image, spec, depth_in)
 
 
 def session_options(threads: int = 2, several: bool = False):

@@ -131,16 +131,17 @@ def zoom_window(mask: np.ndarray, frame_shape: tuple[int, int], spec: InputSpec,
     return Window(sx, sy, (w - 1) / 2.0 - sx * cx, (h - 1) / 2.0 - sy * cy, h, w, float(z))
 
 
-def window_normals(depth_m: np.ndarray, K: np.ndarray, window: Window) -> np.ndarray:
-    """Surface normals (window.h, window.w, 3) on the window's grid: geometry.depth_normals of the
-    nearest frame depth of each grid pixel (Window.frame_pixels, 0 outside the frame, as the
-    estimator samples the zoomed depth) with the grid's K (Window.intrinsics)."""
+def window_geometry(depth_m: np.ndarray, K: np.ndarray, window: Window, channels: str) -> np.ndarray:
+    """The depth channels (window.h, window.w, G) of input kind `channels` on the window's grid:
+    geometry.depth_channels of the nearest frame depth of each grid pixel (Window.frame_pixels,
+    0 outside the frame, as the estimator samples the zoomed depth) with the grid's K
+    (Window.intrinsics)."""
     depth_m = np.asarray(depth_m)
     if depth_m.ndim != 2:
         raise ValueError(f"depth must be (H,W), got shape {depth_m.shape}")
     rows, cols, inside = window.frame_pixels(depth_m.shape)
     d = np.where(inside, depth_m[rows][:, cols], np.float32(0))
-    return geometry.depth_normals(d, window.intrinsics(K))
+    return geometry.depth_channels(d, window.intrinsics(K), channels)
 
 
 def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order: str = "RGB",
@@ -149,13 +150,13 @@ def preprocess_window(image: np.ndarray, spec: InputSpec, window: Window, order:
 
     Bilinear resampling of the frame onto the window's grid; grid pixels outside
     the frame get the mean colour, i.e. 0 after normalisation, like the padding.
-    "rgbn" bundles (depth_m (H,W) metres and K required then, ignored otherwise):
-    channels 3..5 are window_normals, 0 outside the frame.
+    "rgbn" and "rgbns" bundles (depth_m (H,W) metres and K required then, ignored otherwise):
+    channels 3.. are window_geometry, 0 outside the frame.
     """
     image = in_spec_order(image, spec, order)
-    normals = window_normals(depth_m, K, window) if depth_for_input(spec, image, depth_m, K) else None
+    depth_in = window_geometry(depth_m, K, window, spec.channels) if depth_for_input(spec, image, depth_m, K) else None
     mean = tuple(float(m) * 255.0 for m in spec.mean)
     img = cv2.warpAffine(image.astype(np.float32), window.affine, (window.w, window.h), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=mean)
     full = (window.h, window.w) == (spec.resize_height, spec.resize_width)
-    return to_tensor(img, spec, normals, shape=None if full else (window.h, window.w))
+    return to_tensor(img, spec, depth_in, shape=None if full else (window.h, window.w))

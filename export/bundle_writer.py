@@ -68,7 +68,8 @@ def _objects_manifest(m: dict, per_object: list[dict], zooms: list[dict | None])
 
 def input_spec(width: int = 320, height: int = 256, resize_width: int = 320, resize_height: int = 240,
                channels: str = "rgb") -> dict:
-    """The manifest's input section; channels "rgb" or "rgbn" (rgb + depth normals, computed by the edge)."""
+    """The manifest's input section; channels "rgb", "rgbn" or "rgbns" (rgb + depth channels, computed
+    by the edge: edge.geometry.depth_channels)."""
     return {"width": width, "height": height, "resize": {"width": resize_width, "height": resize_height},
             "pad": "bottom_right", "channel_order": "RGB", "channels": channels,
             "mean": list(MEAN), "std": list(STD)}

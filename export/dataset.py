@@ -15,11 +15,11 @@ Crops: the network is fully convolutional, so it trains on crops (e.g.
 object (jittered), the rest anywhere, partly outside the frame; outside
 pixels are 0 after normalisation, as the edge's bottom/right padding.
 
-Inputs "rgb" (3 channels) or "rgbn" (6: RGB, then the camera-frame surface
-normals of the cached sensor depth, edge.geometry.depth_normals with the frame's K:
-the cached frame is the network grid the edge computes normals on). Normals
-are cut from the whole frame's normals, never colour-augmented and not
-normalised (already in [-1, 1]); 0 outside the frame, as the edge pads.
+Inputs "rgb" (3 channels), "rgbn" (6: RGB, then the camera-frame surface
+normals of the cached sensor depth) or "rgbns" (7: also each pixel's metric scale),
+edge.geometry.depth_channels with the frame's K: the cached frame is the network
+grid the edge computes them on. The depth channels are cut from the whole frame's,
+never colour-augmented and not normalised; 0 outside the frame, as the edge pads.
 """
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ from typing import Iterable
 import numpy as np
 
 from edge.bundle import INPUT_CHANNELS, radius_slice
-from edge.geometry import depth_normals
+from edge.geometry import depth_channels
 from export.targets import radius_targets, resize_sample, sample_like_edge
 
 DEPTH_UNIT = 1e-4  # metres per cached depth unit (0.1 mm)
@@ -62,23 +62,24 @@ class Cache:
     def depth_m(self, i: int) -> np.ndarray:
         return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
 
-    def normals(self, i: int, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
-        """Surface normals (h,w,3) float32 of frame i's sensor depth (the noise-free depth in caches
-        without one; edge.geometry.depth_normals with its K), or of the part [rows, cols] (steps
-        of 1): the same values as the whole frame's there, computed on the part and a 1-pixel
-        margin (a normal depends on its 4 neighbours only)."""
+    def depth_channels(self, i: int, channels: str, rows: slice = slice(None),
+                       cols: slice = slice(None)) -> np.ndarray:
+        """The depth channels (h,w,G) float32 of input kind `channels` from frame i's sensor depth
+        (the noise-free depth in caches without one; edge.geometry.depth_channels with its K), or
+        of the part [rows, cols] (steps of 1): the same values as the whole frame's there,
+        computed on the part and a 1-pixel margin (each depends on its 4 neighbours only)."""
         depth = self.depth if self.depth_sensor is None else self.depth_sensor
         h, w = depth.shape[1:]
         y0, y1, _ = rows.indices(h)
         x0, x1, _ = cols.indices(w)
         if y1 <= y0 or x1 <= x0:
-            return np.zeros((max(y1 - y0, 0), max(x1 - x0, 0), 3), np.float32)
+            return np.zeros((max(y1 - y0, 0), max(x1 - x0, 0), INPUT_CHANNELS[channels] - 3), np.float32)
         gy0, gx0, gy1, gx1 = max(y0 - 1, 0), max(x0 - 1, 0), min(y1 + 1, h), min(x1 + 1, w)
         K = np.array(self.K[i], np.float64)
         K[0, 2] -= gx0
         K[1, 2] -= gy0
         d = depth[i, gy0:gy1, gx0:gx1].astype(np.float32) * np.float32(DEPTH_UNIT)
-        return depth_normals(d, K)[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
+        return depth_channels(d, K, channels)[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
 
 
 def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int, n: int,
@@ -204,24 +205,25 @@ def normalize(rgb: np.ndarray) -> np.ndarray:
 
 
 def check_input(channels: str) -> int:
-    """Channels of the network input of kind `channels` (rgb: 3, rgbn: 6); ValueError for others."""
+    """Channels of the network input of kind `channels` (rgb: 3, rgbn: 6, rgbns: 7); ValueError for others."""
     if channels not in INPUT_CHANNELS:
         raise ValueError(f"input must be one of {', '.join(INPUT_CHANNELS)}, got {channels!r}")
     return INPUT_CHANNELS[channels]
 
 
 def network_input_kind(summary: dict) -> str:
-    """The input ("rgb" or "rgbn") of a trained network from its summary (older summaries: rgb)."""
+    """The input ("rgb", "rgbn" or "rgbns") of a trained network from its summary (older summaries: rgb)."""
     return summary.get("net_config", {}).get("input", "rgb")
 
 
 def frame_input(cache: Cache, i: int, channels: str = "rgb") -> np.ndarray:
     """The network input of whole cached frame i, unpadded: (C,h,w) float32, normalised colour
-    then (rgbn) its normals, what the edge's preprocess gives on that frame before padding."""
+    then its depth channels (rgbn, rgbns), what the edge's preprocess gives on that frame before
+    padding."""
     check_input(channels)
     x = normalize(cache.rgb[i])
-    if channels == "rgbn":
-        x = np.concatenate([x, cache.normals(i).transpose(2, 0, 1)])
+    if channels != "rgb":
+        x = np.concatenate([x, cache.depth_channels(i, channels).transpose(2, 0, 1)])
     return x
 
 
@@ -242,8 +244,8 @@ def augment_colour(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 class CropSampler:
     """Random training crops of a cache, with targets.
 
-    Each item: image (C,c,c) float32 normalised (C = 3, or 6 for channels "rgbn": the
-    normals of the cached frame's depth, cut as the colour), mask (1,c,c) float32 {0,1},
+    Each item: image (C,c,c) float32 normalised (C = 3, or 6 / 7 for channels "rgbn" / "rgbns":
+    the depth channels of the cached frame, cut as the colour), mask (1,c,c) float32 {0,1},
     radius (k,c,c) float32 radius units (0 off the object), valid (1,c,c)
     float32 (object pixel with depth: where the radius loss applies).
     keypoints (k,3), or (O,k,3) for a network of O objects (a concat_caches cache): then
@@ -286,8 +288,9 @@ class CropSampler:
             sl = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
             rgb = cache.rgb[i, fy0:fy1, fx0:fx1]
             img[:3, sl[0], sl[1]] = normalize(augment_colour(rgb, rng) if self.augment else rgb)
-            if self.channels == "rgbn":  # geometry: not augmented, not normalised
-                img[3:, sl[0], sl[1]] = cache.normals(i, slice(fy0, fy1), slice(fx0, fx1)).transpose(2, 0, 1)
+            if self.channels != "rgb":  # geometry: not augmented, not normalised
+                img[3:, sl[0], sl[1]] = cache.depth_channels(i, self.channels, slice(fy0, fy1),
+                                                             slice(fx0, fx1)).transpose(2, 0, 1)
             m = cache.mask[i, fy0:fy1, fx0:fx1].astype(bool)
             K = cache.K[i].copy()
             K[0, 2] -= fx0

@@ -36,13 +36,14 @@ class NetworkConfig:
     width: float = 0.5  # channel multiplier of the ResNet (1.0 = the paper's)
     num_radius: int = 1  # radius channels: 1 per-keypoint network, 3 shared backbone, 3K for K objects
     num_seg: int = 1  # segmentation channels: one per object (schema-2 bundles: K)
-    # what the network sees (the bundle's input.channels): "rgb", or "rgbn" = RGB + the camera-frame
-    # surface normals of the depth (edge.geometry.depth_normals), 3 more channels of the first conv
+    # what the network sees (the bundle's input.channels): "rgb", "rgbn" = RGB + the camera-frame
+    # surface normals of the depth, "rgbns" = those + the pixel's metric scale
+    # (edge.geometry.depth_channels): 3 or 4 more channels of the first conv
     input: str = "rgb"
 
     @property
     def in_channels(self) -> int:
-        """Channels of the input image (first conv): 3 for rgb, 6 for rgbn."""
+        """Channels of the input image (first conv): 3 for rgb, 6 for rgbn, 7 for rgbns."""
         return INPUT_CHANNELS[self.input]
 
     def to_dict(self) -> dict:

@@ -1,7 +1,7 @@
 """torch -> ONNX (opset 17, weights inside the file) with a parity check.
 
 The exported graph takes ``image`` (1,C,H,W) float32 (normalised, as the
-bundle's preprocessing; C = 3 for rgb networks, 6 for rgbn) and returns ``seg`` (1,1,H,W) probability and
+bundle's preprocessing; C = 3 for rgb networks, 6 for rgbn, 7 for rgbns) and returns ``seg`` (1,1,H,W) probability and
 ``radius`` (1,k,H,W). Parity: max |torch - onnxruntime| over both outputs on
 the given inputs; above ``tolerance`` the export fails (ParityError).
 """
@@ -105,7 +105,7 @@ def export_all(work: str | Path, height: int = 256, width: int = 320, tolerance:
 
     work = Path(work)
     cache = work_cache(work)
-    inputs: dict[str, np.ndarray] = {}  # per input kind (rgb, rgbn)
+    inputs: dict[str, np.ndarray] = {}  # per input kind (rgb, rgbn, rgbns)
     reports = []
     for d in sorted((work / "nets").glob("*/summary.json")):
         net, summary = load_network(d.parent)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import radius_slice
+from edge.bundle import INPUT_CHANNELS, radius_slice
 from export.dataset import Cache, CropSampler, check_input, frame_input, object_sides, per_object
 from export.targets import radius_targets
 
@@ -143,8 +143,8 @@ def pad_input(x: np.ndarray, pad_to: int = 32) -> np.ndarray:
 
 def cached_frame_tensor(cache: Cache, i: int, channels: str = "rgb", pad_to: int = 32,
                         size: tuple[int, int] | None = None) -> np.ndarray:
-    """Whole cached frame i as the network sees it on the edge: (C,H,W), C = 3 (rgb) or 6 (rgbn: the
-    normals of the frame's depth after the colour), zero-padded bottom/right to multiples of pad_to,
+    """Whole cached frame i as the network sees it on the edge: (C,H,W), C = 3 (rgb), 6 or 7 (rgbn,
+    rgbns: the frame's depth channels after the colour), zero-padded bottom/right to multiples of pad_to,
     or to size = (H, W) (cut where the frame is larger, as an export at that size sees it).
     The one builder of network inputs from cached frames (validation, ONNX parity, INT8 calibration
     and gate)."""
@@ -161,7 +161,7 @@ def cached_frame_tensor(cache: Cache, i: int, channels: str = "rgb", pad_to: int
 def evaluate_frames(forward, cache: Cache, indices: np.ndarray, keypoints: np.ndarray, radius_scale: float = 0.1,
                     seg_threshold: float = 0.5, channels: str = "rgb") -> dict[str, float]:
     """Whole-frame figures on held-out frames for a forward(image (1,C,H,W) np) -> (seg prob, radius) np,
-    the input built by cached_frame_tensor (channels rgb or rgbn).
+    the input built by cached_frame_tensor (channels rgb, rgbn or rgbns).
 
     seg_l1, radius_l1 (mean over object pixels with depth, radius units),
     mask_iou (predicted seg > threshold vs visible mask, summed over frames).
@@ -511,9 +511,10 @@ def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None
                    "architecture; fresh optimiser and schedule)")
     p.add_argument("--depth", type=int, default=18, help="ResNet depth: 18 34 50 101 152")
     p.add_argument("--width", type=float, default=0.5, help="channel multiplier (1.0 = the paper)")
-    p.add_argument("--input", choices=("rgb", "rgbn"), default=NEW_OBJECT_DEFAULTS["input"] if new_object else "rgb",
-                   help="network input: rgb, or rgbn = rgb + camera-frame surface normals from depth "
-                        "(the bundle records it; the edge computes the normals)")
+    p.add_argument("--input", choices=tuple(INPUT_CHANNELS), default=NEW_OBJECT_DEFAULTS["input"] if new_object else "rgb",
+                   help="network input: rgb; rgbn = rgb + camera-frame surface normals from depth; rgbns = "
+                        "those + each pixel's metric scale from depth (the bundle records it; the edge "
+                        "computes them)")
 
 
 def config_from_args(a) -> tuple[TrainConfig, dict]:
@@ -530,7 +531,7 @@ def train_all(work: str | Path, layout: str, cfg: TrainConfig, depth: int = 18, 
     summaries. A work folder of several objects trains one shared network with a seg channel and 3
     radius channels per object.
 
-    input: "rgb" or "rgbn" (NetworkConfig.input, recorded in the summaries and the bundle).
+    input: "rgb", "rgbn" or "rgbns" (NetworkConfig.input, recorded in the summaries and the bundle).
     """
     from export.network import NetworkConfig
     from export.workdir import read_objects, work_cache

@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from edge.bundle import INPUT_CHANNELS
+
 TEST_SEEDS = (101, 102)  # unoccluded, occluded; new-object renders its training frames from seed 0
 
 
@@ -88,7 +90,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--draw-seed", type=int, default=2026)
     p.add_argument("--root", type=Path, required=True, help="folder for the test scenes, work folders, bundles")
     p.add_argument("--minutes", type=float, help="pass --minutes to new-object (default: its own)")
-    p.add_argument("--input", choices=("rgb", "rgbn"), help="pass --input to new-object (default: its own)")
+    p.add_argument("--input", choices=tuple(INPUT_CHANNELS), help="pass --input to new-object (default: its own)")
     a = p.parse_args(argv)
     if a.ycb_draw:
         runs = [(m, 1.0, m.stem.split("_", 1)[1]) for m in draw_ycb(a.ycb_draw, a.draw_seed)]

@@ -185,7 +185,7 @@ def test_input_channels_default_to_rgb_and_unknown_ones_are_refused(root):
     assert "channels" not in json.loads((root / MANIFEST).read_text())["input"]  # absent: rgb
     assert load_bundle(root).input.num_channels == 3
     _edit(root, lambda m: m["input"].update(channels="rgbd"))
-    _refused(root, "manifest.json input.channels must be one of rgb, rgbn, got 'rgbd'", check_onnx=False)
+    _refused(root, "manifest.json input.channels must be one of rgb, rgbn, rgbns, got 'rgbd'", check_onnx=False)
     _edit(root, lambda m: m["input"].update(channels=6))
     _refused(root, "manifest.json input.channels must be a string, got 6", check_onnx=False)
 

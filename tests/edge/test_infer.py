@@ -127,6 +127,23 @@ def test_rgbn_input_is_the_colour_then_the_normals_of_the_grid_depth(bundle, rgb
     assert on.mean() > 0.9 and np.all(n[2][on] < 0)  # unit normals facing the camera nearly everywhere
 
 
+def test_rgbns_input_adds_the_pixels_scale_after_the_normals(rgbn):
+    from dataclasses import replace
+
+    from edge.geometry import depth_scale
+
+    rgb, depth = _frame()
+    spec = replace(rgbn.input, channels="rgbns")
+    x = preprocess(rgb, spec, depth_m=depth, K=synth.K_DEFAULT)
+    assert x.shape == (1, 7, spec.height, spec.width)
+    np.testing.assert_array_equal(x[:, :6], preprocess(rgb, rgbn.input, depth_m=depth, K=synth.K_DEFAULT))
+    hw = (spec.resize_height, spec.resize_width)
+    rows, cols = output_to_frame_pixels(hw, depth.shape)
+    want = depth_scale(depth[rows][:, cols], scale_intrinsics(synth.K_DEFAULT, hw, depth.shape))
+    np.testing.assert_array_equal(x[0, 6, :hw[0], :hw[1]], want[..., 0])
+    assert np.all(x[0, 6, hw[0]:] == 0) and (x[0, 6, :hw[0], :hw[1]] != 0).mean() > 0.9
+
+
 def test_rgbn_needs_the_depth_and_rgb_ignores_it(bundle, rgbn):
     rgb, depth = _frame()
     with pytest.raises(ValueError, match="needs the frame's depth_m and K"):

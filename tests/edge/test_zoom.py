@@ -293,3 +293,23 @@ def test_a_half_grid_first_pass_finds_the_object_and_the_zoom_poses_it(tmp_path,
     shapes.clear()
     Estimator([static], EstimatorConfig(threads=1, search_scale=0.5)).estimate(rgb, depth, K)
     assert shapes == [(256, 320), (256, 320)]
+
+
+def test_preprocess_window_adds_the_windows_scale_for_rgbns():
+    from dataclasses import replace
+
+    from edge.geometry import depth_scale
+
+    img = np.zeros((480, 640, 3), np.uint8)
+    depth = np.full((480, 640), 0.6, np.float32)
+    w = zoom_window(_mask(2, 100, 20), (480, 640), SPEC, ZOOM)
+    x = preprocess_window(img, replace(SPEC, channels="rgbns"), w, depth_m=depth, K=K)
+    assert x.shape == (1, 7, 256, 320)
+    np.testing.assert_array_equal(x[:, :6], preprocess_window(img, replace(SPEC, channels="rgbn"), w,
+                                                              depth_m=depth, K=K))
+    rows, cols, inside = w.frame_pixels(depth.shape)
+    np.testing.assert_array_equal(x[0, 6, :240], depth_scale(np.where(inside, 0.6, 0).astype(np.float32),
+                                                             w.intrinsics(K))[..., 0])
+    # the zoom magnifies: a grid pixel spans fewer millimetres than on the first pass's grid
+    first = depth_scale(depth[::2, ::2], K / np.array([[2], [2], [1]]))[0, 0, 0]
+    assert x[0, 6, 120, 160] < first - 0.5

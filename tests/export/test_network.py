@@ -44,6 +44,15 @@ def test_rgbn_input_widens_the_first_conv_only():
         RCVPoseNet(NetworkConfig(input="rgbd"))
 
 
+def test_rgbns_input_takes_the_scale_as_a_seventh_channel():
+    rgb, rgbns = RCVPoseNet(NetworkConfig(18, 0.125, 3)), RCVPoseNet(NetworkConfig(18, 0.125, 3, input="rgbns")).eval()
+    assert rgbns.conv1[0].in_channels == 7 and rgbns.config.in_channels == 7
+    assert count_parameters(rgbns) - count_parameters(rgb) == 4 * rgb.conv1[0].weight[:, :1].numel()
+    with torch.no_grad():
+        seg, _ = rgbns(torch.randn(1, 7, 64, 96))
+    assert seg.shape == (1, 1, 64, 96)
+
+
 def test_configs_saved_before_the_input_field_read_as_rgb():
     old = {"depth": 18, "width": 0.125, "num_radius": 1}
     assert NetworkConfig.from_dict(old) == NetworkConfig(18, 0.125, 1) and NetworkConfig.from_dict(old).input == "rgb"

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("torch", reason="torch (the train extra) is not installed")
 onnx = pytest.importorskip("onnx", reason="onnx is not installed")
 
-from edge.bundle import BundleError, load_bundle, write_manifest  # noqa: E402
+from edge.bundle import INPUT_CHANNELS, BundleError, load_bundle, write_manifest  # noqa: E402
 from export import verify  # noqa: E402
 from export.bundle_writer import write_bundle  # noqa: E402
 from export.gate import compare  # noqa: E402
@@ -155,7 +155,8 @@ def test_per_keypoint_layout_bundle(tmp_path, work_factory):
     assert all(n.precision == "fp32" for n in b.networks)
 
 
-def test_rgbn_work_folder_to_a_bundle_the_edge_feeds_normals(tmp_path, work_factory):
+@pytest.mark.parametrize("kind", ["rgbn", "rgbns"])
+def test_depth_input_work_folder_to_a_bundle_the_edge_feeds(tmp_path, work_factory, kind):
     from edge.estimator import ERROR, Estimator, EstimatorConfig
     from export.dataset import load_cache
     from export.onnx_export import export_all
@@ -164,21 +165,21 @@ def test_rgbn_work_folder_to_a_bundle_the_edge_feeds_normals(tmp_path, work_fact
 
     w = work_factory(tmp_path / "w", n=12)
     cfg = TrainConfig(epochs=1, batch=4, crop=32, val_fraction=0.25)
-    (s,) = train_all(w, "shared", cfg, width=0.125, progress=False, input="rgbn")
+    (s,) = train_all(w, "shared", cfg, width=0.125, progress=False, input=kind)
     (e,) = export_all(w, **SIZE)
-    assert e["input"] == "rgbn" and e["parity_max_abs"] < 1e-3
+    assert e["input"] == kind and e["parity_max_abs"] < 1e-3
     (q,) = quantize_all(w, calibration=4, **SIZE)
-    assert q["input"] == "rgbn" and np.isfinite(q["gate"]["radius_increase"])
-    # calibration and gate see what the edge feeds: colour, then the normals, padded to the export size
-    cal = calibration_inputs(w, 2, 64, 64, s["held_out"], channels="rgbn")
+    assert q["input"] == kind and np.isfinite(q["gate"]["radius_increase"])
+    # calibration and gate see what the edge feeds: colour, then the depth channels, padded to the export size
+    cal = calibration_inputs(w, 2, 64, 64, s["held_out"], channels=kind)
     frames = gate_frames(w, s, **SIZE)
-    assert cal[0].shape == frames[0].image.shape == (1, 6, 64, 64)
+    assert cal[0].shape == frames[0].image.shape == (1, INPUT_CHANNELS[kind], 64, 64)
     assert np.abs(frames[0].image[0, 3:, :48]).max() > 0.9 and not frames[0].image[0, :, 48:].any()
     out = tmp_path / "bundle"
     m = write_bundle(w, out, width=64, height=64, resize_width=64, resize_height=48, zoom_px=0)
-    assert m["input"]["channels"] == "rgbn" and m["networks"][0]["architecture"]["input"] == "rgbn"
+    assert m["input"]["channels"] == kind and m["networks"][0]["architecture"]["input"] == kind
     b = load_bundle(out)
-    assert b.input.channels == "rgbn" and b.input.num_channels == 6
+    assert b.input.channels == kind and b.input.num_channels == INPUT_CHANNELS[kind]
     cache = load_cache(w / "cache")
     est = Estimator([b], EstimatorConfig(threads=1))
     est.warm_up()

@@ -1,5 +1,7 @@
 import numpy as np
+import pytest
 
+from edge.bundle import INPUT_CHANNELS
 from export.dataset import CropSampler, load_cache, normalize
 from export.targets import backproject_image, keypoints_in_camera, radius_targets, scale_intrinsics
 
@@ -72,27 +74,29 @@ def test_crop_outside_frame_is_zero_padding(work):
     assert np.allclose(normalize(np.full((1, 1, 3), 255 * 0.485, np.float32))[0], 0, atol=1e-2)
 
 
-def test_rgbn_crops_carry_the_whole_frames_normals(work):
+@pytest.mark.parametrize("kind", ["rgbn", "rgbns"])
+def test_depth_input_crops_carry_the_whole_frames_depth_channels(work, kind):
     from export.dataset import frame_input
 
     cache = load_cache(work / "cache")
     kp = np.array([[0.05, 0.0, 0.0]])
     rgb = CropSampler(cache, kp, crop=32, object_fraction=0.5)
-    rgbn = CropSampler(cache, kp, crop=32, object_fraction=0.5, channels="rgbn")
+    rgbn = CropSampler(cache, kp, crop=32, object_fraction=0.5, channels=kind)
     h, w = cache.mask.shape[1:]
+    g = INPUT_CHANNELS[kind] - 3
     for i, seed in [(0, 0), (1, 1), (2, 2), (3, 5), (5, 7)]:
         a = rgb.item(i, np.random.default_rng(seed))
         b = rgbn.item(i, np.random.default_rng(seed))
-        assert b[0].shape == (6, 32, 32)
+        assert b[0].shape == (3 + g, 32, 32)
         np.testing.assert_array_equal(a[0], b[0][:3])  # same colour (and augmentation draws) as rgb
         for x, y in zip(a[1:], b[1:]):
             np.testing.assert_array_equal(x, y)
-        # the normals channels are the whole frame's (what the edge computes), cut out, 0 outside
+        # the depth channels are the whole frame's (what the edge computes), cut out, 0 outside
         y0, x0 = rgbn._origin(i, np.random.default_rng(seed))
-        whole = np.zeros((3, h + 64, w + 64), np.float32)
-        whole[:, 32:32 + h, 32:32 + w] = frame_input(cache, i, "rgbn")[3:]
+        whole = np.zeros((g, h + 64, w + 64), np.float32)
+        whole[:, 32:32 + h, 32:32 + w] = frame_input(cache, i, kind)[3:]
         np.testing.assert_allclose(b[0][3:], whole[:, y0 + 32:y0 + 64, x0 + 32:x0 + 64], atol=1e-6)
-    n = frame_input(cache, 0, "rgbn")[3:]
+    n = frame_input(cache, 0, kind)[3:6]
     on = np.linalg.norm(n, axis=0) > 0
     assert on.mean() > 0.8 and np.allclose(n[:, on].T, [0, 0, -1], atol=1e-5)  # the patch faces the camera
 
@@ -130,12 +134,16 @@ def test_the_cache_keeps_the_sensor_depth_and_the_normals_come_from_it(tmp_path)
     np.testing.assert_allclose(cache.depth_m(0), 0.6, atol=DEPTH_UNIT)  # targets stay noise-free
     assert (cache.depth_sensor[0, :5] == 0).all() and cache.depth_sensor[0, 10:].std() > 0
     expect = depth_normals(cache.depth_sensor[0].astype(np.float32) * np.float32(DEPTH_UNIT), cache.K[0])
-    np.testing.assert_allclose(cache.normals(0), expect, atol=1e-6)
-    assert not np.allclose(cache.normals(0)[10:], [0, 0, -1], atol=0.05)  # noisy, not the clean plane's
+    np.testing.assert_allclose(cache.depth_channels(0, "rgbn"), expect, atol=1e-6)
+    assert not np.allclose(cache.depth_channels(0, "rgbn")[10:], [0, 0, -1], atol=0.05)  # noisy, not the clean plane's
+    ns = cache.depth_channels(0, "rgbns")  # the normals, then the scale of the sensor depth: 0 in its hole
+    np.testing.assert_array_equal(ns[..., :3], cache.depth_channels(0, "rgbn"))
+    assert ns.shape == (48, 64, 4) and (ns[:5, :, 3] == 0).all()
+    np.testing.assert_allclose(ns[10:, :, 3], np.log2(0.6e3 / cache.K[0][0, 0]), atol=0.05)
     # caches written before the sensor depth: normals from the clean depth, as then
     with np.load(next((tmp_path / "c").glob("shard_*.npz"))) as z:
         np.savez(tmp_path / "old.npz", **{k: z[k] for k in z.files if k != "depth_sensor"})
     (tmp_path / "old").mkdir()
     (tmp_path / "old.npz").rename(tmp_path / "old" / "shard_000000_0000.npz")
     old = load_cache(tmp_path / "old")
-    assert old.depth_sensor is None and np.allclose(old.normals(0)[2:-2, 2:-2], [0, 0, -1], atol=1e-4)
+    assert old.depth_sensor is None and np.allclose(old.depth_channels(0, "rgbn")[2:-2, 2:-2], [0, 0, -1], atol=1e-4)
