@@ -100,7 +100,10 @@ class SceneConfig:
     backdrop_max_tilt_deg: float = 70.0
     photometric_strength: float = 1.0
     n_textures: int = 24
-    n_distractor_meshes: int = 16
+    # distractor meshes one stream draws from, 0: the whole catalogue (what a test scene or a real
+    # cell may put beside the target; with 16 of the 93, the round fruits the peach's test scenes hold
+    # were never shown to its network as background)
+    n_distractor_meshes: int = 0
     margin_px: int = 2
     # an untextured mesh says nothing of the real object's colour: random looks in this share of frames
     untextured_looks: float = 0.75
@@ -167,7 +170,8 @@ class TrainingScene:
         self._live: list[int] = []  # distractor bodies of the current sample
         if config.clutter:
             cat = distractor_catalogue(obj)
-            pick = rng.choice(len(cat), size=min(config.n_distractor_meshes, len(cat)), replace=False)
+            n = len(cat) if config.n_distractor_meshes <= 0 else min(config.n_distractor_meshes, len(cat))
+            pick = rng.choice(len(cat), size=n, replace=False)
             for j in sorted(pick.tolist()):
                 d = load_distractor(*cat[j])
                 v, f, uv, tex = render_mesh(d)

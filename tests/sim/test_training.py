@@ -108,3 +108,18 @@ def test_untextured_target_takes_random_looks_and_nothing_else_changes(tmp_path)
         np.testing.assert_array_equal(a.R, b.R)
         np.testing.assert_array_equal(a.mask_visib, b.mask_visib)
         np.testing.assert_array_equal(a.depth, b.depth)
+
+
+def test_a_stream_draws_its_distractors_from_the_whole_catalogue(duck_obj, small_K):
+    from export.sim.objects import distractor_catalogue
+    from export.sim.training import TrainingScene
+
+    every = TrainingScene(duck_obj, W, H, small_K, seed=3)
+    some = TrainingScene(duck_obj, W, H, small_K, seed=3, config=SceneConfig(n_distractor_meshes=16))
+    try:
+        names = sorted(d.name for d in every.distractors)
+        assert len(names) == len(distractor_catalogue(duck_obj)) > 16 and len(some.distractors) == 16
+        assert {d.name for d in some.distractors} <= set(names)
+    finally:
+        every.close()
+        some.close()
