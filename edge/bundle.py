@@ -25,16 +25,17 @@ from typing import Any, Iterator
 import numpy as np
 
 from edge import files
+from edge.geometry import DEPTH_CHANNELS, DEPTH_PARTS
 
 SCHEMA_VERSION = 1
 SCHEMA_VERSIONS = (1, 2)  # 2: "objects", one network with a seg channel and 3 radius channels per object
 MANIFEST = "manifest.json"
 PRECISIONS = ("fp32", "fp16", "int8")
 NUM_KEYPOINTS = 3
-# manifest input.channels -> network input channels: the colour (3), then for "rgbn" the
-# camera-frame surface normals of the depth on the same grid, for "rgbns" those and the pixel's
-# metric scale (edge.geometry.depth_channels)
-INPUT_CHANNELS = {"rgb": 3, "rgbn": 6, "rgbns": 7}
+# manifest input.channels -> network input channels: the colour (3), then the kind's depth
+# channels on the same grid (edge.geometry.depth_channels): rgb 3, rgbn 6 (the camera-frame
+# surface normals), rgbns 7 (those and the pixel's metric scale)
+INPUT_CHANNELS = {kind: 3 + sum(DEPTH_PARTS[name][1] for name in names) for kind, names in DEPTH_CHANNELS.items()}
 
 MAX_MANIFEST_BYTES = 1 << 20
 MAX_JSON_DEPTH = 32  # the demo manifest nests 6 deep

@@ -228,7 +228,10 @@ def depth_scale(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.where(ok, np.log2(z * 1e3 / fx), 0.0).astype(np.float32)[:, :, None]
 
 
-# network input kind (a bundle's input.channels) -> the depth channels after the colour
+# the depth channels an input may take: name -> (function of (depth_m, K), channels it gives)
+DEPTH_PARTS = {"normals": (depth_normals, 3), "scale": (depth_scale, 1)}
+# network input kind (a bundle's input.channels) -> its depth channels after the colour
+# (edge.bundle.INPUT_CHANNELS counts them from here)
 DEPTH_CHANNELS = {"rgb": (), "rgbn": ("normals",), "rgbns": ("normals", "scale")}
 
 
@@ -240,9 +243,9 @@ def depth_channels(depth_m: np.ndarray, K: np.ndarray, channels: str) -> np.ndar
     if channels not in DEPTH_CHANNELS:
         raise ValueError(f"input must be one of {', '.join(DEPTH_CHANNELS)}, got {channels!r}")
     d = np.asarray(depth_m)
-    parts = [{"normals": depth_normals, "scale": depth_scale}[name](d, K) for name in DEPTH_CHANNELS[channels]]
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H,W), got shape {d.shape}")
+    parts = [DEPTH_PARTS[name][0](d, K) for name in DEPTH_CHANNELS[channels]]
     if not parts:
-        if d.ndim != 2:
-            raise ValueError(f"depth must be (H,W), got shape {d.shape}")
         return np.zeros(d.shape + (0,), np.float32)
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)
