@@ -78,6 +78,26 @@ class MeshObject:
         return float(np.linalg.norm(self.vertices - self.bbox_center, axis=1).max())
 
     @property
+    def principal_extents(self) -> np.ndarray:
+        """(3,) m, largest first: the mesh's widths along its principal axes (of the vertex covariance)."""
+        v = self.vertices.astype(np.float64)
+        v = v - v.mean(0)
+        _, axes = np.linalg.eigh(v.T @ v)
+        return np.sort(np.ptp(v @ axes, axis=0))[::-1]
+
+    @property
+    def fill(self) -> float:
+        """How much of its principal box the mesh's convex hull fills (0..1]: a box 1, a ball pi/6, a rod less."""
+        from scipy.spatial import ConvexHull, QhullError
+
+        box = float(np.prod(self.principal_extents))
+        try:
+            hull = ConvexHull(self.vertices.astype(np.float64)).volume
+        except (QhullError, ValueError):  # flat or too few vertices
+            return 1.0
+        return float(np.clip(hull / box, 1e-3, 1.0)) if box > 0 else 1.0
+
+    @property
     def key(self) -> str:
         """Content hash: geometry + appearance (for caches)."""
         h = hashlib.sha256()
@@ -104,6 +124,26 @@ class MeshObject:
         if self.symmetries_continuous:
             e["symmetries_continuous"] = self.symmetries_continuous
         return e
+
+
+def shape_descriptor(mesh: MeshObject) -> np.ndarray:
+    """(4,): log of the principal extents (MeshObject.principal_extents, m) and log of the hull's fill
+    of that box (MeshObject.fill)."""
+    return np.log(np.r_[np.maximum(mesh.principal_extents, 1e-6), mesh.fill])
+
+
+def shape_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """How unlike two meshes are in size and shape, from their shape_descriptor a, b (4,):
+    || log(e_a / e_b) || over the principal extents e plus |log(f_a / f_b)| of the fills f.
+    0 for the same box, ~0.69 for one twice the size, 0.65 between a box and a ball that fits it."""
+    return float(np.linalg.norm(a[:3] - b[:3]) + abs(a[3] - b[3]))
+
+
+def lookalikes(target: MeshObject, others: list[MeshObject], n: int) -> np.ndarray:
+    """Indices (<= n,) of the n meshes of `others` nearest the target in shape (shape_distance), nearest first."""
+    t = shape_descriptor(target)
+    d = np.array([shape_distance(t, shape_descriptor(o)) for o in others])
+    return np.argsort(d, kind="stable")[:max(0, n)]
 
 
 def diameter(points: np.ndarray) -> float:

@@ -40,7 +40,7 @@ import numpy as np
 from .appearance import camera_effects, random_light, texture_pool
 from .camera import default_K
 from .depth_noise import SensorNoise, StereoNoise, apply_sensor_noise
-from .objects import MeshObject, distractor_catalogue, load_distractor, render_mesh
+from .objects import MeshObject, distractor_catalogue, load_distractor, lookalikes, render_mesh
 from .render import Renderer
 
 CACHE_VERSION = 3
@@ -104,9 +104,29 @@ class SceneConfig:
     # cell may put beside the target; with 16 of the 93, the round fruits the peach's test scenes hold
     # were never shown to its network as background)
     n_distractor_meshes: int = 0
+    # look-alikes as background: this share of the distractor draws comes from the n_lookalikes meshes
+    # nearest the target in size and proportions (objects.lookalikes). An untextured target is told
+    # from a ball or box of nearly its size by its shape alone; drawn evenly, each of them is in
+    # about 1 frame in 30
+    lookalike_share: float = 0.5
+    n_lookalikes: int = 8
     margin_px: int = 2
     # an untextured mesh says nothing of the real object's colour: random looks in this share of frames
     untextured_looks: float = 0.75
+
+
+def distractor_weights(target: MeshObject, distractors: list[MeshObject], config: SceneConfig) -> np.ndarray | None:
+    """Draw probabilities (D,) of the distractors: config.lookalike_share spread evenly over the
+    config.n_lookalikes nearest the target in shape, the rest over the others; None: all alike."""
+    n = min(config.n_lookalikes, len(distractors))
+    share = float(config.lookalike_share)
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"lookalike_share must be in [0, 1], got {share}")
+    if n == 0 or share == 0.0 or n == len(distractors):
+        return None
+    p = np.full(len(distractors), (1.0 - share) / (len(distractors) - n))
+    p[lookalikes(target, distractors, n)] = share / n
+    return p / p.sum()
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -178,6 +198,7 @@ class TrainingScene:
                 if uv is None:  # give untextured meshes UVs so procedural textures apply
                     d.render_mesh = (v, f, _planar_uv(v), None)
                 self.distractors.append(d)
+        self.draw_p = distractor_weights(obj, self.distractors, config)
 
     def close(self) -> None:
         self.scene.close()
@@ -205,7 +226,7 @@ class TrainingScene:
             return []
         n_occ = int(rng.integers(0, self.cfg.max_occluders + 1))
         k = max(n_occ, int(rng.integers(0, self.cfg.max_distractors + 1)))
-        chosen = rng.choice(len(self.distractors), size=min(k, len(self.distractors)), replace=False)
+        chosen = rng.choice(len(self.distractors), size=min(k, len(self.distractors)), replace=False, p=self.draw_p)
         r_obj, Z = self.obj.radius, c[2]
         fx = self.K[0, 0]
         occluders = []

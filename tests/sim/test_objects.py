@@ -110,3 +110,43 @@ def test_the_distractors_never_include_the_target_s_own_mesh():
     assert str(ycb_dir()) in mug.source
     assert distractor_catalogue(mug) == [c for c in every if c != ("ycb", "025_mug")]
     assert distractor_catalogue(duck()) == every  # the pybullet duck is not a distractor
+
+
+def _mesh(tm, name: str) -> "MeshObject":
+    from export.sim.objects import MeshObject
+
+    return MeshObject(name, 0, np.asarray(tm.vertices, np.float32), np.asarray(tm.faces, np.int32))
+
+
+def test_principal_extents_and_fill_of_a_turned_box_and_a_ball():
+    import trimesh
+
+    from export.sim.objects import MeshObject
+
+    box = trimesh.creation.box((0.03, 0.2, 0.1))
+    box.apply_transform(trimesh.transformations.rotation_matrix(0.7, [1, 2, 3]))
+    b = _mesh(box, "box")
+    np.testing.assert_allclose(b.principal_extents, [0.2, 0.1, 0.03], atol=1e-6)
+    assert b.fill == pytest.approx(1.0, abs=1e-6)
+    ball = _mesh(trimesh.creation.icosphere(4, radius=0.05), "ball")
+    np.testing.assert_allclose(ball.principal_extents, 0.1, rtol=0.01)
+    assert ball.fill == pytest.approx(np.pi / 6, rel=0.02)
+    flat = MeshObject("flat", 0, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32), np.array([[0, 1, 2]], np.int32))
+    assert flat.fill == 1.0  # no volume to measure: counted as full, never a crash
+
+
+def test_lookalikes_rank_by_size_and_shape():
+    import trimesh
+
+    from export.sim.objects import lookalikes, shape_descriptor, shape_distance
+
+    target = _mesh(trimesh.creation.box((0.045, 0.09, 0.175)), "sugar")
+    others = [_mesh(trimesh.creation.icosphere(3, radius=0.06), "ball"),             # 0: another shape
+              _mesh(trimesh.creation.box((0.09, 0.18, 0.35)), "twice"),              # 1: the shape, twice the size
+              _mesh(trimesh.creation.box((0.04, 0.095, 0.17)), "near"),              # 2: nearly the same box
+              _mesh(trimesh.creation.cylinder(0.04, 0.17), "can")]                  # 3: a can of its length
+    assert lookalikes(target, others, 2).tolist() == [2, 3]
+    assert lookalikes(target, others, 9).tolist() == [2, 3, 1, 0]
+    d = shape_descriptor(target)
+    assert shape_distance(d, d) == 0.0
+    assert shape_distance(d, shape_descriptor(others[1])) == pytest.approx(np.sqrt(3) * np.log(2), rel=1e-3)

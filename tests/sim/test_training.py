@@ -123,3 +123,37 @@ def test_a_stream_draws_its_distractors_from_the_whole_catalogue(duck_obj, small
     finally:
         every.close()
         some.close()
+
+
+def test_look_alikes_get_their_share_of_the_distractor_draws():
+    import trimesh
+
+    from export.sim.objects import MeshObject
+    from export.sim.training import distractor_weights
+
+    def mesh(tm, name):
+        return MeshObject(name, 0, np.asarray(tm.vertices, np.float32), np.asarray(tm.faces, np.int32))
+
+    target = mesh(trimesh.creation.icosphere(3, radius=0.035), "peach")
+    others = [mesh(trimesh.creation.box((0.05 + 0.02 * i, 0.1, 0.2)), f"box{i}") for i in range(6)]
+    others += [mesh(trimesh.creation.icosphere(3, radius=0.03 + 0.005 * i), f"ball{i}") for i in range(3)]
+    p = distractor_weights(target, others, SceneConfig(lookalike_share=0.6, n_lookalikes=3))
+    np.testing.assert_allclose(p[6:], 0.2)  # the three balls share 60%
+    np.testing.assert_allclose(p[:6], 0.4 / 6)
+    assert distractor_weights(target, others, SceneConfig(lookalike_share=0.0)) is None
+    assert distractor_weights(target, others, SceneConfig(n_lookalikes=9)) is None  # all of them: even draws
+    with pytest.raises(ValueError, match="lookalike_share"):
+        distractor_weights(target, others, SceneConfig(lookalike_share=1.5))
+
+
+def test_a_training_stream_draws_look_alikes_more_often(duck_obj, small_K):
+    from export.sim.objects import lookalikes
+    from export.sim.training import TrainingScene
+
+    scene = TrainingScene(duck_obj, W, H, small_K, seed=3)
+    try:
+        near = lookalikes(duck_obj, scene.distractors, SceneConfig().n_lookalikes)
+        assert scene.draw_p[near].sum() == pytest.approx(SceneConfig().lookalike_share)
+        assert scene.draw_p.sum() == pytest.approx(1.0)
+    finally:
+        scene.close()
