@@ -2,7 +2,8 @@
 
 A controller acts on `ok` poses, so the threshold is chosen for their precision.
 On validation scenes rendered with seeds that neither the training frames
-(seed 0 and up) nor the trial's test scenes (export.trial.TEST_SEEDS) use, every
+(seed 0 and up) nor the trial's test scenes (export.trial.TEST_SEEDS) use (the occluded one
+with the target's look-alikes among its distractors, VALIDATION_LOOKALIKES), every
 pose the estimator returns has a confidence c_i and is right or wrong (ADD(-S) <
 10% of the diameter, edge.scoring). A pose that the rest of the ok rule refuses
 whatever the threshold (too little of its surface explained or in view,
@@ -33,6 +34,9 @@ import numpy as np
 
 VALIDATION_SEEDS = (201, 202)  # unoccluded, occluded
 VALIDATION_FRAMES = 24
+# the threshold's occluded scene puts the target among its look-alikes (half its distractors): a
+# box or ball of nearly its size that the network takes for it is where a wrong pose scores high
+VALIDATION_LOOKALIKES = 0.5
 PRECISION = 0.99
 FLOOR = 0.9  # a pose with fewer of its points on the model is never trusted, whatever the frames say
 MIN_OK = 10  # right poses above the threshold, for its precision to mean anything
@@ -78,13 +82,19 @@ def choose_threshold(confidence: np.ndarray, right: np.ndarray, precision: float
     return 1.0, False
 
 
-def render_scene_pair(obj, out: Path, seeds: tuple[int, int], frames: int) -> list[Path]:
+def render_scene_pair(obj, out: Path, seeds: tuple[int, int], frames: int, lookalike_share: float = 0.0) -> list[Path]:
     """Two BOP table-top scenes of a MeshObject under out/ (000001 unoccluded, 000002 among 7
-    distractors, visib 0.3-0.9; the layout of sim_inputs/duck), from the two seeds."""
+    distractors, visib 0.3-0.9; the layout of sim_inputs/duck), from the two seeds.
+    lookalike_share: of the distractors, this share drawn from the target's look-alikes
+    (TableSceneConfig.lookalike_share; 0: all catalogue meshes alike)."""
+    from dataclasses import replace
+
     from export.sim.generate import SIM_INPUTS, camera_K, write_table_scene
 
     K = camera_K("oak", 640, 480)
-    return [write_table_scene(out, sid, obj, frames, seed, SIM_INPUTS[sid]["config"], K, 640, 480, progress=False)
+    return [write_table_scene(out, sid, obj, frames, seed,
+                              replace(SIM_INPUTS[sid]["config"], lookalike_share=lookalike_share), K, 640, 480,
+                              progress=False)
             for sid, seed in zip((1, 2), seeds)]
 
 
@@ -92,7 +102,7 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
     """The validation scenes of a work folder's object (VALIDATION_SEEDS)."""
     from export.workdir import load_object_mesh, read_object
 
-    return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames)
+    return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames, VALIDATION_LOOKALIKES)
 
 
 def pose_outcomes(bundle, scenes: list[Path], register: str = "off") -> tuple[np.ndarray, np.ndarray]:

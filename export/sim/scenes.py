@@ -20,7 +20,7 @@ from .camera import look_at, project
 from .depth_noise import StereoNoise, apply_stereo_noise
 from .objects import MeshObject, distractor_catalogue, load_distractor
 from .render import Renderer
-from .training import _planar_uv, _quad, random_rotation
+from .training import _planar_uv, _quad, distractor_weights, random_rotation
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,10 @@ class TableSceneConfig:
     sensor_noise: bool = False                    # pixel noise makes PNGs ~3x larger
     settle_steps: int = 720                       # 3 s at 240 Hz
     table_size: float = 3.0
+    # this share of the distractors drawn from the n_lookalikes catalogue meshes nearest the target in
+    # shape (training.distractor_weights); 0: all alike, as the test scenes and sim_inputs are drawn
+    lookalike_share: float = 0.0
+    n_lookalikes: int = 8
 
 
 @dataclass
@@ -116,12 +120,16 @@ class TableScene:
         lowest = (obj.vertices.astype(np.float64) @ R0.T)[:, 2].min()
         self.body = self.r.add(obj, R0, [0.0, 0.0, 0.01 - lowest], mass=0.1)
         pb.changeDynamics(self.body, -1, lateralFriction=0.8, rollingFriction=0.001, physicsClientId=cid)
-        self.distractors = []
+        self.distractors = []  # bodies
+        self.distractor_names: list[str] = []
         if config.n_distractors:
             cat = distractor_catalogue(obj)  # no unlabelled copy of the target
-            pick = rng.choice(len(cat), size=config.n_distractors, replace=False)
+            meshes = [load_distractor(*c) for c in cat] if config.lookalike_share > 0 else None
+            p = None if meshes is None else distractor_weights(obj, meshes, config.lookalike_share,
+                                                               config.n_lookalikes)
+            pick = rng.choice(len(cat), size=config.n_distractors, replace=False, p=p)
             for j, idx in enumerate(pick.tolist()):
-                d = load_distractor(*cat[idx])
+                d = load_distractor(*cat[idx]) if meshes is None else meshes[idx]
                 if d.uv is None and getattr(d, "render_mesh", None) is None:
                     d.render_mesh = (d.vertices, d.faces, _planar_uv(d.vertices), None)
                 ang = 2 * np.pi * j / config.n_distractors + rng.uniform(-0.4, 0.4)
@@ -136,6 +144,7 @@ class TableScene:
                 b = self.r.add(d, R, tpos, rgba=rgba, texture=tex, mass=0.2)
                 self.r.set_appearance(b, rgba=rgba, texture=tex)
                 self.distractors.append(b)
+                self.distractor_names.append(d.name)
         self.r.step(config.settle_steps)
         self.R_wm, self.t_wm = self.r.get_pose(self.body)  # model -> world
         self.solo_body = self.solo.add(obj, self.R_wm, self.t_wm)

@@ -115,11 +115,12 @@ class SceneConfig:
     untextured_looks: float = 0.75
 
 
-def distractor_weights(target: MeshObject, distractors: list[MeshObject], config: SceneConfig) -> np.ndarray | None:
-    """Draw probabilities (D,) of the distractors: config.lookalike_share spread evenly over the
-    config.n_lookalikes nearest the target in shape, the rest over the others; None: all alike."""
-    n = min(config.n_lookalikes, len(distractors))
-    share = float(config.lookalike_share)
+def distractor_weights(target: MeshObject, distractors: list[MeshObject], share: float,
+                       n_lookalikes: int) -> np.ndarray | None:
+    """Draw probabilities (D,) of the distractors: `share` spread evenly over the n_lookalikes
+    nearest the target in shape (objects.lookalikes), the rest over the others; None: all alike."""
+    n = min(n_lookalikes, len(distractors))
+    share = float(share)
     if not 0.0 <= share <= 1.0:
         raise ValueError(f"lookalike_share must be in [0, 1], got {share}")
     if n == 0 or share == 0.0 or n == len(distractors):
@@ -198,7 +199,7 @@ class TrainingScene:
                 if uv is None:  # give untextured meshes UVs so procedural textures apply
                     d.render_mesh = (v, f, _planar_uv(v), None)
                 self.distractors.append(d)
-        self.draw_p = distractor_weights(obj, self.distractors, config)
+        self.draw_p = distractor_weights(obj, self.distractors, config.lookalike_share, config.n_lookalikes)
 
     def close(self) -> None:
         self.scene.close()

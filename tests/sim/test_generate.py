@@ -120,3 +120,24 @@ def test_no_layout_shows_the_target(tmp_path, monkeypatch):
         generate.write_table_scene(tmp_path, 2, duck(), 2, 7, TableSceneConfig(min_visib_px=20), default_K(160, 120),
                                    160, 120, progress=False)
     assert not (tmp_path / "000002").exists()
+
+
+def test_a_table_scene_can_put_the_target_among_its_look_alikes():
+    from export.sim.camera import default_K
+    from export.sim.objects import distractor_catalogue, load_distractor, lookalikes
+    from export.sim.scenes import TableScene, TableSceneConfig
+
+    obj, K = duck(), default_K(160, 120)
+    meshes = [load_distractor(*c) for c in distractor_catalogue(obj)]
+    near = {meshes[i].name for i in lookalikes(obj, meshes, 3)}
+    cfg = TableSceneConfig(n_distractors=3, lookalike_share=1.0, n_lookalikes=3, settle_steps=10)
+    ts = TableScene(obj, 160, 120, K, 5, cfg)
+    try:
+        assert set(ts.distractor_names) == near
+    finally:
+        ts.close()
+    plain = TableScene(obj, 160, 120, K, 5, TableSceneConfig(n_distractors=3, settle_steps=10))
+    try:  # share 0 draws as before: the same seed, other meshes
+        assert len(plain.distractor_names) == 3 and set(plain.distractor_names) != near
+    finally:
+        plain.close()

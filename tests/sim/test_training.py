@@ -137,13 +137,13 @@ def test_look_alikes_get_their_share_of_the_distractor_draws():
     target = mesh(trimesh.creation.icosphere(3, radius=0.035), "peach")
     others = [mesh(trimesh.creation.box((0.05 + 0.02 * i, 0.1, 0.2)), f"box{i}") for i in range(6)]
     others += [mesh(trimesh.creation.icosphere(3, radius=0.03 + 0.005 * i), f"ball{i}") for i in range(3)]
-    p = distractor_weights(target, others, SceneConfig(lookalike_share=0.6, n_lookalikes=3))
+    p = distractor_weights(target, others, 0.6, 3)
     np.testing.assert_allclose(p[6:], 0.2)  # the three balls share 60%
     np.testing.assert_allclose(p[:6], 0.4 / 6)
-    assert distractor_weights(target, others, SceneConfig(lookalike_share=0.0)) is None
-    assert distractor_weights(target, others, SceneConfig(n_lookalikes=9)) is None  # all of them: even draws
+    assert distractor_weights(target, others, 0.0, 3) is None
+    assert distractor_weights(target, others, 0.5, 9) is None  # all of them: even draws
     with pytest.raises(ValueError, match="lookalike_share"):
-        distractor_weights(target, others, SceneConfig(lookalike_share=1.5))
+        distractor_weights(target, others, 1.5, 3)
 
 
 def test_a_training_stream_draws_look_alikes_more_often(duck_obj, small_K):
