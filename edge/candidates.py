@@ -126,20 +126,24 @@ def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_pa
     nxt = int(labels.max()) + 1 if len(labels) else 0
     for lab in np.unique(labels):
         idx = np.flatnonzero(labels == lab)
-        if len(idx) < max(4, min_size) or float(np.linalg.norm(np.ptp(points[idx], axis=0))) <= max_extent:
-            continue  # the box's diagonal bounds every pairwise distance: narrow enough
-        if extent(points[idx]) <= max_extent:
+        if len(idx) < max(4, min_size) or _narrow(points[idx], max_extent):
             continue
         best = None
         for k in range(2, max_parts + 1):
             _, part = kmeans2(points[idx], k, minit="++", seed=np.random.default_rng(0))
             best = part
-            if all(extent(points[idx[part == j]]) <= max_extent for j in range(k) if np.any(part == j)):
+            if all(_narrow(points[idx[part == j]], max_extent) for j in range(k) if np.any(part == j)):
                 break
         for j in range(1, int(best.max()) + 1):
             out[idx[best == j]] = nxt
             nxt += 1
     return out
+
+
+def _narrow(points: np.ndarray, max_extent: float) -> bool:
+    """extent(points) <= max_extent, without the pairwise distances when the bounding box's diagonal,
+    which bounds every one of them, is short enough."""
+    return float(np.linalg.norm(np.ptp(points, axis=0))) <= max_extent or extent(points) <= max_extent
 
 
 def coverage(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,

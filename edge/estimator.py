@@ -255,6 +255,22 @@ class ObjectModel:
         self.zoom_grid = zoom.grid_side(bundle.zoom, bundle.input) if zooms and self.networks.dynamic else None
 
 
+@dataclass
+class Prepared:
+    """A frame after its whole-frame network pass (Estimator.prepare), for Estimator.finish.
+
+    K: the checked intrinsics (None when the frame was refused); error: the refusal
+    ("bad frame: ...", every object gets it). passes: per object, its network outputs or the
+    exception its preprocessing or network raised; timings: per object, the seconds they took.
+    """
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    K: np.ndarray | None
+    error: str = ""
+    passes: list = field(default_factory=list)
+    timings: list = field(default_factory=list)
+
+
 class Estimator:
     """Poses of every bundle's object in a frame."""
 
@@ -298,20 +314,47 @@ class Estimator:
 
         Returns one PoseResult per bundle, in bundle order; with config max_instances > 1,
         each bundle's further instances follow its first (instance 1, 2, ...).
+        The same as finish(prepare(rgb, depth_m, K)).
         """
+        return self.finish(self.prepare(rgb, depth_m, K))
+
+    def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> "Prepared":
+        """The frame's check, preprocessing and whole-frame network pass of every object: the part
+        of estimate() that is mostly onnxruntime, which a second thread can run for the next frame
+        while finish() poses this one (edge.loop.ahead). Never raises for a bad frame or a failed
+        stage: finish() reports them."""
         try:
             K = check_frame(rgb, depth_m, K, self.config.max_side)
         except FrameInputError as e:
-            return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, f"bad frame: {e}") for o in self.objects]
-        numba.set_num_threads(max(1, min(self.config.vote_threads, numba.config.NUMBA_NUM_THREADS)))
+            return Prepared(rgb, depth_m, None, f"bad frame: {e}")
+        p = Prepared(rgb, depth_m, K)
         tensors: dict = {}  # bundles with the same input spec share the preprocessing
         raw: dict = {}  # and objects of one network share its whole-frame pass (edge.infer.NetworkSession)
-        out = []
         for obj in self.objects:
+            tm: dict = {}
+            try:
+                first: list | Exception = self._first_pass(obj, rgb, depth_m, K, tensors, raw, tm)
+            except Exception as e:  # noqa: BLE001 - one object's failure must not stop the others
+                first = e
+            p.passes.append(first)
+            p.timings.append(tm)
+        return p
+
+    def finish(self, p: "Prepared") -> list[PoseResult]:
+        """The poses of a prepared frame (prepare): everything after the whole-frame network pass."""
+        if p.error:
+            return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, p.error) for o in self.objects]
+        numba.set_num_threads(max(1, min(self.config.vote_threads, numba.config.NUMBA_NUM_THREADS)))
+        out = []
+        for obj, first, tm in zip(self.objects, p.passes, p.timings):
             res = PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR)
+            res.timings.update({st: 0.0 for st in STAGES})
+            res.timings.update(tm)  # what the first pass measured, also when it failed
             more: list[PoseResult] = []
             try:
-                more = self._estimate_one(obj, rgb, depth_m, K, tensors, raw, res)
+                if isinstance(first, Exception):
+                    raise first
+                more = self._estimate_one(obj, p.rgb, p.depth_m, p.K, first, res)
             except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
                 res.status, res.reason = ERROR, f"{type(e).__name__}: {e}"
                 res.R = res.t = None
@@ -320,24 +363,26 @@ class Estimator:
             out.extend(more)
         return out
 
-    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, raw: dict,
-                      res: PoseResult) -> list[PoseResult]:
-        """Fills res (timings as each stage ends, so a failure keeps what was measured); returns the
-        further instances (empty unless config max_instances > 1)."""
-        b, cfg = obj.bundle, self.config
-        tm = res.timings
-        tm.update({st: 0.0 for st in STAGES})
+    def _first_pass(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, raw: dict, tm: dict) -> list:
+        """obj's network outputs on the whole frame (its first pass's grid); tm gets the preprocess
+        and infer seconds as each ends."""
+        key = obj.first
         t0 = time.perf_counter()
-        key = obj.first  # the first pass's grid
         if key not in tensors:
             tensors[key] = preprocess(rgb, key, depth_m=depth_m, K=K)
-        tensor = tensors[key]
         t1 = time.perf_counter()
         tm["preprocess"] = t1 - t0
+        outputs = obj.networks.run(tensors[key], raw.setdefault(key, {}), grid=(key.resize_height, key.resize_width))
+        tm["infer"] = time.perf_counter() - t1
+        return outputs
+
+    def _estimate_one(self, obj: ObjectModel, rgb, depth_m, K, outputs: list, res: PoseResult) -> list[PoseResult]:
+        """Fills res from obj's first-pass outputs (timings as each stage ends, so a failure keeps
+        what was measured); returns the further instances (empty unless config max_instances > 1)."""
+        b, cfg = obj.bundle, self.config
+        tm = res.timings
+        key = obj.first  # the first pass's grid
         hw = (key.resize_height, key.resize_width)
-        outputs = obj.networks.run(tensor, raw.setdefault(key, {}), grid=hw)
-        t2 = time.perf_counter()
-        tm["infer"] = t2 - t1
 
         # output grid: nearest depth sample per output pixel and K of that grid
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)

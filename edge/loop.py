@@ -10,6 +10,11 @@ against its ground truth when it has one (edge.scoring), and handed to every
 sink in order as a FrameRecord; each failure as a FrameFailure. The loop never
 raises for a bad frame; an error of the source or of a sink ends it, and the
 outcome says which. Sinks are closed on every way out.
+
+Pipelined: ``run_frames(Prefetch(ahead(source, estimator)), ...)`` runs each frame's
+network pass (Estimator.prepare) in the reader's thread as it is read, so the next
+frame's network runs while the loop poses this one (Estimator.finish); the poses are the
+same, on 2 cores the frames come faster.
 """
 from __future__ import annotations
 
@@ -106,6 +111,32 @@ class LoopOutcome:
         return self.failed / self.frames if self.frames else 0.0
 
 
+@dataclass
+class Ahead:
+    """A frame of the source with its network pass already run (ahead): frame, its
+    edge.estimator.Prepared, and the seconds prepare took."""
+    frame: Any
+    prepared: Any
+    prepare_s: float
+
+
+def ahead(source: Iterable, estimator: Estimator):
+    """The items of source, each frame as an Ahead: its network pass (Estimator.prepare) run as it is
+    read. None, failures and frames whose depth cannot be read pass as they are (the loop reports them)."""
+    for item in source:
+        if item is None or _is_failure(item):
+            yield item
+            continue
+        try:
+            depth_m = item.depth_m()
+        except (ValueError, TypeError):
+            yield item
+            continue
+        t0 = time.perf_counter()
+        prepared = estimator.prepare(item.rgb, depth_m, item.K)
+        yield Ahead(item, prepared, time.perf_counter() - t0)
+
+
 def _where(frame, scene_id: int, im_id: int) -> str:
     d = getattr(frame, "scene_dir", None)
     return f"{d}/{im_id:06d}" if d is not None else f"scene {scene_id} frame {im_id}"
@@ -153,8 +184,9 @@ def run_frames(source: Iterable, estimator: Estimator, sinks: Sequence[Sink], st
             read_s = time.perf_counter() - t0
             seq = out.frames
             out.frames += 1
-            scene_id = int(getattr(item, "scene_id", 0) or 0)
-            im_id = int(getattr(item, "im_id", getattr(item, "seq", seq)))
+            frame = item.frame if isinstance(item, Ahead) else item
+            scene_id = int(getattr(frame, "scene_id", 0) or 0)
+            im_id = int(getattr(frame, "im_id", getattr(frame, "seq", seq)))
             if _is_failure(item):
                 out.failed += 1
                 if not _dispatch(sinks, "failure", FrameFailure(seq, scene_id, im_id, _one_line(item.reason)), out):
@@ -190,15 +222,23 @@ def run_frames(source: Iterable, estimator: Estimator, sinks: Sequence[Sink], st
 
 def _estimate(estimator: Estimator, item, seq: int, scene_id: int, im_id: int, read_s: float, captured: float,
               score: bool) -> FrameRecord | FrameFailure:
+    """item: a frame, or an Ahead (its network pass done: estimate_s counts both parts)."""
+    pre = item if isinstance(item, Ahead) else None
+    item = pre.frame if pre else item
     read_s = getattr(item, "read_s", None) or read_s
     capture_s = getattr(item, "capture_s", None) or captured
-    try:
-        depth_m = item.depth_m()
-    except (ValueError, TypeError) as e:
-        return FrameFailure(seq, scene_id, im_id, _one_line(f"{_where(item, scene_id, im_id)}: depth: {e}"))
     t0 = time.perf_counter()
-    results = estimator.estimate(item.rgb, depth_m, item.K)
-    est_s = time.perf_counter() - t0
+    if pre:
+        results = estimator.finish(pre.prepared)
+        est_s = pre.prepare_s + time.perf_counter() - t0
+    else:
+        try:
+            depth_m = item.depth_m()
+        except (ValueError, TypeError) as e:
+            return FrameFailure(seq, scene_id, im_id, _one_line(f"{_where(item, scene_id, im_id)}: depth: {e}"))
+        t0 = time.perf_counter()
+        results = estimator.estimate(item.rgb, depth_m, item.K)
+        est_s = time.perf_counter() - t0
     latency = max(0.0, time.monotonic() - capture_s)
     rec = FrameRecord(seq, scene_id, im_id, item, results, read_s, est_s, capture_s, latency)
     gt = getattr(item, "gt", None)

@@ -25,7 +25,7 @@ from edge import logs
 from edge.bundle import Bundle, BundleError
 from edge.estimator import Estimator, EstimatorConfig
 from edge.exitcodes import ExitCode
-from edge.loop import Sink, run_frames
+from edge.loop import Sink, ahead, run_frames
 from edge.sinks import ProgressSink, Summary
 from edge.stop import StopFlag, stopped
 
@@ -132,15 +132,19 @@ class Prefetch:
 
 def replay(scenes: list[Path], estimator: Estimator, sinks: list[Sink] = (), progress: bool = False,
            limit: int = 0, stop=None, prefetch: int = 2, max_side: int | None = None,
-           obj_map: dict[int, int] | None = None) -> Summary:
+           obj_map: dict[int, int] | None = None, pipeline: bool = False) -> Summary:
     """Run the estimator over every frame of the scenes through edge.loop; returns the Summary
-    (its ``outcome`` says how the loop ended). sinks: more outputs, after the summary."""
+    (its ``outcome`` says how the loop ended). sinks: more outputs, after the summary.
+    pipeline: the reader thread also runs each frame's network pass (edge.loop.ahead)."""
     summary = Summary(estimator.bundles)
     all_sinks: list[Sink] = [summary, *sinks]
     if progress:
         all_sinks.append(ProgressSink(_count_frames(scenes)))
     items = scene_items(scenes, max_side, obj_map)
-    source = Prefetch(items, prefetch) if prefetch else items
+    if pipeline:
+        source = Prefetch(ahead(items, estimator), max(1, prefetch))
+    else:
+        source = Prefetch(items, prefetch) if prefetch else items
     run_frames(source, estimator, all_sinks, stop, limit=limit)
     return summary
 
@@ -248,6 +252,8 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--vote-threads", type=int, default=EstimatorConfig.vote_threads)
     p.add_argument("--prefetch", type=int, default=2, help="frames decoded ahead in a reader thread (0 = inline)")
     p.add_argument("--spin", action="store_true", help="let onnxruntime threads spin (single session only)")
+    p.add_argument("--pipeline", action="store_true",
+                   help="run the next frame's network pass in the reader thread while this one is posed")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--limit", type=int, default=0)
@@ -310,14 +316,15 @@ def bench(argv: list[str]) -> int:
     for _ in range(a.repeat):
         if stopped(stop):
             break
-        s = replay(scenes, estimator, [Shapes()], limit=a.limit, prefetch=a.prefetch, stop=stop, obj_map=obj_map)
+        s = replay(scenes, estimator, [Shapes()], limit=a.limit, prefetch=a.prefetch, stop=stop, obj_map=obj_map,
+                   pipeline=a.pipeline)
         sums.append(s.as_dict())
     if not sums or not sums[0]["frames"]:
         print(f"{prog}: no frames timed", file=sys.stderr)
         return int(ExitCode.INTERRUPTED if stopped(stop) else ExitCode.NO_FRAMES)
     best = max(sums, key=lambda d: d["fps"] or 0)
     print(f"frames {best['frames']} at {sorted(shapes)} (HxW), icp={a.icp}, threads={a.threads}, "
-          f"vote_threads={a.vote_threads}, prefetch={a.prefetch}, spin={a.spin}, "
+          f"vote_threads={a.vote_threads}, prefetch={a.prefetch}, pipeline={a.pipeline}, spin={a.spin}, "
           f"max_points={a.max_points}, best of {len(sums)}")
     for k, v in best["ms"].items():
         print(f"  {k:<10} {v:8.2f} ms/frame")
@@ -353,7 +360,8 @@ def _bench_objects(bundle: Bundle, counts: list[int], separate: bool, scenes: li
             break
         est = Estimator(object_copies(bundle, k, separate), cfg)
         replay(scenes, est, limit=a.warmup, stop=stop, obj_map=obj_map)
-        best = max((replay(scenes, est, limit=a.limit, prefetch=a.prefetch, stop=stop, obj_map=obj_map).as_dict()
+        best = max((replay(scenes, est, limit=a.limit, prefetch=a.prefetch, stop=stop, obj_map=obj_map,
+                           pipeline=a.pipeline).as_dict()
                     for _ in range(a.repeat)), key=lambda d: d["fps"] or 0)
         rows.append({"objects": k, "fps": best["fps"], "ms": best["ms"], "latency_ms": best.get("latency_ms")})
         print(f"objects {k:>2}: {best['fps']} fps, infer {best['ms']['infer']:.1f} ms, "

@@ -185,3 +185,25 @@ def test_a_bundle_whose_threshold_was_not_reached_gives_no_ok_pose(tmp_path, sce
     (r,) = Estimator([load_bundle(root)], EstimatorConfig(threads=1)).estimate(*scene, synth.K_DEFAULT)
     assert r.status == LOW_CONFIDENCE and r.has_pose and "not reached on held-out frames" in r.reason
     assert _add(r, load_bundle(root)) < 0.02 * load_bundle(root).diameter  # the pose itself is right
+
+
+def test_prepare_then_finish_is_estimate_also_across_threads(estimator, scene):
+    from concurrent.futures import ThreadPoolExecutor
+
+    (want,) = estimator.estimate(*scene, synth.K_DEFAULT)
+    with ThreadPoolExecutor(1) as pool:  # the network pass in another thread, as edge.loop.ahead runs it
+        p = pool.submit(estimator.prepare, *scene, synth.K_DEFAULT).result()
+    assert len(p.passes) == 1 and p.timings[0]["infer"] > 0
+    (got,) = estimator.finish(p)
+    assert got.status == want.status == OK
+    np.testing.assert_array_equal(got.R, want.R)
+    np.testing.assert_array_equal(got.t, want.t)
+    assert got.confidence == want.confidence and got.timings["infer"] == p.timings[0]["infer"]
+
+
+def test_a_refused_frame_is_reported_by_finish(estimator, scene):
+    rgb, depth = scene
+    p = estimator.prepare(rgb, np.zeros_like(depth), synth.K_DEFAULT)
+    assert p.error.startswith("bad frame") and not p.passes
+    (r,) = estimator.finish(p)
+    assert r.status == ERROR and "all zero" in r.reason

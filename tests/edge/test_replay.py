@@ -175,3 +175,28 @@ def test_cli_refuses_a_folder_that_is_not_a_scene(tmp_path, bundle_dir):
     (tmp_path / "empty").mkdir()
     p = _cli("replay", tmp_path / "empty", "--bundle", bundle_dir, "--no-progress")
     assert p.returncode == 2 and "not a BOP scene" in p.stderr
+
+
+def test_pipelined_replay_gives_the_same_poses(scene, bundle_dir, tmp_path):
+    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
+    replay([scene], est, [ResultsSink(tmp_path / "seq.csv")])
+    d = replay([scene], est, [ResultsSink(tmp_path / "pipe.csv")], pipeline=True).as_dict()
+    assert d["frames"] == 4 and d["statuses"]["ok"] == 4 and d["ms"]["infer"] > 0
+    seq, pipe = read_results(tmp_path / "seq.csv"), read_results(tmp_path / "pipe.csv")
+    assert [(r["im_id"], r["obj_id"]) for r in pipe] == [(r["im_id"], r["obj_id"]) for r in seq]
+    for a, b in zip(seq, pipe):
+        np.testing.assert_array_equal(a["R"], b["R"])
+        np.testing.assert_array_equal(a["t"], b["t"])
+
+
+def test_pipelined_replay_reports_bad_frames_and_goes_on(tmp_path, bundle_dir):
+    import cv2
+
+    scene = write_scene(tmp_path / "000002", n=4)
+    depth_files = sorted(next(p for p in (scene / "depth").iterdir()).parent.iterdir())
+    (scene / "rgb" / sorted(p.name for p in (scene / "rgb").iterdir())[1]).write_bytes(b"not a png")
+    cv2.imwrite(str(depth_files[2]), np.zeros((480, 640), np.uint16))  # all-zero depth: the estimator refuses it
+    est = Estimator([load_bundle(bundle_dir)], EstimatorConfig(threads=1))
+    d = replay([scene], est, pipeline=True).as_dict()
+    assert d["frames"] == 4 and d["errors"] == 2 and d["statuses"]["ok"] == 2, d
+    assert any("depth has no valid pixel" in r for r in d["error_reasons"]), d["error_reasons"]
