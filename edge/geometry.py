@@ -235,13 +235,19 @@ DEPTH_PARTS = {"normals": (depth_normals, 3), "scale": (depth_scale, 1)}
 DEPTH_CHANNELS = {"rgb": (), "rgbn": ("normals",), "rgbns": ("normals", "scale")}
 
 
+def check_input_kind(channels: str) -> str:
+    """channels when it is an input kind (DEPTH_CHANNELS), else a ValueError that lists them."""
+    if channels not in DEPTH_CHANNELS:
+        raise ValueError(f"input must be one of {', '.join(DEPTH_CHANNELS)}, got {channels!r}")
+    return channels
+
+
 def depth_channels(depth_m: np.ndarray, K: np.ndarray, channels: str) -> np.ndarray:
     """The channels (H,W,G) float32 an input kind puts after the colour, from a depth (H,W) metres
     and its K: "rgbn" the normals (depth_normals, G = 3), "rgbns" the normals then the pixel
     scale (depth_scale, G = 4), "rgb" none (G = 0). Each value depends on its pixel and its 4
     neighbours only (cut-outs with a 1-pixel margin give the whole image's values)."""
-    if channels not in DEPTH_CHANNELS:
-        raise ValueError(f"input must be one of {', '.join(DEPTH_CHANNELS)}, got {channels!r}")
+    check_input_kind(channels)
     d = np.asarray(depth_m)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H,W), got shape {d.shape}")

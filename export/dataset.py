@@ -32,7 +32,7 @@ from typing import Iterable
 import numpy as np
 
 from edge.bundle import INPUT_CHANNELS, radius_slice
-from edge.geometry import depth_channels
+from edge.geometry import check_input_kind, depth_channels
 from export.targets import radius_targets, resize_sample, sample_like_edge
 
 DEPTH_UNIT = 1e-4  # metres per cached depth unit (0.1 mm)
@@ -206,9 +206,7 @@ def normalize(rgb: np.ndarray) -> np.ndarray:
 
 def check_input(channels: str) -> int:
     """Channels of the network input of kind `channels` (rgb: 3, rgbn: 6, rgbns: 7); ValueError for others."""
-    if channels not in INPUT_CHANNELS:
-        raise ValueError(f"input must be one of {', '.join(INPUT_CHANNELS)}, got {channels!r}")
-    return INPUT_CHANNELS[channels]
+    return INPUT_CHANNELS[check_input_kind(channels)]
 
 
 def network_input_kind(summary: dict) -> str:
