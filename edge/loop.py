@@ -114,16 +114,19 @@ class LoopOutcome:
 @dataclass
 class Ahead:
     """A frame of the source with its network pass already run (ahead): frame, its
-    edge.estimator.Prepared, and the seconds prepare took."""
+    edge.estimator.Prepared, the seconds prepare took, and time.monotonic() when the frame was
+    read (its capture time when it has none of its own: the latency counts the network pass)."""
     frame: Any
     prepared: Any
     prepare_s: float
+    read_at: float
 
 
 def ahead(source: Iterable, estimator: Estimator):
     """The items of source, each frame as an Ahead: its network pass (Estimator.prepare) run as it is
     read. None, failures and frames whose depth cannot be read pass as they are (the loop reports them)."""
     for item in source:
+        read_at = time.monotonic()
         if item is None or _is_failure(item):
             yield item
             continue
@@ -134,7 +137,7 @@ def ahead(source: Iterable, estimator: Estimator):
             continue
         t0 = time.perf_counter()
         prepared = estimator.prepare(item.rgb, depth_m, item.K)
-        yield Ahead(item, prepared, time.perf_counter() - t0)
+        yield Ahead(item, prepared, time.perf_counter() - t0, read_at)
 
 
 def _where(frame, scene_id: int, im_id: int) -> str:
@@ -226,7 +229,7 @@ def _estimate(estimator: Estimator, item, seq: int, scene_id: int, im_id: int, r
     pre = item if isinstance(item, Ahead) else None
     item = pre.frame if pre else item
     read_s = getattr(item, "read_s", None) or read_s
-    capture_s = getattr(item, "capture_s", None) or captured
+    capture_s = getattr(item, "capture_s", None) or (pre.read_at if pre else captured)
     t0 = time.perf_counter()
     if pre:
         results = estimator.finish(pre.prepared)

@@ -182,6 +182,8 @@ def test_pipelined_replay_gives_the_same_poses(scene, bundle_dir, tmp_path):
     replay([scene], est, [ResultsSink(tmp_path / "seq.csv")])
     d = replay([scene], est, [ResultsSink(tmp_path / "pipe.csv")], pipeline=True).as_dict()
     assert d["frames"] == 4 and d["statuses"]["ok"] == 4 and d["ms"]["infer"] > 0
+    # the latency runs from the frame's read, before its network pass in the reader thread
+    assert d["latency_ms"]["p50"] >= d["ms"]["infer"] + d["ms"]["vote"] - 1.0, d
     seq, pipe = read_results(tmp_path / "seq.csv"), read_results(tmp_path / "pipe.csv")
     assert [(r["im_id"], r["obj_id"]) for r in pipe] == [(r["im_id"], r["obj_id"]) for r in seq]
     for a, b in zip(seq, pipe):
