@@ -99,6 +99,9 @@ class EstimatorConfig:
     spinning: bool = False  # only ever honoured with a single session in the process
     vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
+    # objects of a frame posed at once, one thread each (finish): the numba kernels release the GIL.
+    # With vote_threads 1 only (one kind of parallelism at a time)
+    object_threads: int = 1
     icp: bool = False
     # the model registered on the posed pixels' depth from rotations all over SO(3) (edge.register),
     # kept when the scene supports it more than the voted pose: "auto" for poses that are not ok
@@ -285,10 +288,14 @@ class Estimator:
             raise ValueError(f"register must be one of {', '.join(register.MODES)}, got {self.config.register!r}")
         if self.config.zoom not in zoom.MODES:
             raise ValueError(f"zoom must be one of {', '.join(zoom.MODES)}, got {self.config.zoom!r}")
+        if self.config.object_threads < 1 or (self.config.object_threads > 1 and self.config.vote_threads > 1):
+            raise ValueError(f"object_threads must be >= 1, and 1 with vote_threads > 1; got object_threads "
+                             f"{self.config.object_threads}, vote_threads {self.config.vote_threads}")
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
         several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
         self.objects = [ObjectModel(b, self.config, several, pool) for b in bundles]
+        self._posers = None  # the threads of config object_threads, made on the first frame that needs them
 
     def warm_up(self) -> None:
         """Load the numba kernels and run each session once, so the first frame is not slow."""
@@ -344,24 +351,32 @@ class Estimator:
         """The poses of a prepared frame (prepare): everything after the whole-frame network pass."""
         if p.error:
             return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, p.error) for o in self.objects]
+        jobs = list(zip(self.objects, p.passes, p.timings))
+        if self.config.object_threads > 1 and len(jobs) > 1:
+            if self._posers is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._posers = ThreadPoolExecutor(self.config.object_threads, thread_name_prefix="pose")
+            parts = list(self._posers.map(lambda job: self._finish_object(p, *job), jobs))
+        else:
+            parts = [self._finish_object(p, *job) for job in jobs]
+        return [r for part in parts for r in part]
+
+    def _finish_object(self, p: "Prepared", obj: ObjectModel, first, tm: dict) -> list[PoseResult]:
+        """One object's results of a prepared frame: its first instance, then any further ones."""
         numba.set_num_threads(max(1, min(self.config.vote_threads, numba.config.NUMBA_NUM_THREADS)))
-        out = []
-        for obj, first, tm in zip(self.objects, p.passes, p.timings):
-            res = PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR)
-            res.timings.update({st: 0.0 for st in STAGES})
-            res.timings.update(tm)  # what the first pass measured, also when it failed
-            more: list[PoseResult] = []
-            try:
-                if isinstance(first, Exception):
-                    raise first
-                more = self._estimate_one(obj, p.rgb, p.depth_m, p.K, first, res)
-            except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
-                res.status, res.reason = ERROR, f"{type(e).__name__}: {e}"
-                res.R = res.t = None
-                more = []
-            out.append(res)
-            out.extend(more)
-        return out
+        res = PoseResult(obj.bundle.obj_id, obj.bundle.name, ERROR)
+        res.timings.update({st: 0.0 for st in STAGES})
+        res.timings.update(tm)  # what the first pass measured, also when it failed
+        try:
+            if isinstance(first, Exception):
+                raise first
+            more = self._estimate_one(obj, p.rgb, p.depth_m, p.K, first, res)
+        except Exception as e:  # noqa: BLE001 - one object's failure must not stop the loop
+            res.status, res.reason = ERROR, f"{type(e).__name__}: {e}"
+            res.R = res.t = None
+            more = []
+        return [res, *more]
 
     def _first_pass(self, obj: ObjectModel, rgb, depth_m, K, tensors: dict, raw: dict, tm: dict) -> list:
         """obj's network outputs on the whole frame (its first pass's grid); tm gets the preprocess

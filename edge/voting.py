@@ -235,7 +235,11 @@ def _grid(points: np.ndarray, rmax: float, voxel: float, max_bytes: int
 def _vote(points: np.ndarray, radii: np.ndarray, origin: np.ndarray, voxel: float,
           shape_zyx: tuple[int, int, int]) -> np.ndarray:
     acc = np.zeros(shape_zyx, dtype=np.int32)
-    _cast_votes(points, radii, origin, voxel, acc, min(_n_blocks(), shape_zyx[0]))
+    blocks = min(_n_blocks(), shape_zyx[0])
+    if blocks > 1:
+        _cast_votes(points, radii, origin, voxel, acc, blocks)
+    else:  # one block: the same votes without numba's threading layer (threads may vote at once)
+        _cast_votes_slices(points, radii, origin, voxel, acc, 0, shape_zyx[0])
     return acc
 
 

@@ -71,6 +71,16 @@ def test_two_objects_in_one_frame(tmp_path):
     for r, b, box in zip(rs, bundles, boxes):
         assert r.status == OK, r.reason
         assert _add(r, b, box) < 0.02 * b.diameter
+    # posed at once in two threads: the same results, in bundle order
+    par = Estimator(bundles, EstimatorConfig(threads=1, object_threads=2))
+    for _ in range(2):
+        ps = par.estimate(rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
+        assert [r.obj_id for r in ps] == [1, 2] and [r.status for r in ps] == [r.status for r in rs]
+        for a, b in zip(rs, ps):
+            np.testing.assert_array_equal(a.R, b.R)
+            np.testing.assert_array_equal(a.t, b.t)
+    with pytest.raises(ValueError, match="object_threads"):
+        Estimator(bundles, EstimatorConfig(object_threads=2, vote_threads=2))
 
 
 @pytest.mark.parametrize("case, why", [
