@@ -238,7 +238,8 @@ def run_main(argv: list[str]) -> int:
                           search_scale=st["estimator.search_scale"], register=st["estimator.register"],
                           refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"],
                           ok_min_visible=st["estimator.ok_min_visible"], ok_unique=st["estimator.ok_unique"],
-                          ok_rival_margin=st["estimator.ok_rival_margin"])
+                          ok_rival_margin=st["estimator.ok_rival_margin"],
+                          object_threads=st["estimator.object_threads"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
                                 baudrate=st["serial.baudrate"], rate_hz=st["serial.rate_hz"],
