@@ -100,7 +100,7 @@ SPEC: dict[str, Setting] = {
                                        "poses per object and frame, one per blob the scene supports (1: best only)"),
     "estimator.sensor": Setting("str", "none", _one_of("none", "oak-d", "kinect"),
                                 "depth noise model for the confidence (edge.sensors): none, oak-d, kinect"),
-    "estimator.object_threads": Setting("int", 1, _range(1, 16),
+    "estimator.object_threads": Setting("int", 2, _range(1, 16),
                                         "objects of a frame posed at once, one thread each (several objects)"),
     "estimator.max_side": Setting("int", 4096, _range(1, 65536), "frames wider or taller than this are refused"),
     "log.level": Setting("str", "info", _one_of(*LOG_LEVELS), "log level"),

@@ -99,9 +99,10 @@ class EstimatorConfig:
     spinning: bool = False  # only ever honoured with a single session in the process
     vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
-    # objects of a frame posed at once, one thread each (finish): the numba kernels release the GIL.
-    # With vote_threads 1 only (one kind of parallelism at a time)
-    object_threads: int = 1
+    # objects of a frame posed at once, one thread each (finish): the numba kernels release the GIL,
+    # and on 2 cores 3 objects came 17-27% faster (docs/training.md). Only with vote_threads 1 (one
+    # kind of parallelism at a time); a one-object bundle is posed on the caller's thread
+    object_threads: int = 2
     icp: bool = False
     # the model registered on the posed pixels' depth from rotations all over SO(3) (edge.register),
     # kept when the scene supports it more than the voted pose: "auto" for poses that are not ok
@@ -288,9 +289,8 @@ class Estimator:
             raise ValueError(f"register must be one of {', '.join(register.MODES)}, got {self.config.register!r}")
         if self.config.zoom not in zoom.MODES:
             raise ValueError(f"zoom must be one of {', '.join(zoom.MODES)}, got {self.config.zoom!r}")
-        if self.config.object_threads < 1 or (self.config.object_threads > 1 and self.config.vote_threads > 1):
-            raise ValueError(f"object_threads must be >= 1, and 1 with vote_threads > 1; got object_threads "
-                             f"{self.config.object_threads}, vote_threads {self.config.vote_threads}")
+        if self.config.object_threads < 1:
+            raise ValueError(f"object_threads must be >= 1, got {self.config.object_threads}")
         # no spinning with more than one session in the process (per-keypoint nets, several objects)
         several = len({session_key(n) for b in bundles for n in b.networks}) > 1 or not self.config.spinning
         pool: dict = {}  # objects of one multi-object bundle share its network's session
@@ -352,7 +352,7 @@ class Estimator:
         if p.error:
             return [PoseResult(o.bundle.obj_id, o.bundle.name, ERROR, p.error) for o in self.objects]
         jobs = list(zip(self.objects, p.passes, p.timings))
-        if self.config.object_threads > 1 and len(jobs) > 1:
+        if self.config.object_threads > 1 and self.config.vote_threads == 1 and len(jobs) > 1:
             if self._posers is None:
                 from concurrent.futures import ThreadPoolExecutor
 

@@ -253,7 +253,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--prefetch", type=int, default=2, help="frames decoded ahead in a reader thread (0 = inline)")
     p.add_argument("--spin", action="store_true", help="let onnxruntime threads spin (single session only)")
     p.add_argument("--object-threads", type=int, default=EstimatorConfig.object_threads,
-                   help="objects of a frame posed at once, one thread each")
+                   help="objects of a frame posed at once, one thread each (with --vote-threads 1)")
     p.add_argument("--pipeline", action="store_true",
                    help="run the next frame's network pass in the reader thread while this one is posed")
     p.add_argument("--warmup", type=int, default=3)
@@ -295,8 +295,8 @@ def bench(argv: list[str]) -> int:
                           radial_fit=a.radial_fit, spinning=a.spin, search_scale=a.search_scale,
                           zoom=a.zoom, register=a.register, refine=a.refine, max_instances=a.max_instances,
                           ok_unique=a.ok_unique, object_threads=a.object_threads)
-    if a.object_threads < 1 or (a.object_threads > 1 and a.vote_threads > 1):
-        print(f"{prog}: --object-threads must be >= 1, and 1 with --vote-threads > 1", file=sys.stderr)
+    if a.object_threads < 1:
+        print(f"{prog}: --object-threads must be >= 1, got {a.object_threads}", file=sys.stderr)
         return int(ExitCode.REFUSED)
     stop = StopFlag().install()
     if a.objects:

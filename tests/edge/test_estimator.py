@@ -65,7 +65,7 @@ def test_two_objects_in_one_frame(tmp_path):
                        obj_id=2)]
     rgb, depth, _ = synth.render(boxes)
     bundles = [load_bundle(synth.make_bundle(tmp_path / f"b{i}", boxes, which=i, name=f"box{i}")) for i in range(2)]
-    est = Estimator(bundles, EstimatorConfig(threads=1))
+    est = Estimator(bundles, EstimatorConfig(threads=1, object_threads=1))
     rs = est.estimate(rgb, depth.astype(np.float32) / 1000, synth.K_DEFAULT)
     assert [r.obj_id for r in rs] == [1, 2]
     for r, b, box in zip(rs, bundles, boxes):
@@ -79,8 +79,9 @@ def test_two_objects_in_one_frame(tmp_path):
         for a, b in zip(rs, ps):
             np.testing.assert_array_equal(a.R, b.R)
             np.testing.assert_array_equal(a.t, b.t)
+    assert par._posers is not None  # the threads ran
     with pytest.raises(ValueError, match="object_threads"):
-        Estimator(bundles, EstimatorConfig(object_threads=2, vote_threads=2))
+        Estimator(bundles, EstimatorConfig(object_threads=0))
 
 
 @pytest.mark.parametrize("case, why", [
