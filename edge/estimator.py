@@ -99,9 +99,9 @@ class EstimatorConfig:
     spinning: bool = False  # only ever honoured with a single session in the process
     vote_threads: int = 1  # numba threads for voting; 2 OpenMP threads next to onnxruntime's
     # on 2 cores measured 3-17x slower under load than 1 (4 ms vs 12-69 ms per frame)
-    # objects of a frame posed at once, one thread each (finish): the numba kernels release the GIL,
-    # and on 2 cores 3 objects came 17-27% faster (docs/training.md). Only with vote_threads 1 (one
-    # kind of parallelism at a time); a one-object bundle is posed on the caller's thread
+    # objects of a frame posed at once, one thread each (finish): the numba kernels release the GIL, so
+    # the second core, idle while one thread poses, takes the next object (docs/training.md). Only with
+    # vote_threads 1 (one kind of parallelism at a time); a one-object bundle is posed on the caller's thread
     object_threads: int = 2
     icp: bool = False
     # the model registered on the posed pixels' depth from rotations all over SO(3) (edge.register),

@@ -230,8 +230,8 @@ def _estimate(estimator: Estimator, item, seq: int, scene_id: int, im_id: int, r
     item = pre.frame if pre else item
     read_s = getattr(item, "read_s", None) or read_s
     capture_s = getattr(item, "capture_s", None) or (pre.read_at if pre else captured)
-    t0 = time.perf_counter()
     if pre:
+        t0 = time.perf_counter()
         results = estimator.finish(pre.prepared)
         est_s = pre.prepare_s + time.perf_counter() - t0
     else:

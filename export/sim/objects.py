@@ -88,14 +88,7 @@ class MeshObject:
     @property
     def fill(self) -> float:
         """How much of its principal box the mesh's convex hull fills (0..1]: a box 1, a ball pi/6, a rod less."""
-        from scipy.spatial import ConvexHull, QhullError
-
-        box = float(np.prod(self.principal_extents))
-        try:
-            hull = ConvexHull(self.vertices.astype(np.float64)).volume
-        except (QhullError, ValueError):  # flat or too few vertices
-            return 1.0
-        return float(np.clip(hull / box, 1e-3, 1.0)) if box > 0 else 1.0
+        return hull_fill(self.vertices, self.principal_extents)
 
     @property
     def key(self) -> str:
@@ -126,10 +119,23 @@ class MeshObject:
         return e
 
 
+def hull_fill(vertices: np.ndarray, extents: np.ndarray) -> float:
+    """Volume of the convex hull of vertices (N,3) over that of the box of the given extents (3,), in (0, 1]."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    box = float(np.prod(extents))
+    try:
+        hull = ConvexHull(np.asarray(vertices, np.float64)).volume
+    except (QhullError, ValueError):  # flat or too few vertices
+        return 1.0
+    return float(np.clip(hull / box, 1e-3, 1.0)) if box > 0 else 1.0
+
+
 def shape_descriptor(mesh: MeshObject) -> np.ndarray:
     """(4,): log of the principal extents (MeshObject.principal_extents, m) and log of the hull's fill
     of that box (MeshObject.fill)."""
-    return np.log(np.r_[np.maximum(mesh.principal_extents, 1e-6), mesh.fill])
+    e = mesh.principal_extents  # once: fill would compute them again
+    return np.log(np.r_[np.maximum(e, 1e-6), hull_fill(mesh.vertices, e)])
 
 
 def shape_distance(a: np.ndarray, b: np.ndarray) -> float:
