@@ -18,6 +18,12 @@ Why it matters: under a symmetry the object looks the same from poses that diffe
 estimator can tell them apart, and the pose is right when it is right up to one of them
 (ADD-S, edge.metrics.adi, for a bundle marked symmetric). Only rotations are looked for; a mirror
 plane (the duck) is not a symmetry of a rigid pose.
+
+The same symmetries make the radius targets ambiguous: the image of pose P and of P o S is
+one image, but a keypoint's radius at a pixel differs between them (the sugar box: a network
+blind to which of its 4 equivalent poses is meant can do no better than 0.30 dm L1, about a
+constant's). ``canonical_poses`` picks one pose of each set of equivalents, the one nearest the
+camera's axes, so the targets computed from it are a function of the image.
 """
 from __future__ import annotations
 
@@ -101,3 +107,56 @@ def bop_discrete(T: np.ndarray) -> list[float]:
 def bop_continuous(c: dict) -> dict:
     """A continuous symmetry {"axis", "offset" (m)} as BOP's entry (offset in mm)."""
     return {"axis": [round(float(x), 9) for x in c["axis"]], "offset": [round(float(x) * 1000.0, 6) for x in c["offset"]]}
+
+
+def _half_angle_terms(R: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) (N,) with trace(R Rot(axis, theta)) = A cos(theta) + B sin(theta) + a^T R a, R (N,3,3)."""
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    aRa = np.einsum("i,nij,j->n", a, R, a)
+    return np.trace(R, axis1=1, axis2=2) - aRa, np.einsum("nij,ji->n", R, Kx)
+
+
+def _rotation(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Rot(axis, theta) (N,3,3) for angles theta (N,) about one unit axis (Rodrigues)."""
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    c, s = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
+    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def canonical_poses(R: np.ndarray, t: np.ndarray, discrete: list[tuple[np.ndarray, np.ndarray]],
+                    continuous: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Of each pose's symmetric equivalents, the one nearest the camera's axes.
+
+    R: (N,3,3), t: (N,3) model-to-camera (metres). discrete: [(S_R (3,3), S_t (3,))], maps
+    x -> S_R x + S_t of the model frame that leave the model unchanged; continuous: [(axis (3,),
+    offset (3,))], rotations by any angle about the line through offset (edge.sources.bop_scene.
+    model_symmetries gives both from BOP's mm entries). An equivalent of (R, t) is
+    (R S_R, R S_t + t). Returned: the equivalent of largest trace (smallest rotation angle from
+    the identity), over {identity} and the discrete ones, each followed by the continuous
+    rotation that maximises it (one axis: theta = atan2(B, A), _half_angle_terms); two or more
+    continuous axes (a sphere-like shape) rotate the model freely about the first offset, and
+    the equivalent is the identity rotation about that point. Poses of an object without
+    symmetries come back as they are (copies).
+    """
+    R = np.array(R, np.float64).reshape(-1, 3, 3)
+    t = np.array(t, np.float64).reshape(-1, 3)
+    if len(continuous) >= 2:
+        c = np.asarray(continuous[0][1], np.float64)
+        return np.broadcast_to(np.eye(3), R.shape).copy(), t + R @ c - c
+    best_R, best_t = R.copy(), t.copy()
+    best = np.full(len(R), -np.inf)
+    for S_R, S_t in [(np.eye(3), np.zeros(3))] + [(np.asarray(a, np.float64), np.asarray(b, np.float64))
+                                                  for a, b in discrete]:
+        Rs, ts = R @ S_R, t + R @ S_t
+        if continuous:  # x -> Q (x - c) + c after S: R' = Rs Q, t' = Rs (c - Q c) + ts
+            axis, c = (np.asarray(x, np.float64) for x in continuous[0])
+            A, B = _half_angle_terms(Rs, axis)
+            Q = _rotation(axis, np.arctan2(B, A))
+            ts = ts + Rs @ c - np.einsum("nij,njk,k->ni", Rs, Q, c)
+            Rs = Rs @ Q
+        score = np.trace(Rs, axis1=1, axis2=2)
+        take = score > best + 1e-12
+        best_R[take], best_t[take], best[take] = Rs[take], ts[take], score[take]
+    return best_R, best_t

@@ -198,10 +198,28 @@ def read_objects(work: str | Path) -> list[dict]:
 
 def work_cache(work: str | Path):
     """The training frames of WORK: its cache, or the objects' caches concatenated (frames marked
-    with their object: export.dataset.concat_caches)."""
+    with their object: export.dataset.concat_caches), each pose canonical under its object's
+    symmetries (canonicalize)."""
     from export.dataset import concat_caches, load_cache
 
     folders = object_folders(work)
-    if folders == [Path(work)]:
-        return load_cache(Path(work) / "cache")
-    return concat_caches([load_cache(f / "cache") for f in folders])
+    single = folders == [Path(work)]
+    cache = load_cache(Path(work) / "cache") if single else concat_caches([load_cache(f / "cache") for f in folders])
+    canonicalize(cache, [read_object(f) for f in folders])
+    return cache
+
+
+def canonicalize(cache, objs: list[dict]) -> None:
+    """Each frame's pose replaced, in place, by its symmetric equivalent nearest the camera's axes
+    (export.symmetry.canonical_poses, with the frame's object's symmetries from objs, in the
+    cache's object order): the same ground truth for a symmetric object, and radius targets that
+    are a function of the image."""
+    from edge.sources.bop_scene import model_symmetries
+    from export.symmetry import canonical_poses
+
+    for o, obj in enumerate(objs):
+        discrete, continuous = model_symmetries(obj)
+        if not (discrete or continuous):
+            continue
+        idx = np.arange(len(cache)) if cache.obj is None else np.flatnonzero(cache.obj == o)
+        cache.R[idx], cache.t[idx] = canonical_poses(cache.R[idx], cache.t[idx], discrete, continuous)

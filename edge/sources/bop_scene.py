@@ -506,17 +506,24 @@ def iter_scenes(root: str | os.PathLike, max_side: int = MAX_SIDE) -> Iterator[F
         yield from read_scene(d, max_side=max_side)
 
 
+def model_symmetries(entry: dict) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[tuple[np.ndarray, np.ndarray]]]:
+    """A models_info entry's symmetries (mm) in metres: discrete [(R (3,3), t (3,))], continuous
+    [(axis (3,), offset (3,))]; empty lists when it declares none."""
+    sym_d = []
+    for s in entry.get("symmetries_discrete", []):
+        T = np.asarray(s, dtype=np.float64).reshape(4, 4)
+        sym_d.append((T[:3, :3], T[:3, 3] / 1000.0))
+    sym_c = [(np.asarray(s["axis"], dtype=np.float64), np.asarray(s.get("offset", [0, 0, 0]), float) / 1000.0)
+             for s in entry.get("symmetries_continuous", [])]
+    return sym_d, sym_c
+
+
 def read_models_info(path: str | os.PathLike) -> dict[int, ModelInfo]:
     """models_info.json (mm) -> {obj_id: ModelInfo in metres}."""
     data = _load_json(Path(path), str(path))
     out = {}
     for k, e in data.items():
-        sym_d = []
-        for s in e.get("symmetries_discrete", []):
-            T = np.asarray(s, dtype=np.float64).reshape(4, 4)
-            sym_d.append((T[:3, :3], T[:3, 3] / 1000.0))
-        sym_c = [(np.asarray(s["axis"], dtype=np.float64), np.asarray(s.get("offset", [0, 0, 0]), float) / 1000.0)
-                 for s in e.get("symmetries_continuous", [])]
+        sym_d, sym_c = model_symmetries(e)
         out[int(k)] = ModelInfo(int(k), float(e["diameter"]) / 1000.0,
                                 np.array([e.get("min_x", 0.0), e.get("min_y", 0.0), e.get("min_z", 0.0)]) / 1000.0,
                                 np.array([e.get("size_x", 0.0), e.get("size_y", 0.0), e.get("size_z", 0.0)]) / 1000.0,
