@@ -9,10 +9,12 @@ the surface: for points p sampled on the surface,
 resolves, so a small object's near-symmetry counts as one). Candidates are 64 rotations
 spread over SO(3) (edge.register.rotations), each refined by point-to-plane ICP of the surface
 onto itself (edge.icp.refine_many, all at once). Those that fit, differ from the identity and
-from each other by more than ``min_angle_deg``, are the discrete symmetries. A body of revolution
-lets ICP slide to many angles about one axis: four or more fitting rotations about one axis (and
-a quarter of all that fit) make it a continuous symmetry about that axis through c; eight or
-more about no such axis, a sphere-like shape (continuous about all three model axes).
+from each other by more than ``min_angle_deg``, with all their products (``closure``), are the
+discrete symmetries. A body of revolution lets ICP slide to many angles about one axis: four or
+more fitting rotations about one axis (and a quarter of all that fit) make it a continuous
+symmetry about that axis through c; eight or more about no such axis, or products past
+MAX_GROUP (a rounded shape's near-fits: no finite group), a sphere-like shape (continuous about
+all three model axes), or a continuous one about their one axis.
 
 Why it matters: under a symmetry the object looks the same from poses that differ, so no
 estimator can tell them apart, and the pose is right when it is right up to one of them
@@ -29,11 +31,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from edge.geometry import rotation_angle_deg
+
 SURFACE_POINTS = 20000  # the dense sample of the surface
 TOLERANCE = 0.01  # of the diameter, mean distance of the moved surface to the surface
 FLOOR_M = 0.001
 MIN_ANGLE_DEG = 10.0
 AXIS_COS = 0.98  # rotation axes closer than ~11 degrees are one axis
+MAX_GROUP = 24  # discrete symmetries at most (a cube's 24 rotations); more: continuous
 
 
 def _axis(R: np.ndarray) -> np.ndarray:
@@ -52,8 +57,6 @@ def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERAN
     (BOP's models_info fields, in metres). Both empty for an object without symmetries.
     """
     from edge import icp, register, voting
-    from edge.geometry import rotation_angle_deg
-
     pts = np.asarray(surface_points, np.float64)
     c = pts.mean(0)
     surface = icp.model_surface(pts - c)
@@ -88,13 +91,38 @@ def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERAN
         continuous = [{"axis": list(map(float, a)), "offset": [float(x) for x in c]} for a in np.eye(3)]
     if continuous:  # the discrete ones are then samples of the continuous motion
         return [], continuous
+    group = closure(kept, min_angle_deg)
+    if len(group) > MAX_GROUP:  # no finite group at this tolerance (the peach): a turn about one axis, or all
+        if len(axes) == 1:
+            return [], [{"axis": [float(x) for x in axes[0][0]], "offset": [float(x) for x in c]}]
+        return [], [{"axis": list(map(float, a)), "offset": [float(x) for x in c]} for a in np.eye(3)]
     discrete = []
-    for R in kept:
+    for R in group[1:]:
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = c - R @ c  # about the centroid, in the model frame
         discrete.append(T)
     return discrete, []
+
+
+def closure(rotations: list[np.ndarray], min_angle_deg: float = MIN_ANGLE_DEG,
+            limit: int = MAX_GROUP) -> list[np.ndarray]:
+    """The identity, the rotations (3,3) and all their products, those within min_angle_deg of one
+    already found counted once; the search stops past `limit` + 1 of them.
+
+    Why: if P o S1 and P o S2 look like P, so does P o S1 o S2; canonical poses need the whole set
+    of look-alike poses, and a few near-fits of a rounded shape (the peach: turns of 22 and 172
+    degrees) generate far more than any finite group a part would have.
+    """
+    group = [np.eye(3)]
+    frontier = list(rotations)
+    while frontier and len(group) <= limit:
+        R = frontier.pop(0)
+        if min(rotation_angle_deg(R @ G.T) for G in group) < min_angle_deg:
+            continue
+        group.append(R)
+        frontier.extend(R @ S for S in rotations)
+    return group
 
 
 def bop_discrete(T: np.ndarray) -> list[float]:

@@ -158,3 +158,13 @@ def test_work_cache_poses_are_canonical_for_a_symmetric_object(work):
     want = symmetry.canonical_poses(raw.R, raw.t, sym, [])
     assert np.allclose(got.R, want[0]) and np.allclose(got.t, want[1])
     assert not np.allclose(got.R, raw.R)  # some in-plane turns were past 90 degrees
+
+
+def test_closure_completes_a_group_and_stops_past_the_limit():
+    half = [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0])]
+    g = symmetry.closure(half)
+    assert len(g) == 4 and any(np.allclose(R, np.diag([-1.0, -1.0, 1.0])) for R in g)
+    from export.symmetry import _rotation
+
+    turn = _rotation(np.array([0.0, 0.0, 1.0]), np.array([np.radians(22.0)]))[0]
+    assert len(symmetry.closure([turn, half[0]])) == symmetry.MAX_GROUP + 1
