@@ -63,29 +63,43 @@ def main(argv: list[str]) -> int:
     p.add_argument("--symmetry", choices=("auto", "none"), default="auto",
                    help="auto: find the mesh's rotational symmetries (export.symmetry) and score the bundle "
                         "with ADD-S when it has some; none: an asymmetric object (e.g. a texture breaks them)")
+    p.add_argument("--colour", action="append", metavar="R,G,B",
+                   help="the real object's colour (sRGB 0-255) for an untextured mesh (one per --mesh, or one "
+                        "for all): training renders it so in 3 frames of 4, else in random looks as without it")
     add_train_args(p, new_object=True)
     a = p.parse_args(argv)
     ids = a.obj_id or list(range(1, len(a.mesh) + 1))
     scales = a.scale or [1.0]
     scales = scales * len(a.mesh) if len(scales) == 1 else scales
-    if not len(a.mesh) == len(a.name) == len(ids) == len(scales):
-        p.error(f"one --name (and --obj-id and --scale, if several) per --mesh: {len(a.mesh)} meshes, "
-                f"{len(a.name)} names, {len(ids)} obj_ids, {len(scales)} scales")
+    colours = a.colour or [None]
+    colours = colours * len(a.mesh) if len(colours) == 1 else colours
+    if not len(a.mesh) == len(a.name) == len(ids) == len(scales) == len(colours):
+        p.error(f"one --name (and --obj-id, --scale and --colour, if several) per --mesh: {len(a.mesh)} meshes, "
+                f"{len(a.name)} names, {len(ids)} obj_ids, {len(scales)} scales, {len(colours)} colours")
+    from export.sim.objects import parse_colour
+
+    try:
+        colours = [None if c is None else parse_colour(c) for c in colours]
+    except ValueError as e:
+        p.error(f"--colour: {e}")
     multi = len(a.mesh) > 1
     work = Path(a.work or Path("work_dirs") / "_".join(a.name))
     t0 = time.time()
 
     from export.dataset import cache_info
     from export.samples import render_frames
-    from export.sim.objects import load_mesh_object
+    from export.sim.objects import load_mesh_object, with_colour
     from export.workdir import define_object, define_objects
 
     # one object: WORK is its folder; several: WORK/objects/NAME each, and WORK/objects.json
     folders = [work / "objects" / n if multi else work for n in a.name]
-    for mesh, name, obj_id, scale, folder in zip(a.mesh, a.name, ids, scales, folders):
+    for mesh, name, obj_id, scale, colour, folder in zip(a.mesh, a.name, ids, scales, colours, folders):
         print(f"[1/7] object {name!r} (obj_id {obj_id}) from {mesh} (scale {scale:g}) -> {folder}")
-        obj = define_object(folder, load_mesh_object(mesh, scale=scale, name=name, obj_id=obj_id),
-                            keypoints=a.keypoints, keypoint_scale=a.keypoint_scale, symmetry=a.symmetry)
+        mesh_obj = load_mesh_object(mesh, scale=scale, name=name, obj_id=obj_id)
+        if colour is not None:
+            with_colour(mesh_obj, colour)
+        obj = define_object(folder, mesh_obj, keypoints=a.keypoints, keypoint_scale=a.keypoint_scale,
+                            symmetry=a.symmetry)
         print(f"      diameter {obj['diameter'] * 1000:.1f} mm, keypoints {obj['keypoints']}")
         print(f"      symmetries: {len(obj['symmetries_discrete'])} discrete, {len(obj['symmetries_continuous'])} "
               f"continuous ({obj['symmetry_source']})")

@@ -44,19 +44,26 @@ def draw_ycb(k: int, seed: int) -> list[Path]:
     return [meshes[i] for i in idx]
 
 
-def render_test_scenes(mesh: Path, scale: float, name: str, out: Path) -> list[Path]:
+def render_test_scenes(mesh: Path, scale: float, name: str, out: Path, colour: str | None = None) -> list[Path]:
+    """The unoccluded and occluded test scenes (TEST_SEEDS); colour: the object's (new-object --colour)."""
     from export.confidence import VALIDATION_SEEDS, render_scene_pair
-    from export.sim.objects import load_mesh_object
+    from export.sim.objects import load_mesh_object, parse_colour, with_colour
 
     assert not set(TEST_SEEDS) & set(VALIDATION_SEEDS), "test scenes must not be the threshold's frames"
-    return render_scene_pair(load_mesh_object(mesh, scale, name, 1), out, TEST_SEEDS, 24)
+    obj = load_mesh_object(mesh, scale, name, 1)
+    if colour is not None:
+        with_colour(obj, parse_colour(colour))
+    return render_scene_pair(obj, out, TEST_SEEDS, 24)
 
 
-def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None, extra: list[str] = ()) -> dict:
+def trial(mesh: Path, scale: float, name: str, root: Path, minutes: float | None, extra: list[str] = (),
+          colour: str | None = None) -> dict:
+    """Test scenes, new-object (with --minutes, extra flags and --colour), and its figures on them."""
     from export.evaluate import evaluate_scene
 
     root.mkdir(parents=True, exist_ok=True)
-    scenes = render_test_scenes(mesh, scale, name, root / "test")
+    scenes = render_test_scenes(mesh, scale, name, root / "test", colour)
+    extra = list(extra) + (["--colour", colour] if colour is not None else [])
     cmd = [sys.executable, "-m", "export.cli", "new-object", "--mesh", str(mesh), "--name", name,
            "--out", str(root / "bundle"), "--work", str(root / "work"), "--scale", str(scale)]
     if minutes is not None:
@@ -91,6 +98,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--root", type=Path, required=True, help="folder for the test scenes, work folders, bundles")
     p.add_argument("--minutes", type=float, help="pass --minutes to new-object (default: its own)")
     p.add_argument("--input", choices=tuple(INPUT_CHANNELS), help="pass --input to new-object (default: its own)")
+    p.add_argument("--colour", metavar="R,G,B", help="the object's colour in the test scenes and new-object --colour")
     a = p.parse_args(argv)
     if a.ycb_draw:
         runs = [(m, 1.0, m.stem.split("_", 1)[1]) for m in draw_ycb(a.ycb_draw, a.draw_seed)]
@@ -101,7 +109,7 @@ def main(argv: list[str]) -> int:
         p.error("need --mesh and --name, or --ycb-draw K")
     results = []
     for mesh, scale, name in runs:
-        r = trial(mesh, scale, name, a.root / name, a.minutes, ["--input", a.input] if a.input else [])
+        r = trial(mesh, scale, name, a.root / name, a.minutes, ["--input", a.input] if a.input else [], a.colour)
         results.append(r)
         print(json.dumps(r), flush=True)
         (a.root / "trial.json").write_text(json.dumps(results, indent=2) + "\n")

@@ -126,16 +126,21 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
            "symmetry_source": source,
            "keypoints": kps.tolist(), "keypoint_choice": choice, "radius_unit": radius_unit, "radius_scale": scale_m,
            "model_points": MODEL_POINTS}
+    if getattr(obj, "colour_known", False):  # the real object's colour, sRGB 0-255
+        out["colour"] = [int(round(x * 255)) for x in obj.rgba[:3]]
     np.save(work / MODEL_POINTS, pts, allow_pickle=False)
     (work / OBJECT_JSON).write_text(json.dumps(out, indent=2) + "\n")
     return out
 
 
 def load_object_mesh(obj_def: dict):
-    """The MeshObject of an object.json (re-loaded from its mesh file with its scale)."""
-    from export.sim.objects import load_mesh_object
+    """The MeshObject of an object.json (re-loaded from its mesh file with its scale, in its colour
+    when object.json has one)."""
+    from export.sim.objects import load_mesh_object, with_colour
 
     obj = load_mesh_object(obj_def["mesh"], scale=obj_def["scale"], name=obj_def["name"], obj_id=obj_def["obj_id"])
+    if "colour" in obj_def:
+        with_colour(obj, tuple(x / 255.0 for x in obj_def["colour"]) + (1.0,))
     # BOP mm entries, as the rendered scenes' models_info.json carries them
     obj.symmetries_discrete = list(obj_def.get("symmetries_discrete", []))
     obj.symmetries_continuous = list(obj_def.get("symmetries_continuous", []))

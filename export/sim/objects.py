@@ -54,6 +54,8 @@ class MeshObject:
     scale: float = 1.0
     symmetries_discrete: list = field(default_factory=list)
     symmetries_continuous: list = field(default_factory=list)
+    # rgba is the real object's colour (new-object --colour), not a placeholder for an untextured mesh
+    colour_known: bool = False
 
     @property
     def diameter(self) -> float:
@@ -247,6 +249,33 @@ def _load_trimesh(path: Path):
     v = np.concatenate([g.vertices for g in parts])
     f = np.concatenate([g.faces + o for g, o in zip(parts, offs)])
     return trimesh.Trimesh(v, f, process=False)
+
+
+def parse_colour(text: str) -> tuple[float, float, float, float]:
+    """'R,G,B' (sRGB 0-255 each, e.g. '180,40,30') -> rgba (4,) in 0..1; ValueError naming the flaw."""
+    parts = [x.strip() for x in str(text).split(",")]
+    try:
+        rgb = [int(x) for x in parts]
+    except ValueError:
+        raise ValueError(f"colour must be R,G,B integers 0-255, got {text!r}") from None
+    if len(rgb) != 3 or not all(0 <= x <= 255 for x in rgb):
+        raise ValueError(f"colour must be R,G,B integers 0-255, got {text!r}")
+    return tuple(x / 255.0 for x in rgb) + (1.0,)
+
+
+def is_untextured(obj: "MeshObject") -> bool:
+    """Whether the mesh renders in its flat rgba (no texture of its own, no baked vertex colours)."""
+    rm = getattr(obj, "render_mesh", None)
+    return obj.texture is None and (rm is None or rm[3] is None)
+
+
+def with_colour(obj: "MeshObject", rgba) -> "MeshObject":
+    """obj in the real object's flat colour rgba (parse_colour), marked colour_known; ValueError for a
+    mesh with a texture or vertex colours of its own."""
+    if not is_untextured(obj):
+        raise ValueError(f"{obj.source or obj.name}: colour: the mesh has its own texture or vertex colours")
+    obj.rgba, obj.colour_known = tuple(float(x) for x in rgba), True
+    return obj
 
 
 def load_mesh_object(path: str | os.PathLike, scale: float = 1.0, name: str | None = None,

@@ -113,6 +113,9 @@ class SceneConfig:
     margin_px: int = 2
     # an untextured mesh says nothing of the real object's colour: random looks in this share of frames
     untextured_looks: float = 0.75
+    # ... and when the real colour is given (new-object --colour): its own look in most frames, random
+    # looks in the rest, so the network still learns the shape
+    known_colour_looks: float = 0.25
 
 
 def distractor_weights(target: MeshObject, distractors: list[MeshObject], share: float,
@@ -275,8 +278,8 @@ class TrainingScene:
         if not self.untextured:
             return
         rng = np.random.default_rng([self.seed, int(index), 0x100C5])
-        rgba, tex = self._random_looks(rng) if rng.random() < self.cfg.untextured_looks else (self.obj.rgba,
-                                                                                               self.white)
+        share = self.cfg.known_colour_looks if self.obj.colour_known else self.cfg.untextured_looks
+        rgba, tex = self._random_looks(rng) if rng.random() < share else (self.obj.rgba, self.white)
         self.scene.set_appearance(self.body, rgba=rgba, texture=tex)
 
     def _backdrop(self, rng, c: np.ndarray) -> bool:

@@ -41,7 +41,15 @@ def test_new_object_refuses_a_scale_count_that_is_neither_one_nor_one_per_mesh(t
     args = ["--mesh", "a.ply", "--name", "a", "--mesh", "b.ply", "--name", "b", "--out", str(tmp_path / "b")]
     with pytest.raises(SystemExit) as e:
         new_object.main([*args, "--scale", "1", "--scale", "0.001", "--scale", "1"])
-    assert e.value.code == 2 and "2 meshes, 2 names, 2 obj_ids, 3 scales" in capsys.readouterr().err
+    assert e.value.code == 2 and "2 meshes, 2 names, 2 obj_ids, 3 scales, 2 colours" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("colour", ["180,40", "180,40,300", "red"])
+def test_new_object_refuses_a_bad_colour_before_it_starts(tmp_path, capsys, colour):
+    with pytest.raises(SystemExit) as e:
+        new_object.main(["--mesh", "a.ply", "--name", "a", "--out", str(tmp_path / "b"), "--colour", colour])
+    assert e.value.code == 2 and "--colour: colour must be R,G,B integers 0-255" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
 
 

@@ -150,3 +150,27 @@ def test_lookalikes_rank_by_size_and_shape():
     d = shape_descriptor(target)
     assert shape_distance(d, d) == 0.0
     assert shape_distance(d, shape_descriptor(others[1])) == pytest.approx(np.sqrt(3) * np.log(2), rel=1e-3)
+
+
+def test_parse_colour_and_with_colour(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    from export.sim.objects import duck, load_mesh_object, parse_colour, with_colour
+
+    assert parse_colour(" 255, 0,51 ") == (1.0, 0.0, 0.2, 1.0)
+    for bad in ("1,2", "1,2,3,4", "1,2,256", "-1,2,3", "a,b,c"):
+        with pytest.raises(ValueError, match="R,G,B integers 0-255"):
+            parse_colour(bad)
+    trimesh.creation.box(extents=(0.08, 0.06, 0.05)).export(str(tmp_path / "box.ply"))
+    box = load_mesh_object(tmp_path / "box.ply", name="box")
+    assert not box.colour_known
+    assert with_colour(box, parse_colour("10,20,30")).colour_known and box.rgba[:3] == (10 / 255, 20 / 255, 30 / 255)
+    with pytest.raises(ValueError, match="has its own texture"):
+        with_colour(duck(), parse_colour("10,20,30"))
+    from export.workdir import define_object, load_object_mesh, read_object
+
+    obj = define_object(tmp_path / "w", box, symmetry="none")
+    assert obj["colour"] == [10, 20, 30]
+    again = load_object_mesh(read_object(tmp_path / "w"))
+    assert again.colour_known and again.rgba == box.rgba
+    plain = define_object(tmp_path / "p", load_mesh_object(tmp_path / "box.ply", name="box"), symmetry="none")
+    assert "colour" not in plain and not load_object_mesh(read_object(tmp_path / "p")).colour_known

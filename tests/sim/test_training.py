@@ -157,3 +157,17 @@ def test_a_training_stream_draws_look_alikes_more_often(duck_obj, small_K):
         assert scene.draw_p.sum() == pytest.approx(1.0)
     finally:
         scene.close()
+
+
+def test_a_known_colour_is_the_look_of_most_frames(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    from export.sim.objects import load_mesh_object, parse_colour, with_colour
+
+    trimesh.creation.box(extents=(0.08, 0.06, 0.05)).export(str(tmp_path / "box.ply"))
+    red = with_colour(load_mesh_object(tmp_path / "box.ply", scale=1.0, name="box", obj_id=1), parse_colour("200,30,30"))
+    cfg = SceneConfig(clutter=False)
+    own = 0
+    for s in iter_training_samples(red, 16, seed=3, width=W, height=H, config=cfg, progress=False):
+        c = s.rgb[s.mask_visib].astype(float).mean(0)
+        own += bool(c[0] > 1.8 * c[1] and c[0] > 1.8 * c[2])  # red, whatever the light and white balance
+    assert own >= 9  # 3 in 4 expected (known_colour_looks 0.25); the grey mesh's own look is in 1 in 4
