@@ -137,18 +137,23 @@ def bop_continuous(c: dict) -> dict:
     return {"axis": [round(float(x), 9) for x in c["axis"]], "offset": [round(float(x) * 1000.0, 6) for x in c["offset"]]}
 
 
-def _half_angle_terms(R: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) (N,) with trace(R Rot(axis, theta)) = A cos(theta) + B sin(theta) + a^T R a, R (N,3,3)."""
+def _skew(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The unit axis a (3,) and its cross-product matrix [a]x (3,3)."""
     a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return a, np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def _trace_terms(R: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) (N,) with trace(R Rot(axis, theta)) = A cos(theta) + B sin(theta) + a^T R a, R (N,3,3)
+    (Rodrigues: Rot = I + sin(theta) [a]x + (1 - cos(theta)) [a]x^2, [a]x^2 = a a^T - I)."""
+    a, Kx = _skew(axis)
     aRa = np.einsum("i,nij,j->n", a, R, a)
     return np.trace(R, axis1=1, axis2=2) - aRa, np.einsum("nij,ji->n", R, Kx)
 
 
 def _rotation(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Rot(axis, theta) (N,3,3) for angles theta (N,) about one unit axis (Rodrigues)."""
-    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    """Rot(axis, theta) (N,3,3) for angles theta (N,) about one axis (Rodrigues)."""
+    _, Kx = _skew(axis)
     c, s = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
     return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
 
@@ -163,7 +168,7 @@ def canonical_poses(R: np.ndarray, t: np.ndarray, discrete: list[tuple[np.ndarra
     model_symmetries gives both from BOP's mm entries). An equivalent of (R, t) is
     (R S_R, R S_t + t). Returned: the equivalent of largest trace (smallest rotation angle from
     the identity), over {identity} and the discrete ones, each followed by the continuous
-    rotation that maximises it (one axis: theta = atan2(B, A), _half_angle_terms); two or more
+    rotation that maximises it (one axis: theta = atan2(B, A), _trace_terms); two or more
     continuous axes (a sphere-like shape) rotate the model freely about the first offset, and
     the equivalent is the identity rotation about that point. Poses of an object without
     symmetries come back as they are (copies).
@@ -180,7 +185,7 @@ def canonical_poses(R: np.ndarray, t: np.ndarray, discrete: list[tuple[np.ndarra
         Rs, ts = R @ S_R, t + R @ S_t
         if continuous:  # x -> Q (x - c) + c after S: R' = Rs Q, t' = Rs (c - Q c) + ts
             axis, c = (np.asarray(x, np.float64) for x in continuous[0])
-            A, B = _half_angle_terms(Rs, axis)
+            A, B = _trace_terms(Rs, axis)
             Q = _rotation(axis, np.arctan2(B, A))
             ts = ts + Rs @ c - np.einsum("nij,njk,k->ni", Rs, Q, c)
             Rs = Rs @ Q
