@@ -85,17 +85,14 @@ def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERAN
             axes.append([a, 1])
     # an axis many of the fitting rotations share: ICP slid about it (a quarter of them: a body of
     # revolution also fits flipped, about axes across it)
-    continuous = [{"axis": [float(x) for x in a], "offset": [float(x) for x in c]} for a, n in axes
-                  if n >= 4 and n >= 0.25 * len(kept)]
-    if not continuous and len(kept) >= 8:  # many, about no one axis: sphere-like
-        continuous = [{"axis": list(map(float, a)), "offset": [float(x) for x in c]} for a in np.eye(3)]
-    if continuous:  # the discrete ones are then samples of the continuous motion
-        return [], continuous
+    shared = [a for a, n in axes if n >= 4 and n >= 0.25 * len(kept)]
+    if shared:  # the discrete ones are then samples of the continuous motion
+        return [], _continuous(shared, c)
+    if len(kept) >= 8:  # many, about no one axis: sphere-like
+        return [], _continuous(np.eye(3), c)
     group = closure(kept, min_angle_deg)
     if len(group) > MAX_GROUP:  # no finite group at this tolerance (the peach): a turn about one axis, or all
-        if len(axes) == 1:
-            return [], [{"axis": [float(x) for x in axes[0][0]], "offset": [float(x) for x in c]}]
-        return [], [{"axis": list(map(float, a)), "offset": [float(x) for x in c]} for a in np.eye(3)]
+        return [], _continuous([axes[0][0]] if len(axes) == 1 else np.eye(3), c)
     discrete = []
     for R in group[1:]:
         T = np.eye(4)
@@ -103,6 +100,11 @@ def find(surface_points: np.ndarray, diameter: float, tolerance: float = TOLERAN
         T[:3, 3] = c - R @ c  # about the centroid, in the model frame
         discrete.append(T)
     return discrete, []
+
+
+def _continuous(axes, c: np.ndarray) -> list[dict]:
+    """Continuous symmetries about each axis (3,) through the point c (3,), as find returns them."""
+    return [{"axis": [float(x) for x in a], "offset": [float(x) for x in c]} for a in axes]
 
 
 def closure(rotations: list[np.ndarray], min_angle_deg: float = MIN_ANGLE_DEG,

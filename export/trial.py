@@ -100,6 +100,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--input", choices=tuple(INPUT_CHANNELS), help="pass --input to new-object (default: its own)")
     p.add_argument("--colour", metavar="R,G,B", help="the object's colour in the test scenes and new-object --colour")
     a = p.parse_args(argv)
+    if a.colour is not None:
+        from export.sim.objects import parse_colour
+
+        try:
+            parse_colour(a.colour)
+        except ValueError as e:
+            p.error(f"--colour: {e}")
     if a.ycb_draw:
         runs = [(m, 1.0, m.stem.split("_", 1)[1]) for m in draw_ycb(a.ycb_draw, a.draw_seed)]
         print(f"drawn with default_rng({a.draw_seed}): {[m.name for m, _, _ in runs]}", flush=True)

@@ -136,11 +136,14 @@ def define_object(work: str | Path, obj, radius_unit: str = "dm", points: int = 
 def load_object_mesh(obj_def: dict):
     """The MeshObject of an object.json (re-loaded from its mesh file with its scale, in its colour
     when object.json has one)."""
-    from export.sim.objects import load_mesh_object, with_colour
+    from export.sim.objects import colour_rgba, load_mesh_object, with_colour
 
     obj = load_mesh_object(obj_def["mesh"], scale=obj_def["scale"], name=obj_def["name"], obj_id=obj_def["obj_id"])
     if "colour" in obj_def:
-        with_colour(obj, tuple(x / 255.0 for x in obj_def["colour"]) + (1.0,))
+        try:
+            with_colour(obj, colour_rgba(obj_def["colour"]))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{obj_def['name']} {OBJECT_JSON}: colour: {e}") from None
     # BOP mm entries, as the rendered scenes' models_info.json carries them
     obj.symmetries_discrete = list(obj_def.get("symmetries_discrete", []))
     obj.symmetries_continuous = list(obj_def.get("symmetries_continuous", []))
@@ -210,7 +213,7 @@ def work_cache(work: str | Path):
     folders = object_folders(work)
     single = folders == [Path(work)]
     cache = load_cache(Path(work) / "cache") if single else concat_caches([load_cache(f / "cache") for f in folders])
-    canonicalize(cache, [read_object(f) for f in folders])
+    canonicalize(cache, read_objects(work))
     return cache
 
 

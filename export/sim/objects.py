@@ -251,22 +251,28 @@ def _load_trimesh(path: Path):
     return trimesh.Trimesh(v, f, process=False)
 
 
-def parse_colour(text: str) -> tuple[float, float, float, float]:
-    """'R,G,B' (sRGB 0-255 each, e.g. '180,40,30') -> rgba (4,) in 0..1; ValueError naming the flaw."""
-    parts = [x.strip() for x in str(text).split(",")]
-    try:
-        rgb = [int(x) for x in parts]
-    except ValueError:
-        raise ValueError(f"colour must be R,G,B integers 0-255, got {text!r}") from None
-    if len(rgb) != 3 or not all(0 <= x <= 255 for x in rgb):
-        raise ValueError(f"colour must be R,G,B integers 0-255, got {text!r}")
+def colour_rgba(rgb, text=None) -> tuple[float, float, float, float]:
+    """sRGB (3,) integers 0-255 -> rgba (4,) in 0..1; ValueError naming the flaw (text: what was given)."""
+    rgb = list(rgb)
+    if len(rgb) != 3 or not all(isinstance(x, int) and 0 <= x <= 255 for x in rgb):
+        raise ValueError(f"colour must be R,G,B integers 0-255, got {rgb if text is None else text!r}")
     return tuple(x / 255.0 for x in rgb) + (1.0,)
 
 
+def parse_colour(text: str) -> tuple[float, float, float, float]:
+    """'R,G,B' (sRGB 0-255 each, e.g. '180,40,30') -> rgba (4,) in 0..1 (colour_rgba)."""
+    try:
+        rgb = [int(x.strip()) for x in str(text).split(",")]
+    except ValueError:
+        raise ValueError(f"colour must be R,G,B integers 0-255, got {text!r}") from None
+    return colour_rgba(rgb, text)
+
+
 def is_untextured(obj: "MeshObject") -> bool:
-    """Whether the mesh renders in its flat rgba (no texture of its own, no baked vertex colours)."""
-    rm = getattr(obj, "render_mesh", None)
-    return obj.texture is None and (rm is None or rm[3] is None)
+    """Whether the mesh renders in its flat rgba: neither UVs nor a texture to give the renderer
+    (no texture of its own, no baked vertex colours)."""
+    _, _, uv, tex = render_mesh(obj)
+    return uv is None and tex is None
 
 
 def with_colour(obj: "MeshObject", rgba) -> "MeshObject":

@@ -40,7 +40,7 @@ import numpy as np
 from .appearance import camera_effects, random_light, texture_pool
 from .camera import default_K
 from .depth_noise import SensorNoise, StereoNoise, apply_sensor_noise
-from .objects import MeshObject, distractor_catalogue, load_distractor, lookalikes, render_mesh
+from .objects import MeshObject, distractor_catalogue, is_untextured, load_distractor, lookalikes, render_mesh
 from .render import Renderer
 
 CACHE_VERSION = 3
@@ -180,8 +180,8 @@ class TrainingScene:
         self.white = np.full((4, 4, 3), 255, np.uint8)
         self.scene = Renderer(self.W, self.H, self.K)
         self.solo = Renderer(self.W, self.H, self.K)
-        v, f, uv, tex = render_mesh(obj)
-        self.untextured = uv is None and tex is None
+        v, f, _, _ = render_mesh(obj)
+        self.untextured = is_untextured(obj)
         if self.untextured:  # planar UVs, so that the random looks can be textures
             looks = copy.copy(obj)
             looks.render_mesh = (v, f, _planar_uv(v), None)
