@@ -39,8 +39,10 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def resting_rotation(rng: np.random.Generator, rests: np.ndarray, probs: np.ndarray, elevation=(10.0, 85.0),
-                     tilt_deg: float = 12.0, roll_deg: float = 25.0, uniform_fraction: float = 0.2) -> np.ndarray:
-    """Model-to-camera rotation of a resting object seen from above (a table-top prior).
+                     tilt_deg: float = 12.0, roll_deg: float = 25.0,
+                     uniform_fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray | None]:
+    """Model-to-camera rotation (3,3) of a resting object seen from above (a table-top prior), and
+    the support plane's upward normal (3,) in the camera frame (None for a uniform draw).
 
     A stable pose (by probability), tilted up to tilt_deg, any yaw; the camera at
     an elevation in `elevation` degrees above the support plane, rolled up to
@@ -50,7 +52,7 @@ def resting_rotation(rng: np.random.Generator, rests: np.ndarray, probs: np.ndar
     from export.sim.training import random_rotation
 
     if rng.random() < uniform_fraction:
-        return random_rotation(rng)
+        return random_rotation(rng), None
     R_wm = rests[rng.choice(len(rests), p=probs)]
     tilt = _axis_angle(rng.normal(size=3), np.deg2rad(rng.uniform(0, tilt_deg)))
     yaw = _axis_angle([0, 0, 1.0], rng.uniform(0, 2 * np.pi))
@@ -58,7 +60,7 @@ def resting_rotation(rng: np.random.Generator, rests: np.ndarray, probs: np.ndar
     eye = np.array([np.cos(e), 0.0, np.sin(e)])
     R_cw, _ = look_at(eye, np.zeros(3), up=(0.0, 0.0, 1.0))
     roll = _axis_angle([0, 0, 1.0], np.deg2rad(rng.uniform(-roll_deg, roll_deg)))
-    return roll @ R_cw @ yaw @ tilt @ R_wm
+    return roll @ R_cw @ yaw @ tilt @ R_wm, roll @ R_cw @ np.array([0.0, 0.0, 1.0])
 
 
 def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.ndarray, start: int = 0,
@@ -70,9 +72,10 @@ def iter_resting_samples(obj, n: int, seed: int, width: int, height: int, K: np.
 
     class _Resting(TrainingScene):
         def _object_pose(self, rng):
-            R, _, c = super()._object_pose(rng)  # keeps the distance and image position draws
-            R = resting_rotation(np.random.default_rng([seed, 77, int(rng.integers(2**62))]), rests, probs, **prior)
-            return R, c - R @ self.obj.bbox_center, c
+            _, _, c, _ = super()._object_pose(rng)  # keeps the distance and image position draws
+            R, up = resting_rotation(np.random.default_rng([seed, 77, int(rng.integers(2**62))]), rests, probs,
+                                     **prior)
+            return R, c - R @ self.obj.bbox_center, c, up
 
     scene = _Resting(obj, width, height, K, seed, SceneConfig(clutter=clutter), noise)
     try:

@@ -116,6 +116,12 @@ class SceneConfig:
     # ... and when the real colour is given (new-object --colour): its own look in most frames, random
     # looks in the rest, so the network still learns the shape
     known_colour_looks: float = 0.25
+    # a pick cell's parts rest on a table among others: in this share of the samples whose pose rests on
+    # a support (new-object --poses resting), the backdrop is that support, under the target, and the
+    # distractors rest on it around the target, the occluders in front (TrainingScene._on_table).
+    # Floating, a box's base edge never met a surface and a flat part never lay beside another
+    table_share: float = 0.5
+    table_gap: tuple[float, float] = (0.6, 2.5)  # distractor centre from the target's, x the sum of their radii
 
 
 def distractor_weights(target: MeshObject, distractors: list[MeshObject], share: float,
@@ -209,7 +215,9 @@ class TrainingScene:
         self.solo.close()
 
     # -- sampling ----------------------------------------------------------------------
-    def _object_pose(self, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _object_pose(self, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """R (3,3), t (3,) model-to-camera, c (3,) the bbox centre in the camera frame, and the upward
+        normal (3,) of the support the object rests on (None: it floats; a uniform rotation does)."""
         R = random_rotation(rng)
         Z = rng.uniform(*self.cfg.distance)
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
@@ -219,10 +227,12 @@ class TrainingScene:
         u = rng.uniform(mu, self.W - 1 - mu) if self.W - 1 > 2 * mu else cx
         v = rng.uniform(mv, self.H - 1 - mv) if self.H - 1 > 2 * mv else cy
         c = Z * np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
-        return R, c - R @ self.obj.bbox_center, c
+        return R, c - R @ self.obj.bbox_center, c, None
 
-    def _place_distractors(self, rng, c: np.ndarray) -> list[int]:
-        """Pose k distractors (some occluding); returns the occluder bodies (most disruptive first)."""
+    def _place_distractors(self, rng, c: np.ndarray, table: tuple[np.ndarray, np.ndarray] | None = None) -> list[int]:
+        """Pose k distractors (some occluding); returns the occluder bodies (most disruptive first).
+
+        table: (foot (3,), up (3,)) the support under the target (_on_table): the distractors rest on it."""
         for b in self._live:  # bodies are cheap; parked ones would still cost render time
             self.scene.remove(b)
         self._live = []
@@ -239,7 +249,11 @@ class TrainingScene:
             r_d = d.radius
             R = random_rotation(rng)
             rgba, tex = self._random_looks(rng)
-            if j < n_occ and Z - r_obj - r_d > 0.22:
+            if table is not None:
+                pc, occ = self._resting_place(rng, d, R, c, table, j < n_occ), j < n_occ
+                if pc[2] - r_d < 0.2:  # at or behind the camera
+                    continue
+            elif j < n_occ and Z - r_obj - r_d > 0.22:
                 # between camera and object, overlapping its silhouette in the image
                 zo = rng.uniform(max(0.2, 0.5 * (Z - r_obj - r_d)), Z - r_obj - r_d)
                 ang = rng.uniform(0, 2 * np.pi)
@@ -263,6 +277,30 @@ class TrainingScene:
             if occ:
                 occluders.append(body)
         return occluders
+
+    def _resting_place(self, rng, d: MeshObject, R: np.ndarray, c: np.ndarray, table: tuple[np.ndarray, np.ndarray],
+                       in_front: bool) -> np.ndarray:
+        """Where distractor d's bbox centre goes (camera frame) for it to rest on the table, in rotation R,
+        beside the target (bbox centre c): cfg.table_gap x the sum of the radii away along the table,
+        towards the camera (within 45 degrees) when in_front."""
+        foot, up = table
+        towards = -c - up * float(-c @ up)  # the camera's direction along the table
+        e1 = towards / max(float(np.linalg.norm(towards)), 1e-9)
+        e2 = np.cross(up, e1)
+        a = rng.uniform(-np.pi / 4, np.pi / 4) if in_front else rng.uniform(0, 2 * np.pi)
+        lo, hi = self.cfg.table_gap
+        gap = (self.obj.radius + d.radius) * rng.uniform(lo, min(hi, 1.0) if in_front else hi)
+        lowest = float(((d.vertices.astype(np.float64) - d.bbox_center) @ R.T @ up).min())
+        return foot + gap * (np.cos(a) * e1 + np.sin(a) * e2) - lowest * up
+
+    def _on_table(self, rng, R: np.ndarray, t: np.ndarray, up: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The backdrop as the support the target rests on (plane of normal up through its lowest
+        point); returns (foot (3,): c's projection on it, up)."""
+        low = float(((self.obj.vertices.astype(np.float64) @ R.T + t) @ up).min())
+        foot = c - up * (float(c @ up) - low)
+        self.scene.set_pose(self.backdrop, _rotation_to(up) @ random_rotation_z(rng), foot)
+        self.scene.set_appearance(self.backdrop, texture=self.textures[int(rng.integers(len(self.textures)))])
+        return foot, up
 
     def _random_looks(self, rng) -> tuple[tuple, np.ndarray]:
         """(rgba, texture): a procedural texture in half the draws (mostly untinted), else a flat colour."""
@@ -308,12 +346,16 @@ class TrainingScene:
 
     def sample(self, index: int) -> Sample:
         rng = np.random.default_rng([self.seed, int(index)])
-        R, t, c = self._object_pose(rng)
+        R, t, c, up = self._object_pose(rng)
         self.scene.set_pose(self.body, R, t)
         self.solo.set_pose(self.solo_body, R, t)
         self._target_looks(index)
-        self._backdrop(rng, c)
-        self._place_distractors(rng, c)
+        # its own stream, so the samples not on a table stay as they were
+        if up is not None and np.random.default_rng([self.seed, int(index), 0x7AB1E]).random() < self.cfg.table_share:
+            self._place_distractors(rng, c, self._on_table(rng, R, t, up, c))
+        else:
+            self._backdrop(rng, c)
+            self._place_distractors(rng, c)
         light = random_light(rng, up=(0.0, -0.5, -1.0) / np.linalg.norm([0.0, -0.5, -1.0]))
         bg = self._image_background(rng)
         noise_seed = int(rng.integers(2**63))

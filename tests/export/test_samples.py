@@ -24,9 +24,11 @@ def test_stable_poses_of_a_flat_box_rest_on_its_large_faces():
 def test_resting_rotation_sees_the_support_plane_from_above():
     rng = np.random.default_rng(0)
     for _ in range(50):
-        R = resting_rotation(rng, np.eye(3)[None], np.ones(1), elevation=(10, 85), tilt_deg=0, uniform_fraction=0)
+        R, up = resting_rotation(rng, np.eye(3)[None], np.ones(1), elevation=(10, 85), tilt_deg=0,
+                                 uniform_fraction=0)
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1)
         up_cam = R @ np.array([0, 0, 1.0])  # the plane normal in the camera frame
+        assert np.allclose(up, up_cam)  # the rest is on model z (no tilt): the support's normal
         # facing the camera: -sin(elevation) along the optical axis
         assert -np.sin(np.deg2rad(85)) - 1e-9 <= up_cam[2] <= -np.sin(np.deg2rad(10)) + 1e-9
 
