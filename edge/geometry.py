@@ -122,6 +122,18 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray | float:
     return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)))
 
 
+def rotation_vectors(w: np.ndarray) -> np.ndarray:
+    """Rotations (N,3,3) by angle |w| about w/|w| for each row of w (N,3) (Rodrigues:
+    I + sin(th) [k]x + (1 - cos(th)) [k]x^2); a zero row gives the identity."""
+    w = np.asarray(w, np.float64).reshape(-1, 3)
+    th = np.linalg.norm(w, axis=1)
+    k = w / np.where(th > 1e-12, th, 1.0)[:, None]
+    Kx = np.zeros((len(w), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx = Kx - Kx.transpose(0, 2, 1)
+    return np.eye(3) + np.sin(th)[:, None, None] * Kx + (1 - np.cos(th))[:, None, None] * (Kx @ Kx)
+
+
 def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (N,3) -> pixel coordinates (N,2) [u, v]: u = fx X/Z + cx."""
     p = np.asarray(points_cam, dtype=np.float64)

@@ -19,6 +19,8 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
+from edge import geometry
+
 
 @dataclass
 class NearestGrid:
@@ -204,16 +206,6 @@ def _solve_many(q: np.ndarray, p: np.ndarray, n: np.ndarray, keep: np.ndarray) -
     return np.linalg.solve(At @ A + 1e-9 * np.eye(6), (At @ b[..., None]))[..., 0]
 
 
-def _rotations(w: np.ndarray) -> np.ndarray:
-    """Rodrigues for each row of w (H,3): rotation by angle |w| about w/|w|; (H,3,3)."""
-    th = np.linalg.norm(w, axis=1)
-    k = w / np.where(th > 1e-12, th, 1.0)[:, None]
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx = Kx - Kx.transpose(0, 2, 1)
-    return np.eye(3) + np.sin(th)[:, None, None] * Kx + (1 - np.cos(th))[:, None, None] * (Kx @ Kx)
-
-
 LOOKUPS = ("tree", "coarse", "fine")  # where refine_many finds each scene point's model point
 
 
@@ -331,7 +323,7 @@ def refine_many(scene: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.n
         if not moving.any():
             break
         x = _solve_many(q, surface.points[idx], surface.normals[idx], keep & moving[:, None])
-        dR = _rotations(x[:, :3])
+        dR = geometry.rotation_vectors(x[:, :3])
         Rc, tc = dR @ Rc, np.einsum("hij,hj->hi", dR, tc) + x[:, 3:]
         thr = max(min_distance, thr * 0.5)
         if np.all(np.abs(x) < tolerance):

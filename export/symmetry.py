@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge.geometry import rotation_angle_deg
+from edge.geometry import rotation_angle_deg, rotation_vectors
 
 SURFACE_POINTS = 20000  # the dense sample of the surface
 TOLERANCE = 0.01  # of the diameter, mean distance of the moved surface to the surface
@@ -153,13 +153,6 @@ def _trace_terms(R: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.trace(R, axis1=1, axis2=2) - aRa, np.einsum("nij,ji->n", R, Kx)
 
 
-def _rotation(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Rot(axis, theta) (N,3,3) for angles theta (N,) about one axis (Rodrigues)."""
-    _, Kx = _skew(axis)
-    c, s = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
-
-
 def canonical_poses(R: np.ndarray, t: np.ndarray, discrete: list[tuple[np.ndarray, np.ndarray]],
                     continuous: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """Of each pose's symmetric equivalents, the one nearest the camera's axes.
@@ -188,7 +181,7 @@ def canonical_poses(R: np.ndarray, t: np.ndarray, discrete: list[tuple[np.ndarra
         if continuous:  # x -> Q (x - c) + c after S: R' = Rs Q, t' = Rs (c - Q c) + ts
             axis, c = (np.asarray(x, np.float64) for x in continuous[0])
             A, B = _trace_terms(Rs, axis)
-            Q = _rotation(axis, np.arctan2(B, A))
+            Q = rotation_vectors(np.outer(np.arctan2(B, A), axis / np.linalg.norm(axis)))
             ts = ts + Rs @ c - np.einsum("nij,njk,k->ni", Rs, Q, c)
             Rs = Rs @ Q
         score = np.trace(Rs, axis1=1, axis2=2)

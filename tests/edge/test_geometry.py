@@ -77,3 +77,15 @@ def test_full_loop_vote_three_keypoints_then_horn():
         scene_kps, _ = vote_keypoints(pts, radii)
         R_est, t_est = absolute_orientation(kps, scene_kps)
         assert add(R_est, t_est, R, t, model) < 0.001
+
+
+def test_rotation_vectors_turn_about_their_axis_by_their_length():
+    from scipy.spatial.transform import Rotation
+
+    from edge.geometry import rotation_vectors
+
+    w = np.random.default_rng(3).normal(size=(50, 3))
+    w[0] = 0.0
+    R = rotation_vectors(w)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(R[0], np.eye(3))

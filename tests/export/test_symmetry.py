@@ -116,21 +116,21 @@ def test_equivalent_poses_of_a_box_have_one_canonical_pose():
 
 
 def test_a_body_of_revolution_turns_to_one_angle_and_a_sphere_to_the_identity():
-    from export.symmetry import _rotation
+    from edge.geometry import rotation_vectors
 
     axis, c = np.array([0.0, 0.6, 0.8]), np.array([0.0, 0.01, 0.02])
     R, t = _random_poses(40, seed=1)
     Rc, tc = symmetry.canonical_poses(R, t, [], [(axis, c)])
     th = np.random.default_rng(2).uniform(-np.pi, np.pi, len(R))
     for k in range(len(R)):
-        Q = _rotation(axis, th[k:k + 1])[0]
+        Q = rotation_vectors(th[k] * axis)[0]
         R2, t2 = symmetry.canonical_poses(*_equivalent(R[k], t[k], Q, c - Q @ c), [], [(axis, c)])
         assert np.allclose(R2[0], Rc[k], atol=1e-9) and np.allclose(t2[0], tc[k], atol=1e-9)
         # an equivalent: a turn about the axis through c, and the largest trace of all turns
         D = R[k].T @ Rc[k]
         assert np.allclose(D @ axis, axis / np.linalg.norm(axis), atol=1e-9)
         assert np.allclose(Rc[k] @ c + tc[k], R[k] @ c + t[k])
-        grid = _rotation(axis, np.linspace(-np.pi, np.pi, 721))
+        grid = rotation_vectors(np.outer(np.linspace(-np.pi, np.pi, 721), axis))
         assert np.trace(Rc[k]) >= np.trace(R[k] @ grid, axis1=1, axis2=2).max() - 1e-6
     axes = [(a, c) for a in np.eye(3)]
     Rs, ts = symmetry.canonical_poses(R, t, [], axes)
@@ -164,7 +164,7 @@ def test_closure_completes_a_group_and_stops_past_the_limit():
     half = [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0])]
     g = symmetry.closure(half)
     assert len(g) == 4 and any(np.allclose(R, np.diag([-1.0, -1.0, 1.0])) for R in g)
-    from export.symmetry import _rotation
+    from edge.geometry import rotation_vectors
 
-    turn = _rotation(np.array([0.0, 0.0, 1.0]), np.array([np.radians(22.0)]))[0]
+    turn = rotation_vectors(np.array([0.0, 0.0, np.radians(22.0)]))[0]
     assert len(symmetry.closure([turn, half[0]])) == symmetry.MAX_GROUP + 1

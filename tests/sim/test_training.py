@@ -171,3 +171,88 @@ def test_a_known_colour_is_the_look_of_most_frames(tmp_path):
         c = s.rgb[s.mask_visib].astype(float).mean(0)
         own += bool(c[0] > 1.8 * c[1] and c[0] > 1.8 * c[2])  # red, whatever the light and white balance
     assert own >= 9  # 3 in 4 expected (known_colour_looks 0.25); the grey mesh's own look is in 1 in 4
+
+
+def _resting_scene(obj, K, seed, up_cam, cfg):
+    """A TrainingScene whose target rests on a support of upward normal up_cam (camera frame), flat on
+    its model z (a pose new-object --poses resting could draw), and a record of the bodies added."""
+    from export.sim.training import TrainingScene
+
+    class Resting(TrainingScene):
+        def _object_pose(self, rng):
+            _, _, c, _ = super()._object_pose(rng)
+            z = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
+            x = np.cross([0.0, 1.0, 0.0], z)
+            x /= np.linalg.norm(x)
+            R = np.stack([x, np.cross(z, x), z], axis=1)  # model z along up
+            return R, c - R @ self.obj.bbox_center, c, z
+
+    scene = Resting(obj, W, H, K, seed, cfg)
+    added = {}
+    add = scene.scene.add
+
+    def recording_add(mesh, *a, **k):
+        body = add(mesh, *a, **k)
+        added[body] = mesh
+        return body
+
+    scene.scene.add = recording_add
+    return scene, added
+
+
+def _lowest(mesh, R, t, up):
+    return float(((mesh.vertices.astype(np.float64) @ R.T + t) @ up).min())
+
+
+def test_on_a_table_the_target_and_the_distractors_rest_on_one_support(duck_obj, small_K):
+    up = np.array([0.0, -0.8, -0.6])  # seen from 37 degrees above the table
+    up /= np.linalg.norm(up)
+    scene, added = _resting_scene(duck_obj, small_K, 4, up, SceneConfig(table_share=1.0))
+    try:
+        resting = 0
+        for i in range(6):
+            s = scene.sample(i)
+            Rb, tb = scene.scene.get_pose(scene.backdrop)
+            np.testing.assert_allclose(Rb[:, 2], up, atol=1e-6)  # the backdrop is the support
+            plane = float(tb @ up)
+            assert _lowest(duck_obj, s.R, s.t, up) == pytest.approx(plane, abs=1e-6)  # the target lies on it
+            for b in scene._live:
+                R, t = scene.scene.get_pose(b)
+                assert _lowest(added[b], R, t, up) == pytest.approx(plane, abs=1e-5)  # and so does every other
+                resting += 1
+        assert resting > 0
+    finally:
+        scene.close()
+
+
+def test_samples_without_a_support_are_the_same_whatever_the_table_share(duck_obj):
+    # uniform poses float: the table share draws from its own stream and changes none of them
+    a = iter_training_samples(duck_obj, 3, seed=2, width=W, height=H, config=SceneConfig(table_share=0.0), progress=False)
+    b = iter_training_samples(duck_obj, 3, seed=2, width=W, height=H, config=SceneConfig(table_share=1.0), progress=False)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.rgb, y.rgb)
+        np.testing.assert_array_equal(x.depth, y.depth)
+
+
+def test_an_occluder_on_the_table_stands_between_the_camera_and_the_target(duck_obj, small_K):
+    from export.sim.training import random_rotation
+
+    up = np.array([0.0, -0.6, -0.8])
+    up /= np.linalg.norm(up)
+    scene, _ = _resting_scene(duck_obj, small_K, 4, up, SceneConfig(table_share=1.0))
+    try:
+        rng = np.random.default_rng(0)
+        c = np.array([0.0, 0.0, 0.6])
+        foot = c - 0.03 * up
+        towards = -c - up * float(-c @ up)  # the camera's direction along the table
+        for _ in range(20):
+            R = random_rotation(rng)
+            pc = scene._resting_place(rng, duck_obj, R, c, (foot, up), in_front=True)
+            along = pc - foot - up * float((pc - foot) @ up)
+            cos = float(along @ towards) / np.linalg.norm(along) / np.linalg.norm(towards)
+            assert cos >= np.cos(np.pi / 4) - 1e-9
+            gap = np.linalg.norm(along) / (2 * duck_obj.radius)
+            lo, hi = SceneConfig().table_gap
+            assert lo - 1e-9 <= gap <= 1.0 + 1e-9
+    finally:
+        scene.close()
