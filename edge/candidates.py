@@ -20,8 +20,8 @@ How well the scene supports a pose of one blob, all factors in 0..1:
     agreement  a = |{p in blob : d(p, posed model) <= thr}| / |blob|
     coverage   c = |{m in V : d(m, blob) <= thr}| / |V|
     visible    v = |V| / |F|
-    support    s = a * c          (poses of the same blob: edge.register)
-    blob rank  s * v              (poses of different blobs, or passes)
+    support    s = a * c                    (poses of the same blob: edge.register)
+    blob rank  s * min(1, v / v_enough)     (poses of different blobs, or passes)
 
 F: the posed model's points whose normal faces the camera and which project onto
 a grid pixel with depth; V: those of F the scene does not hide, i.e. whose pixel's
@@ -30,9 +30,13 @@ that the model fits well above the object (a 35-65 px false blob scored 0.97);
 coverage asks how much of the surface the pose would show the blob explains, and a
 model surface floating in front of the scene counts against it. An occluder hiding
 part of a right pose costs it nothing in coverage (else a wrong pose that shows the
-visible patch on a side nothing hides beats it), but it does in v: between blobs,
-the object seen whole beats a corner of one peeking from behind a board. All are
-fractions, so passes on different grids (first pass, zoom) compare.
+visible patch on a side nothing hides beats it). Between blobs, v counts only below
+v_enough (VISIBLE_ENOUGH, the ok rule's least visible share): a corner peeking from
+behind a board, or a wrong pose that hides most of itself behind the scene, loses to
+the object seen well; but the target half behind another thing must not lose to a
+look-alike seen whole (as s * v made it: the peach behind a ball, 8 of 24 frames
+right, against 20 of 24 with the cap). All are fractions, so passes on different
+grids (first pass, zoom) compare.
 """
 from __future__ import annotations
 
@@ -246,6 +250,10 @@ def support(agreement: float, covered: float) -> float:
     return float(agreement) * float(covered)
 
 
-def blob_rank(agreement: float, covered: float, visible: float) -> float:
-    """How well the scene supports a pose and its blob against other blobs: support x visible fraction."""
-    return support(agreement, covered) * float(visible)
+VISIBLE_ENOUGH = 0.4  # a pose that shows this share of its camera-facing surface is seen well enough
+
+
+def blob_rank(agreement: float, covered: float, visible: float, enough: float = VISIBLE_ENOUGH) -> float:
+    """How well the scene supports a pose and its blob against other blobs:
+    support x min(1, visible / enough)."""
+    return support(agreement, covered) * min(1.0, float(visible) / enough)

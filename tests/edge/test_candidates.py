@@ -219,7 +219,16 @@ def test_coverage_of_the_posed_model():
     c, v = candidates.coverage_many(pts, surface, Rs, ts, Kg, dg, 0.01)
     assert c[0] == full and c[1] == 0.0 and v[1] > 0.95
     assert candidates.support(0.9, 0.5) == pytest.approx(0.45)
-    assert candidates.blob_rank(0.9, 0.5, 0.5) == pytest.approx(0.225)
+    assert candidates.blob_rank(0.9, 0.5, 0.5) == pytest.approx(0.45)  # seen well enough: its support
+    assert candidates.blob_rank(0.9, 0.5, 0.1) == pytest.approx(0.45 * 0.1 / candidates.VISIBLE_ENOUGH)
+
+
+def test_a_target_half_hidden_outranks_a_look_alike_seen_whole_that_fits_it_less():
+    # the peach's occluded test scene (figures of the estimator there): the peach behind a ball, posed
+    # right (a 1.0, c 0.99, v 0.55), a ball of its size seen whole (a 1.0, c 0.95, v 0.97)
+    assert candidates.blob_rank(1.0, 0.99, 0.55) > candidates.blob_rank(1.0, 0.95, 0.97)
+    # a pose that hides most of itself behind the scene still loses to one seen whole
+    assert candidates.blob_rank(1.0, 1.0, 0.2) < candidates.blob_rank(1.0, 0.95, 0.97)
 
 
 def test_blobs_edge_cases():
