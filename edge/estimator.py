@@ -111,6 +111,10 @@ class EstimatorConfig:
     # vote right (30-minute duck bundle: 0/24 voted, 24/24 registered on its unoccluded test scene)
     register: str = "auto"
     register_starts: int = 64
+    # below this voted support (agreement x coverage) on every pose of an object's blobs, the votes cannot
+    # tell the blobs apart: each is registered, and the rank of the registered poses decides
+    # (Estimator._registered_rank), when the pose kept is not ok
+    min_voted_support: float = 0.5
     # each pose refined on its own segmented points (edge.register.refine) before the ok rule: a
     # voted pose a few mm off sits on either side of the 10% line, so ok would be a coin toss there
     refine: bool = True
@@ -405,13 +409,14 @@ class Estimator:
         first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None)
         blobs = self._blobs(obj, *first, tm)
         h_first = None
-        blob_hyps: list[_Hypothesis] = []  # the first pass's poses of single blobs (instances)
+        first_found: list[_Hypothesis] = []  # the first pass's poses (all pixels, and each blob alone)
+        zoom_found: list[_Hypothesis] = []
         window = None
         done: dict = {}  # hypothesis id -> its registration: the kept pose may be one of the blobs' too
         if cfg.zoom != "off" and b.zoom is not None:
             seg = outputs[0].seg > b.seg_threshold
             if len(blobs) > 1 or cfg.zoom == "auto":  # the scene picks a blob first, and the zoom looks closer at it
-                h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
+                h_first, first_found = self._pass(obj, *first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
             if cfg.zoom == "always" or not self._trusted(obj, h_first, tm, done):
@@ -425,15 +430,16 @@ class Estimator:
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)
-            hyps = [self._pass(obj, *second, self._blobs(obj, *second, tm), tm)[0]]
+            h_zoom, zoom_found = self._pass(obj, *second, self._blobs(obj, *second, tm), tm)
+            hyps = [h_zoom]
             # both passes give a pose; the scene decides (zoom wins ties)
             if cfg.zoom_keep_best:
                 if h_first is None:
-                    h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
+                    h_first, first_found = self._pass(obj, *first, blobs, tm)
                 hyps.append(h_first)
         else:
             if h_first is None:
-                h_first, blob_hyps = self._pass(obj, *first, blobs, tm)
+                h_first, first_found = self._pass(obj, *first, blobs, tm)
             hyps = [h_first]
 
         found = [h for h in hyps if h.reason == ""]
@@ -449,7 +455,9 @@ class Estimator:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
         tm["icp"] = 0.0
         h = self._register(obj, h, tm, done)
+        h = self._registered_rank(obj, h, zoom_found + first_found, tm, done)
         self._fill(obj, h, depth_m, K, res)
+        blob_hyps = [x for x in first_found if x.candidate >= 0]  # the first pass's single blobs
         return self._instances(obj, h, blob_hyps, depth_m, K, tm, done) if cfg.max_instances > 1 else []
 
     def _fill(self, obj: ObjectModel, h: "_Hypothesis", depth_m, K, res: PoseResult) -> None:
@@ -521,6 +529,23 @@ class Estimator:
         if id(h) not in done:  # (h, its registration): the entry keeps h alive, so ids stay unique
             done[id(h)] = (h, self._registered(obj, h, tm))
         return done[id(h)][1]
+
+    def _registered_rank(self, obj: ObjectModel, h: "_Hypothesis", pool: list, tm: dict,
+                         done: dict) -> "_Hypothesis":
+        """h, or, when it is not ok and no pose of the pool (every pose the passes found) has a voted
+        support of config min_voted_support: every pose of the pool registered, and the one of largest
+        rank (h on ties). Radii that do not vote right yet cannot say which blob is the object, but
+        the mask's blobs registered can (the peg board's occluded scene: a right pose on 4 of 24
+        frames chosen by the votes, 8 chosen after registration)."""
+        cfg = self.config
+        if cfg.register == "off" or len(pool) < 2:
+            return h
+        for x in pool:
+            self._cover(obj, x)
+        if max(x.support for x in pool) >= cfg.min_voted_support or not self.distrust(obj, h.confidence, h.coverage,
+                                                                                 h.visible, h.rival):
+            return h
+        return max([h] + [self._register(obj, x, tm, done) for x in pool], key=lambda x: x.rank)
 
     def _registered(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
         cfg = self.config
@@ -613,21 +638,21 @@ class Estimator:
 
     def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, blobs: list,
               tm: dict) -> tuple["_Hypothesis", list["_Hypothesis"]]:
-        """One pass's pose, and the poses found of single blobs. With 2 or more blobs, every
-        segmented pixel together and each of the largest config.candidates blobs alone are posed,
-        and the pose with the most support is kept (ties: all pixels together); otherwise all
+        """One pass's pose, and every pose it found (the kept one among them). With 2 or more
+        blobs, every segmented pixel together and each of the largest config.candidates blobs alone
+        are posed, and the pose of largest rank is kept (ties: all pixels together); otherwise all
         pixels together, as without candidates (and no blob poses)."""
         whole = self._hypothesis(obj, outputs, depth_small, Ks, window, tm)
         whole.n_candidates = len(blobs)
         if len(blobs) < 2 or whole.reason:
-            return whole, []
+            return whole, [] if whole.reason else [whole]
         hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, tm, region=m, candidate=i)
                           for i, m in enumerate(blobs[:self.config.candidates])]
         found = [h for h in hyps if h.reason == ""]
         for h in found:
             h.n_candidates = len(blobs)
             self._cover(obj, h)
-        return max(found, key=lambda h: h.rank), [h for h in found if h.candidate >= 0]
+        return max(found, key=lambda h: h.rank), found
 
     def _cover(self, obj: ObjectModel, h: "_Hypothesis") -> None:
         """h.coverage and h.visible, once (edge.candidates.coverage)."""

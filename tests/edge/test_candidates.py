@@ -247,3 +247,26 @@ def test_blobs_edge_cases():
     assert [int(g.sum()) for g in candidates.blobs(m, d0, Kg, 0.02, 2)] == [10]
     d0[2:4, 1:4] = 0.6  # 10 cm behind its neighbours: split off
     assert [int(g.sum()) for g in candidates.blobs(m, d0, Kg, 0.02, 2)] == [6, 4]
+
+
+def test_when_no_vote_is_good_every_blob_is_registered_and_the_rank_of_those_decides(tmp_path, monkeypatch):
+    from edge import register
+
+    boxes = [BOX, SIDE]
+    rgb, depth, _ = synth.render(boxes)
+    # radii of a network that votes nowhere near: the box's keypoints 20 cm off, the side thing's garbage
+    far = (BOX.R, BOX.t + np.array([0.2, 0.0, 0.0]))
+    b = load_bundle(synth.make_bundle(tmp_path / "b", boxes, kp_pose=far, decoys={1: None}))
+    d = _depth(depth)
+    _adi = lambda r, b: metrics.add_or_adi(r.R, r.t, BOX.R, BOX.t, b.model_points, b.symmetric)  # noqa: E731
+    calls = []
+    real = register.register
+    monkeypatch.setattr(register, "register", lambda points, *a, **k: calls.append(len(points)) or real(points, *a, **k))
+    r = _estimate(b, rgb, d, register="auto")
+    assert r.n_candidates == 2 and r.registered and _adi(r, b) < 0.1 * b.diameter
+    assert r.status == OK and r.candidate == 0  # the box's blob alone
+    assert len(calls) >= 3  # every pose found (all pixels, each blob) registered
+    calls.clear()
+    off = _estimate(b, rgb, d, register="auto", min_voted_support=0.0)
+    assert len(calls) == 1  # only the pose the votes ranked first: all pixels, the side thing's with the box's
+    assert off.candidate == -1 and off.status != OK
