@@ -236,6 +236,7 @@ def run_main(argv: list[str]) -> int:
                           max_side=st["estimator.max_side"], sensor=st["estimator.sensor"],
                           candidates=st["estimator.candidates"], max_instances=st["estimator.max_instances"],
                           search_scale=st["estimator.search_scale"], register=st["estimator.register"],
+                          min_voted_support=st["estimator.min_voted_support"],
                           refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"],
                           ok_min_visible=st["estimator.ok_min_visible"], ok_unique=st["estimator.ok_unique"],
                           ok_rival_margin=st["estimator.ok_rival_margin"],

@@ -82,6 +82,9 @@ SPEC: dict[str, Setting] = {
                                   "supports it more: auto (poses that are not ok), always, off"),
     "estimator.refine": Setting("bool", True, None,
                                 "refine each pose on its own segmented points before the ok rule"),
+    "estimator.min_voted_support": Setting("float", 0.5, _range(0, 1),
+                                           "when no pose of an object's blobs has this voted support and the kept "
+                                           "pose is not ok, every blob is registered and the best ranked kept (0: off)"),
     "estimator.ok_min_coverage": Setting("float", 0.9, _range(0, 1),
                                          "an ok pose explains at least this fraction of the surface it shows"),
     "estimator.ok_min_visible": Setting("float", 0.4, _range(0, 1),
