@@ -253,7 +253,7 @@ def support(agreement: float, covered: float) -> float:
 VISIBLE_ENOUGH = 0.4  # a pose that shows this share of its camera-facing surface is seen well enough
 
 
-def blob_rank(agreement: float, covered: float, visible: float, enough: float = VISIBLE_ENOUGH) -> float:
+def blob_rank(agreement: float, covered: float, visible: float) -> float:
     """How well the scene supports a pose and its blob against other blobs:
-    support x min(1, visible / enough)."""
-    return support(agreement, covered) * min(1.0, float(visible) / enough)
+    support x min(1, visible / VISIBLE_ENOUGH)."""
+    return support(agreement, covered) * min(1.0, float(visible) / VISIBLE_ENOUGH)

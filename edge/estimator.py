@@ -538,12 +538,12 @@ class Estimator:
         the mask's blobs registered can (the peg board's occluded scene: a right pose on 4 of 24
         frames chosen by the votes, 8 chosen after registration)."""
         cfg = self.config
-        if cfg.register == "off" or len(pool) < 2:
-            return h
+        if cfg.register == "off" or len(pool) < 2 or not self.distrust(obj, h.confidence, h.coverage, h.visible,
+                                                                           h.rival):
+            return h  # an ok pose costs no figure more (the pool's coverage is only needed past here)
         for x in pool:
             self._cover(obj, x)
-        if max(x.support for x in pool) >= cfg.min_voted_support or not self.distrust(obj, h.confidence, h.coverage,
-                                                                                 h.visible, h.rival):
+        if max(x.support for x in pool) >= cfg.min_voted_support:
             return h
         return max([h] + [self._register(obj, x, tm, done) for x in pool], key=lambda x: x.rank)
 

@@ -293,10 +293,10 @@ class TrainingScene:
         lowest = float(((d.vertices.astype(np.float64) - d.bbox_center) @ R.T @ up).min())
         return foot + gap * (np.cos(a) * e1 + np.sin(a) * e2) - lowest * up
 
-    def _on_table(self, rng, R: np.ndarray, t: np.ndarray, up: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _on_table(self, rng, posed: np.ndarray, up: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The backdrop as the support the target rests on (plane of normal up through its lowest
-        point); returns (foot (3,): c's projection on it, up)."""
-        low = float(((self.obj.vertices.astype(np.float64) @ R.T + t) @ up).min())
+        point; posed: its vertices (V,3) in the camera frame); returns (foot (3,): c's projection on it, up)."""
+        low = float((posed @ up).min())
         foot = c - up * (float(c @ up) - low)
         self.scene.set_pose(self.backdrop, _rotation_to(up) @ random_rotation_z(rng), foot)
         self.scene.set_appearance(self.backdrop, texture=self.textures[int(rng.integers(len(self.textures)))])
@@ -350,9 +350,10 @@ class TrainingScene:
         self.scene.set_pose(self.body, R, t)
         self.solo.set_pose(self.solo_body, R, t)
         self._target_looks(index)
+        posed = self.obj.vertices.astype(np.float64) @ R.T + t
         # its own stream, so the samples not on a table stay as they were
         if up is not None and np.random.default_rng([self.seed, int(index), 0x7AB1E]).random() < self.cfg.table_share:
-            self._place_distractors(rng, c, self._on_table(rng, R, t, up, c))
+            self._place_distractors(rng, c, self._on_table(rng, posed, up, c))
         else:
             self._backdrop(rng, c)
             self._place_distractors(rng, c)
@@ -360,8 +361,7 @@ class TrainingScene:
         bg = self._image_background(rng)
         noise_seed = int(rng.integers(2**63))
         photo_seed = int(rng.integers(2**63))
-        mask, _ = self.solo.silhouette(self.solo_body, np.eye(3), np.zeros(3),
-                                       self.obj.vertices.astype(np.float64) @ R.T + t)
+        mask, _ = self.solo.silhouette(self.solo_body, np.eye(3), np.zeros(3), posed)
         n_all = max(int(mask.sum()), 1)
         while True:
             res = self.scene.render(np.eye(3), np.zeros(3), light)
