@@ -21,7 +21,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import candidates, cells, geometry, horn, icp, metrics, radial_fit, register, voting, zoom
+from edge import candidates, cells, geometry, horn, icp, metrics, outline, radial_fit, register, voting, zoom
 from edge.bundle import Bundle
 from edge.candidates import VISIBLE_ENOUGH
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
@@ -56,6 +56,8 @@ class PoseResult:
     rival: with config ok_unique, the distance (metres, ADD(-S)) of another pose of the same
     pixels that the scene supports within ok_rival_margin as well, which makes the pose not ok
     (0: none found, or not looked for).
+    flush: the share of the pose's outline where the scene's surface runs on at the model's depth
+    (edge.outline); above config ok_max_flush the pose is not ok (None: not computed).
     """
     obj_id: int
     name: str
@@ -77,6 +79,7 @@ class PoseResult:
     instance: int = 0
     registered: bool = False
     rival: float = 0.0
+    flush: float | None = None
 
     @property
     def has_pose(self) -> bool:
@@ -166,6 +169,10 @@ class EstimatorConfig:
     # can fit a whole one in another pose as well)
     ok_unique: bool = True
     ok_rival_margin: float = 0.04
+    # an ok pose has a depth edge along its outline: above this share of it flush with the scene, the
+    # surface the pose lies in fits as well as the object (a box's face laid on the table; edge.outline).
+    # 1: off. Parts thinner than twice its tolerance are not checked (flat, they meet their support all round)
+    ok_max_flush: float = 0.6
     inlier_distance: float = 0.01  # metres, for the confidence
     sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005
@@ -256,6 +263,9 @@ class ObjectModel:
                                        pool=pool)
         self.surface = icp.model_surface(bundle.model_points)
         self.rival_points = bundle.model_points[voting.subsample(len(bundle.model_points), register.RIVAL_POINTS)]
+        self.spacing = outline.point_spacing(self.surface.points, self.surface.tree)
+        # the outline check needs a part that stands off its support (EstimatorConfig.ok_max_flush)
+        self.stands_off = geometry.thinnest_extent(bundle.model_points) >= 2 * outline.TOLERANCE * cfg.inlier_distance
         # the grids every frame uses: the first pass's (search_scale for networks of any grid with a zoom
         # pass, else the bundle's) and the zoom pass's square (None: the first pass's size)
         zooms = cfg.zoom != "off" and bundle.zoom is not None
@@ -482,13 +492,18 @@ class Estimator:
             self._cover(obj, h)
             res.coverage, res.visible = h.coverage, h.visible
         res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival)
+        if not res.reason and obj.stands_off and cfg.ok_max_flush < 1:  # the last figure, for an ok pose only
+            res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid_K,
+                                      h.grid_depth, cfg.inlier_distance, cfg.sensor)
+            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush)
         res.status = LOW_CONFIDENCE if res.reason else OK
 
     def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float,
-                 rival: float = 0.0) -> str:
+                 rival: float = 0.0, flush: float = 0.0) -> str:
         """Why a pose with these figures is not ok ('' when it is): the one ok rule.
 
-        rival: the distance (metres) of another pose the scene supports as well (PoseResult.rival)."""
+        rival: the distance (metres) of another pose the scene supports as well (PoseResult.rival);
+        flush: the share of its outline flush with the scene (PoseResult.flush)."""
         cfg = self.config
         if confidence < obj.min_confidence:
             return (f"{confidence:.0%} of scene points on the posed model "
@@ -503,6 +518,9 @@ class Estimator:
         if rival > 0:
             return (f"another pose {rival * 1000:.0f} mm away fits the scene as well "
                     f"(support within {cfg.ok_rival_margin:g}): ambiguous")
+        if flush > cfg.ok_max_flush:
+            return (f"the scene runs on at the posed model's depth around {flush:.0%} of its outline "
+                    f"(> {cfg.ok_max_flush:.0%}): the surface it lies in fits as well")
         return ""
 
     def _trusted(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> bool:

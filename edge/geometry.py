@@ -146,6 +146,15 @@ def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64)
 
 
+def thinnest_extent(points: np.ndarray) -> float:
+    """The extent of points (N,3) along their least principal axis (the smallest side of the
+    box aligned with their principal axes), in their units."""
+    p = np.asarray(points, dtype=np.float64)
+    p = p - p.mean(axis=0)
+    _, axes = np.linalg.eigh(p.T @ p)
+    return float(np.ptp(p @ axes[:, 0]))
+
+
 def bbox_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:
     """The 8 corners of the axis-aligned bounding box of points (M,3), scaled about its centre.
 

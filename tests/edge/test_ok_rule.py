@@ -74,7 +74,7 @@ def test_the_rule_names_the_first_figure_that_fails(tmp_path):
     assert "not reached" in est.distrust(obj, 1.0, 1.0, 1.0)
 
 
-@pytest.mark.parametrize("key", ["ok_min_coverage", "ok_min_visible", "refine"])
+@pytest.mark.parametrize("key", ["ok_min_coverage", "ok_min_visible", "ok_max_flush", "refine"])
 def test_the_floors_are_config_keys(tmp_path, key):
     from edge import config as C
 
