@@ -476,7 +476,7 @@ def network_plan(layout: str) -> list[tuple[str, list[int]]]:
 # bundle is new-object's own output. `train` keeps the paper's.
 # rgbn input: measured on the duck with the same 30-minute command, held-out radius L1 0.068 dm and
 # ADD 37.5% / 4.2% (unoccluded / occluded) against 0.112 dm and 0% / 0% for rgb (docs/training.md).
-NEW_OBJECT_DEFAULTS = {"layout": "shared", "lr": 1e-3, "minutes": 30.0, "input": "rgbn"}
+NEW_OBJECT_DEFAULTS = {"layout": "shared", "lr": 1e-3, "minutes": 30.0, "input": "rgbns"}
 
 
 def add_train_args(p: argparse.ArgumentParser, new_object: bool = False) -> None:
