@@ -6,8 +6,8 @@ Steps (each also a subcommand, all resumable through the work folder):
                corners of the bounding box scaled x0.5 about its centre)
   2. samples   render the training frames into WORK/cache (skipped if there)
   3. train     one shared backbone (default) or one network per keypoint, on
-               RGB + surface normals from depth (--input rgbn, default), those and
-               the pixels' metric scale (rgbns) or RGB,
+               RGB + surface normals from depth + the pixels' metric scale (--input
+               rgbns, default), RGB + normals (rgbn) or RGB,
                for what is left of --minutes (the first epoch sizes the schedule)
   4. onnx      opset 17, parity vs torch
   5. quantize  U8S8 static QDQ + accuracy gate (fp32 kept where it fails)
