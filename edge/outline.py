@@ -6,7 +6,7 @@ meets its support only where it touches it. A pose whose visible face lies in a
 larger surface (a box's face laid on a patch of the table, the rest of the box
 "under" it) has none: the table fits the model as closely as the box would
 (agreement, coverage and visible all 1.0), and only the mask says the patch is the
-object. Measured (docs/training.md): the 120 right ok poses of four bundles on their test
+object. Measured (docs/training.md): the 120 right ok poses of three bundles on their test
 scenes had at most 45% of the outline flush; that wrong pose, 72%.
 
     S  the posed model's silhouette on the grid (its points projected, splatted, closed)
@@ -18,9 +18,9 @@ scenes had at most 45% of the outline flush; that wrong pose, 72%.
 thr: max(distance, 3 sigma_z) of the sensor (edge.sensors), as in the agreement. The
 ring reaches a tenth of the diameter past the edge, over which a slanted surface that
 runs on changes depth: hence TOLERANCE (with 1, the right poses and the wrong one came
-closer). A part thinner than twice the tolerance, lying flat, meets
-its support all along its outline, so the figure says nothing about it
-(Estimator.distrust skips it).
+closer). A part thinner than twice the tolerance, lying flat, meets its support all
+along its outline, so the figure says nothing about it (the estimator does not compute
+it: ObjectModel.stands_off).
 """
 from __future__ import annotations
 
