@@ -218,8 +218,8 @@ def test_the_input_flag_reaches_the_network_config(new_object):
 
     p = argparse.ArgumentParser()
     add_train_args(p, new_object=new_object)
-    # train keeps rgb by default; new-object defaults to rgbn (measured: docs/training.md)
-    assert config_from_args(p.parse_args([]))[1]["input"] == ("rgbn" if new_object else "rgb")
+    # train keeps rgb by default; new-object defaults to rgbns (measured: docs/training.md)
+    assert config_from_args(p.parse_args([]))[1]["input"] == ("rgbns" if new_object else "rgb")
     assert config_from_args(p.parse_args(["--input", "rgbn"]))[1]["input"] == "rgbn"
     assert config_from_args(p.parse_args(["--input", "rgb"]))[1]["input"] == "rgb"
     with pytest.raises(SystemExit):
