@@ -265,7 +265,7 @@ class ObjectModel:
         self.rival_points = bundle.model_points[voting.subsample(len(bundle.model_points), register.RIVAL_POINTS)]
         self.spacing = outline.point_spacing(self.surface.points, self.surface.tree)
         # the outline check needs a part that stands off its support (EstimatorConfig.ok_max_flush)
-        self.stands_off = geometry.thinnest_extent(bundle.model_points) >= 2 * outline.TOLERANCE * cfg.inlier_distance
+        self.stands_off = geometry.principal_extents(bundle.model_points)[-1] >= 2 * outline.TOLERANCE * cfg.inlier_distance
         # the grids every frame uses: the first pass's (search_scale for networks of any grid with a zoom
         # pass, else the bundle's) and the zoom pass's square (None: the first pass's size)
         zooms = cfg.zoom != "off" and bundle.zoom is not None

@@ -146,13 +146,13 @@ def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64)
 
 
-def thinnest_extent(points: np.ndarray) -> float:
-    """The extent of points (N,3) along their least principal axis (the smallest side of the
-    box aligned with their principal axes), in their units."""
+def principal_extents(points: np.ndarray) -> np.ndarray:
+    """(3,), largest first, in the points' units: the widths of points (N,3) along their principal
+    axes (of their covariance)."""
     p = np.asarray(points, dtype=np.float64)
     p = p - p.mean(axis=0)
     _, axes = np.linalg.eigh(p.T @ p)
-    return float(np.ptp(p @ axes[:, 0]))
+    return np.sort(np.ptp(p @ axes, axis=0))[::-1]
 
 
 def bbox_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:

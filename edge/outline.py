@@ -54,8 +54,7 @@ def flush(points: np.ndarray, spacing: float, diameter: float, R: np.ndarray, t:
     h, w = depth.shape
     if len(x) == 0:
         return 0.0
-    u = np.floor(K[0, 0] * x[:, 0] / x[:, 2] + K[0, 2] + 0.5).astype(np.int64)
-    v = np.floor(K[1, 1] * x[:, 1] / x[:, 2] + K[1, 2] + 0.5).astype(np.int64)
+    u, v = np.floor(geometry.project(x, K) + 0.5).astype(np.int64).T
     z_mean = float(np.mean(x[:, 2]))
     close = max(1, int(np.ceil(K[0, 0] * spacing / z_mean)))  # gaps between projected points
     ring = max(2, int(round(RING_WIDTH * diameter * K[0, 0] / z_mean)))

@@ -21,6 +21,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 
+from edge.geometry import principal_extents
+
 
 def pybullet_data_dir() -> Path:
     import pybullet_data
@@ -82,10 +84,7 @@ class MeshObject:
     @property
     def principal_extents(self) -> np.ndarray:
         """(3,) m, largest first: the mesh's widths along its principal axes (of the vertex covariance)."""
-        v = self.vertices.astype(np.float64)
-        v = v - v.mean(0)
-        _, axes = np.linalg.eigh(v.T @ v)
-        return np.sort(np.ptp(v @ axes, axis=0))[::-1]
+        return principal_extents(self.vertices)
 
     @property
     def fill(self) -> float:

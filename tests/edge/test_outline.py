@@ -55,10 +55,10 @@ def test_no_ring_pixel_with_depth_gives_zero():
     assert _flush(far_off, _depth([FACE_ON])) == 0.0
 
 
-def test_thinnest_extent_is_the_least_principal_side():
+def test_the_thinnest_principal_extent_is_the_least_side():
     pts = synth.box_points(np.array([0.2, 0.1, 0.02]))
     turned = geometry.transform(pts, synth.R_DEFAULT, np.zeros(3))
-    assert geometry.thinnest_extent(turned) == pytest.approx(0.02, abs=1e-6)
+    assert geometry.principal_extents(turned)[-1] == pytest.approx(0.02, abs=1e-6)
 
 
 def test_a_pose_flush_with_a_surface_is_not_ok(tmp_path):
