@@ -169,6 +169,11 @@ class EstimatorConfig:
     # can fit a whole one in another pose as well)
     ok_unique: bool = True
     ok_rival_margin: float = 0.04
+    # with ok_unique and one instance expected (max_instances 1): a pose elsewhere in the frame, more than
+    # instance_separation x the diameter away, supported within this of the pose's own makes it not ok (a
+    # look-alike or a second copy fits as well; Estimator._elsewhere). Wider than ok_rival_margin: the other
+    # place's pose is the voted one, not refined or registered
+    ok_blob_margin: float = 0.1
     # an ok pose has a depth edge along its outline: above this share of it flush with the scene, the
     # surface the pose lies in fits as well as the object (a box's face laid on the table; edge.outline).
     # 1: off. Parts thinner than twice its tolerance are not checked (flat, they meet their support all round)
@@ -263,6 +268,7 @@ class ObjectModel:
                                        pool=pool)
         self.surface = icp.model_surface(bundle.model_points)
         self.rival_points = bundle.model_points[voting.subsample(len(bundle.model_points), register.RIVAL_POINTS)]
+        self.centre = bundle.model_points.mean(0).astype(np.float64)
         self.spacing = outline.point_spacing(self.surface.points, self.surface.tree)
         # the outline check needs a part that stands off its support (EstimatorConfig.ok_max_flush)
         self.stands_off = geometry.principal_extents(bundle.model_points)[-1] >= 2 * outline.TOLERANCE * cfg.inlier_distance
@@ -466,6 +472,8 @@ class Estimator:
         tm["icp"] = 0.0
         h = self._register(obj, h, tm, done)
         h = self._registered_rank(obj, h, zoom_found + first_found, tm, done)
+        if cfg.ok_unique and cfg.max_instances == 1 and not h.rival:
+            h = replace(h, rival=self._elsewhere(obj, h, zoom_found + first_found))
         self._fill(obj, h, depth_m, K, res)
         blob_hyps = [x for x in first_found if x.candidate >= 0]  # the first pass's single blobs
         return self._instances(obj, h, blob_hyps, depth_m, K, tm, done) if cfg.max_instances > 1 else []
@@ -597,6 +605,23 @@ class Estimator:
         finally:
             tm["register"] += time.perf_counter() - t0
 
+    def _elsewhere(self, obj: ObjectModel, h: "_Hypothesis", pool: list) -> float:
+        """The rival (PoseResult.rival) of h elsewhere in the frame: among the poses the passes found,
+        the nearest (ADD(-S)) whose model centre is more than config instance_separation x the diameter
+        from h's and that the scene supports within config ok_blob_margin of h, else 0. With one
+        instance of the object expected (config max_instances 1), a second place the object fits as
+        well is a look-alike or a second copy: the depth cannot say which one it is."""
+        cfg, b = self.config, obj.bundle
+        self._cover(obj, h)
+        here = h.R @ obj.centre + h.t
+        gaps = []
+        for x in pool:
+            self._cover(obj, x)
+            if (x.support >= h.support - cfg.ok_blob_margin
+                    and np.linalg.norm(x.R @ obj.centre + x.t - here) > cfg.instance_separation * b.diameter):
+                gaps.append(metrics.add_or_adi(x.R, x.t, h.R, h.t, obj.rival_points, b.symmetric))
+        return min(gaps, default=0.0)
+
     def _rival(self, support: float, rival_support: float, gap: float) -> float:
         """gap (PoseResult.rival) when config ok_unique and the rival's support is within
         ok_rival_margin of the pose's own, else 0."""
@@ -620,7 +645,7 @@ class Estimator:
         kept before it.
         Their timings are in instance 0's (the stages ran once for all)."""
         cfg, b = self.config, obj.bundle
-        centre = b.model_points.mean(0).astype(np.float64)
+        centre = obj.centre
         kept = [best.R @ centre + best.t]
         out: list[PoseResult] = []
         blob_hyps = [self._register(obj, h, tm, done) for h in blob_hyps]

@@ -109,3 +109,23 @@ def test_an_ok_pose_the_scene_supports_another_way_is_not_ok(tmp_path):
     sym = load_bundle(synth.make_bundle(tmp_path / "s", [BOX]))
     r = Estimator([sym], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
     assert r.status == "ok" and r.rival == 0.0
+
+
+def test_a_pose_is_not_ok_when_another_blob_fits_the_object_as_well(tmp_path):
+    # with one instance expected, a second place the object fits as well (a look-alike, a second
+    # copy) means the depth cannot say which one it is; a blob the object does not fit changes nothing
+    copy = synth.Box(synth.EXTENT, synth.rotation(-0.3, 0.4, 1.1), np.array([-0.13, 0.03, 0.55]))
+    decoy = synth.Box(np.array([0.05, 0.04, 0.04]), synth.rotation(0.2, 0.4, -0.3), np.array([0.14, 0.08, 0.45]))
+    b = load_bundle(synth.make_bundle(tmp_path / "b", [BOX, copy], decoys={1: (copy.R, copy.t)}))
+    rgb, d = _frame([BOX, copy])
+    r = Estimator([b], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
+    assert r.n_candidates == 2 and r.status == "low_confidence" and "fits the scene as well" in r.reason
+    centres = sorted(np.linalg.norm(x.t - r.t) for x in (BOX, copy))
+    assert centres[0] < 0.02 * b.diameter and 0.5 * b.diameter < r.rival < 1.5 * centres[1]  # the other copy
+    off = Estimator([b], EstimatorConfig(threads=1, ok_blob_margin=-1)).estimate(rgb, d, K)[0]
+    assert off.status == "ok" and off.rival == 0.0
+    several = Estimator([b], EstimatorConfig(threads=1, max_instances=2)).estimate(rgb, d, K)
+    assert [x.status for x in several] == ["ok", "ok"]  # two instances expected: each its own answer
+    b = load_bundle(synth.make_bundle(tmp_path / "c", [BOX, decoy], decoys={1: None}))
+    r = Estimator([b], EstimatorConfig(threads=1)).estimate(*_frame([BOX, decoy]), K)[0]
+    assert r.n_candidates == 2 and r.status == "ok" and r.rival == 0.0
