@@ -239,7 +239,8 @@ def run_main(argv: list[str]) -> int:
                           min_voted_support=st["estimator.min_voted_support"],
                           refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"],
                           ok_min_visible=st["estimator.ok_min_visible"], ok_unique=st["estimator.ok_unique"],
-                          ok_rival_margin=st["estimator.ok_rival_margin"], ok_max_flush=st["estimator.ok_max_flush"],
+                          ok_rival_margin=st["estimator.ok_rival_margin"], ok_blob_margin=st["estimator.ok_blob_margin"],
+                          ok_max_flush=st["estimator.ok_max_flush"],
                           object_threads=st["estimator.object_threads"])
     try:
         outputs = build_outputs(prog, bundles, extrinsic, [], serial=st["serial.port"] or None,
