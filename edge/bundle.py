@@ -140,6 +140,9 @@ class Bundle:
     # (export.confidence); None when the bundle has none (the estimator's default applies);
     # inf when the target precision was not reached there (confidence.reached false)
     min_confidence: float | None = None
+    # manifest object.colour: the real part's sRGB colour (new-object --colour), for the ok rule's
+    # colour check (edge.colour); None: not known (a textured mesh, or none given)
+    colour: tuple[int, int, int] | None = None
 
     def _threshold(self) -> str:
         if math.isinf(self.min_confidence):
@@ -150,6 +153,7 @@ class Bundle:
         nets = ", ".join(f"{n.file.name}[{n.precision}] kp{list(n.keypoints)}" for n in self.networks)
         return (f"bundle {self.root}: object {self.name!r} (obj_id {self.obj_id}), "
                 f"diameter {self.diameter * 1000:.1f} mm, symmetric={self.symmetric}, "
+                f"{'' if self.colour is None else 'colour ' + ','.join(map(str, self.colour)) + ', '}"
                 f"input {self.input.width}x{self.input.height}"
                 f"{'' if self.input.channels == 'rgb' else ' ' + self.input.channels} "
                 f"(resize {self.input.resize_width}x{self.input.resize_height}), "
@@ -369,7 +373,7 @@ def forbid_external_data(so) -> None:
 
 # --- sections of the manifest -----------------------------------------------------------------
 
-def _parse_object(obj: dict, where: str = "object.") -> tuple[str, int, float, bool]:
+def _parse_object(obj: dict, where: str = "object.") -> tuple[str, int, float, bool, tuple[int, int, int] | None]:
     name = _get(obj, "name", str, where)
     obj_id = _get(obj, "obj_id", int, where)
     lo, hi = OBJ_ID_RANGE
@@ -379,7 +383,10 @@ def _parse_object(obj: dict, where: str = "object.") -> tuple[str, int, float, b
     if diameter > 5.0:
         raise _bad(where + "diameter", f"{diameter} m is implausible (metres expected)")
     symmetric = _opt(obj, "symmetric", bool, where, False)
-    return name, obj_id, diameter, symmetric
+    colour = _opt(obj, "colour", list, where, None)
+    if colour is not None and not (len(colour) == 3 and all(type(c) is int and 0 <= c <= 255 for c in colour)):
+        raise _bad(where + "colour", f"must be 3 integers 0-255 (sRGB), got {_show(colour)}")
+    return name, obj_id, diameter, symmetric, None if colour is None else tuple(colour)
 
 
 def _parse_units(m: dict) -> float:
@@ -594,14 +601,14 @@ def _object(m: dict, d: dict, where: str, root: Path, real_root: Path, radius_sc
     """One object's Bundle of manifest m: its fields from d (schema 1: m itself, object.*; schema 2:
     objects[k].*); Bundle.manifest is m in both."""
     obj_where = where or "object."
-    name, obj_id, diameter, symmetric = _parse_object(_get(d, "object", dict, "") if not where else d, obj_where)
+    name, obj_id, diameter, symmetric, colour = _parse_object(_get(d, "object", dict, "") if not where else d, obj_where)
     kps = _parse_keypoints(_get(d, "keypoints", list, where), where)
     zoom = _parse_zoom(d["zoom"], where) if d.get("zoom") is not None else None
     min_conf = _parse_confidence(d["confidence"], where) if d.get("confidence") is not None else None
     pts = _parse_model_points(_get(d, "model_points", dict, where), diameter, real_root, where)
     _check_keypoints(kps, pts, diameter, where)
     return Bundle(root, m, name, obj_id, diameter, symmetric, kps, radius_scale, seg_thr, inp, networks, pts,
-                  zoom, min_conf)
+                  zoom, min_conf, colour)
 
 
 def radius_slice(index: int, keypoints: int = NUM_KEYPOINTS) -> slice:

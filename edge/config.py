@@ -100,6 +100,9 @@ SPEC: dict[str, Setting] = {
     "estimator.ok_max_flush": Setting("float", 0.6, _range(0, 1),
                                       "an ok pose has a depth edge along its outline: above this share of it "
                                       "flush with the scene it is low_confidence (1: off)"),
+    "estimator.ok_max_colour": Setting("float", 0.1, _range(0, 1),
+                                       "for a bundle that knows its part's colour: above this chromaticity "
+                                       "distance of the posed pixels from it a pose is low_confidence (1: off)"),
     "estimator.icp": Setting("bool", False, None, "refine each pose by ICP against the depth"),
     "estimator.radial_fit": Setting("bool", True, None, "fit the rigid model to every vote sphere after Horn"),
     "estimator.max_points": Setting("int", 2000, _range(3, 1_000_000), "voters per keypoint"),

@@ -21,7 +21,7 @@ import cv2
 import numba
 import numpy as np
 
-from edge import candidates, cells, geometry, horn, icp, metrics, outline, radial_fit, register, voting, zoom
+from edge import candidates, cells, colour, geometry, horn, icp, metrics, outline, radial_fit, register, voting, zoom
 from edge.bundle import Bundle
 from edge.candidates import VISIBLE_ENOUGH
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
@@ -58,6 +58,9 @@ class PoseResult:
     (0: none found, or not looked for).
     flush: the share of the pose's outline where the scene's surface runs on at the model's depth
     (edge.outline); above config ok_max_flush the pose is not ok (None: not computed).
+    colour: the chromaticity distance between the bundle's colour and the pixels the pose shows
+    (edge.colour); above config ok_max_colour the pose is not ok (None: not computed, as for a
+    bundle without a colour; NaN: too few bright pixels to judge).
     """
     obj_id: int
     name: str
@@ -80,6 +83,7 @@ class PoseResult:
     registered: bool = False
     rival: float = 0.0
     flush: float | None = None
+    colour: float | None = None
 
     @property
     def has_pose(self) -> bool:
@@ -178,6 +182,10 @@ class EstimatorConfig:
     # surface the pose lies in fits as well as the object (a box's face laid on the table; edge.outline).
     # 1: off. Parts thinner than twice its tolerance are not checked (flat, they meet their support all round)
     ok_max_flush: float = 0.6
+    # an ok pose of a part whose colour the bundle knows (manifest object.colour) shows that colour: above this
+    # chromaticity distance between it and the posed pixels' median the pose sits on another thing of the part's
+    # shape (edge.colour). Right poses on renders: at most 0.032; poses on look-alikes: 0.2 and more. 1: off
+    ok_max_colour: float = 0.1
     inlier_distance: float = 0.01  # metres, for the confidence
     sensor: str = "none"  # depth noise model widening inlier_distance with distance (edge.sensors)
     voxel_size: float = 0.005
@@ -474,11 +482,11 @@ class Estimator:
         h = self._registered_rank(obj, h, zoom_found + first_found, tm, done)
         if cfg.ok_unique and cfg.max_instances == 1 and not h.rival:
             h = replace(h, rival=self._elsewhere(obj, h, zoom_found + first_found))
-        self._fill(obj, h, depth_m, K, res)
+        self._fill(obj, h, rgb, depth_m, K, res)
         blob_hyps = [x for x in first_found if x.candidate >= 0]  # the first pass's single blobs
-        return self._instances(obj, h, blob_hyps, depth_m, K, tm, done) if cfg.max_instances > 1 else []
+        return self._instances(obj, h, blob_hyps, rgb, depth_m, K, tm, done) if cfg.max_instances > 1 else []
 
-    def _fill(self, obj: ObjectModel, h: "_Hypothesis", depth_m, K, res: PoseResult) -> None:
+    def _fill(self, obj: ObjectModel, h: "_Hypothesis", rgb, depth_m, K, res: PoseResult) -> None:
         """res from hypothesis h: its pose (ICP-refined when configured), confidence and status."""
         cfg = self.config
         res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
@@ -504,14 +512,20 @@ class Estimator:
             res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid_K,
                                       h.grid_depth, cfg.inlier_distance, cfg.sensor)
             res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush)
+        if not res.reason and obj.bundle.colour is not None and cfg.ok_max_colour < 1:
+            res.colour = colour.colour_distance(obj.surface.points, R, t, K, rgb, depth_m, obj.bundle.colour,
+                                                cfg.inlier_distance, cfg.sensor)
+            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush or 0.0,
+                                       res.colour)
         res.status = LOW_CONFIDENCE if res.reason else OK
 
     def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float,
-                 rival: float = 0.0, flush: float = 0.0) -> str:
+                 rival: float = 0.0, flush: float = 0.0, colour: float = 0.0) -> str:
         """Why a pose with these figures is not ok ('' when it is): the one ok rule.
 
         rival: the distance (metres) of another pose the scene supports as well (PoseResult.rival);
-        flush: the share of its outline flush with the scene (PoseResult.flush)."""
+        flush: the share of its outline flush with the scene (PoseResult.flush); colour: the
+        chromaticity distance of its pixels from the part's (PoseResult.colour; NaN passes)."""
         cfg = self.config
         if confidence < obj.min_confidence:
             return (f"{confidence:.0%} of scene points on the posed model "
@@ -529,6 +543,9 @@ class Estimator:
         if flush > cfg.ok_max_flush:
             return (f"the scene runs on at the posed model's depth around {flush:.0%} of its outline "
                     f"(> {cfg.ok_max_flush:.0%}): the surface it lies in fits as well")
+        if colour > cfg.ok_max_colour:
+            return (f"the posed pixels' colour is {colour:.2f} from the part's (chromaticity, "
+                    f"> {cfg.ok_max_colour:g}): another thing of its shape")
         return ""
 
     def _trusted(self, obj: ObjectModel, h: "_Hypothesis", tm: dict, done: dict) -> bool:
@@ -637,7 +654,7 @@ class Estimator:
         tm["refine"] += time.perf_counter() - t0
         return h if a < h.confidence else replace(h, R=R[0], t=t[0], confidence=a, coverage=None, visible=None)
 
-    def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
+    def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, rgb, depth_m, K,
                    tm: dict, done: dict) -> list[PoseResult]:
         """The further instances: the first pass's single-blob poses (refined, and registered when
         not ok) the scene supports (agreement and coverage, config instance_min_*), best ranked
@@ -659,7 +676,7 @@ class Estimator:
                 continue
             kept.append(c)
             r = PoseResult(b.obj_id, b.name, ERROR, instance=len(out) + 1)
-            self._fill(obj, h, depth_m, K, r)
+            self._fill(obj, h, rgb, depth_m, K, r)
             tm["icp"] += r.timings.pop("icp", 0.0)
             out.append(r)
         return out

@@ -127,6 +127,19 @@ def test_symmetric_must_be_a_json_boolean(root, value):
     _refused(root, "manifest.json object.symmetric must be a JSON boolean (true/false), got")
 
 
+@pytest.mark.parametrize("value", [[255, 0], [256, 0, 0], [1.5, 2, 3], [True, 0, 0], "orange"])
+def test_colour_must_be_three_srgb_integers(root, value):
+    _edit(root, lambda m: m["object"].update(colour=value))
+    _refused(root, "manifest.json object.colour must be")
+
+
+def test_colour_is_optional_and_read(root):
+    assert load_bundle(root, check_onnx=False).colour is None
+    _edit(root, lambda m: m["object"].update(colour=[230, 140, 80]))
+    b = load_bundle(root, check_onnx=False)
+    assert b.colour == (230, 140, 80) and "colour 230,140,80" in b.summary()
+
+
 def test_other_fields_refuse_booleans_and_strings(root):
     _edit(root, lambda m: m["networks"][0].update(keypoints=[True, 1, 2]))
     _refused(root, "manifest.json networks[0].keypoints must be indices")

@@ -129,3 +129,30 @@ def test_a_pose_is_not_ok_when_another_blob_fits_the_object_as_well(tmp_path):
     b = load_bundle(synth.make_bundle(tmp_path / "c", [BOX, decoy], decoys={1: None}))
     r = Estimator([b], EstimatorConfig(threads=1)).estimate(*_frame([BOX, decoy]), K)[0]
     assert r.n_candidates == 2 and r.status == "ok" and r.rival == 0.0
+
+
+def _with_colour(root, rgb):
+    import json
+
+    from edge.bundle import MANIFEST, write_manifest
+
+    m = json.loads((root / MANIFEST).read_text())
+    m["object"]["colour"] = list(rgb)
+    write_manifest(root, m)
+    return load_bundle(root)
+
+
+def test_a_pose_whose_pixels_lack_the_parts_known_colour_is_not_ok(tmp_path):
+    root = synth.make_bundle(tmp_path / "b", [BOX])
+    rgb, d = _frame([BOX])  # synth.render paints the box (200, 40, 30)
+    cfg = EstimatorConfig(threads=1, min_confidence=0.9)
+    plain = Estimator([load_bundle(root)], cfg).estimate(rgb, d, K)[0]
+    assert plain.status == "ok" and plain.colour is None  # no colour in the bundle: not computed
+    right = Estimator([_with_colour(root, (210, 45, 35))], cfg).estimate(rgb, d, K)[0]
+    assert right.status == "ok" and right.colour < 0.02
+    blue = _with_colour(root, (40, 60, 200))  # the same shape, another part's colour
+    r = Estimator([blue], cfg).estimate(rgb, d, K)[0]
+    assert r.status == "low_confidence" and "colour is" in r.reason and "another thing of its shape" in r.reason
+    assert r.colour > 0.3 and metrics.adi(r.R, r.t, BOX.R, BOX.t, blue.model_points) < 0.02 * blue.diameter
+    off = Estimator([blue], EstimatorConfig(threads=1, min_confidence=0.9, ok_max_colour=1.0)).estimate(rgb, d, K)[0]
+    assert off.status == "ok" and off.colour is None

@@ -1,5 +1,6 @@
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -99,6 +100,20 @@ def test_bundle_zoom_target_comes_from_the_training_frames(quantized, bundle_dir
     out = tmp_path / "nozoom"
     write_bundle(work, out, width=64, height=64, resize_width=64, resize_height=48, zoom_px=0)
     assert load_bundle(out).zoom is None
+
+
+def test_the_parts_known_colour_goes_into_the_manifest(quantized, tmp_path):
+    work, _ = quantized
+    w = Path(shutil.copytree(work, tmp_path / "work"))
+    obj = json.loads((w / "object.json").read_text())
+    assert "colour" not in obj and "colour" not in json.loads((_bundle_of(w, tmp_path / "a") / "manifest.json").read_text())["object"]
+    (w / "object.json").write_text(json.dumps(dict(obj, colour=[230, 140, 80])))
+    assert load_bundle(_bundle_of(w, tmp_path / "b")).colour == (230, 140, 80)
+
+
+def _bundle_of(work, out):
+    write_bundle(work, out, width=64, height=64, resize_width=64, resize_height=48, zoom_px=0)
+    return out
 
 
 def _copy(src, tmp_path):
