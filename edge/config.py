@@ -96,7 +96,7 @@ SPEC: dict[str, Setting] = {
                                          "pose's own makes it low_confidence"),
     "estimator.ok_blob_margin": Setting("float", 0.1, _range(0, 1),
                                         "with ok_unique and max_instances 1: a pose elsewhere in the frame whose "
-                                        "support is within this of the pose's own makes it low_confidence"),
+                                        "rank is within this of the pose's own makes it low_confidence"),
     "estimator.ok_max_flush": Setting("float", 0.6, _range(0, 1),
                                       "an ok pose has a depth edge along its outline: above this share of it "
                                       "flush with the scene it is low_confidence (1: off)"),

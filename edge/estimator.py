@@ -174,7 +174,7 @@ class EstimatorConfig:
     ok_unique: bool = True
     ok_rival_margin: float = 0.04
     # with ok_unique and one instance expected (max_instances 1): a pose elsewhere in the frame, more than
-    # instance_separation x the diameter away, supported within this of the pose's own makes it not ok (a
+    # instance_separation x the diameter away, ranked within this of the pose's own makes it not ok (a
     # look-alike or a second copy fits as well; Estimator._elsewhere). Wider than ok_rival_margin: the other
     # place's pose is the voted one, not refined or registered
     ok_blob_margin: float = 0.1
@@ -211,6 +211,7 @@ class _Hypothesis:
     reason: str = ""  # set when the pass found too few points (no pose)
     grid_K: np.ndarray | None = None  # the pass's grid (intrinsics, depth), for the coverage
     grid_depth: np.ndarray | None = None
+    grid_rgb: np.ndarray | None = None  # (h,w,3) uint8 of that grid, for the colour
     region: np.ndarray | None = None  # the blob posed (grid bool mask); None: every segmented pixel
     candidate: int = -1
     n_candidates: int = 0
@@ -218,6 +219,7 @@ class _Hypothesis:
     visible: float | None = None
     registered: bool = False
     rival: float = 0.0  # PoseResult.rival
+    colour: float | None = None  # PoseResult.colour, once (Estimator._colour)
 
     @property
     def support(self) -> float:
@@ -430,7 +432,7 @@ class Estimator:
 
         # output grid: nearest depth sample per output pixel and K of that grid
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)
-        first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None)
+        first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None, rgb[rows][:, cols])
         blobs = self._blobs(obj, *first, tm)
         h_first = None
         first_found: list[_Hypothesis] = []  # the first pass's poses (all pixels, and each blob alone)
@@ -453,7 +455,8 @@ class Estimator:
             zoomed = obj.networks.run(zoomed_input, grid=(window.h, window.w))
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
-            second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window)
+            second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window,
+                      np.where(inside[..., None], rgb[rows][:, cols], np.uint8(0)))
             h_zoom, zoom_found = self._pass(obj, *second, self._blobs(obj, *second, tm), tm)
             hyps = [h_zoom]
             # both passes give a pose; the scene decides (zoom wins ties)
@@ -474,7 +477,7 @@ class Estimator:
         if any(x.n_candidates > 1 for x in found):  # candidates were compared: the passes compare alike
             for x in found:
                 self._cover(obj, x)
-            h = max(found, key=lambda x: x.rank)
+            h = max(found, key=lambda x: self._rank(obj, x))
         else:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
         tm["icp"] = 0.0
@@ -482,11 +485,11 @@ class Estimator:
         h = self._registered_rank(obj, h, zoom_found + first_found, tm, done)
         if cfg.ok_unique and cfg.max_instances == 1 and not h.rival:
             h = replace(h, rival=self._elsewhere(obj, h, zoom_found + first_found))
-        self._fill(obj, h, rgb, depth_m, K, res)
+        self._fill(obj, h, depth_m, K, res)
         blob_hyps = [x for x in first_found if x.candidate >= 0]  # the first pass's single blobs
-        return self._instances(obj, h, blob_hyps, rgb, depth_m, K, tm, done) if cfg.max_instances > 1 else []
+        return self._instances(obj, h, blob_hyps, depth_m, K, tm, done) if cfg.max_instances > 1 else []
 
-    def _fill(self, obj: ObjectModel, h: "_Hypothesis", rgb, depth_m, K, res: PoseResult) -> None:
+    def _fill(self, obj: ObjectModel, h: "_Hypothesis", depth_m, K, res: PoseResult) -> None:
         """res from hypothesis h: its pose (ICP-refined when configured), confidence and status."""
         cfg = self.config
         res.keypoints, res.vote_scores, res.n_points = h.keypoints, h.scores, h.n_points
@@ -507,16 +510,14 @@ class Estimator:
         else:
             self._cover(obj, h)
             res.coverage, res.visible = h.coverage, h.visible
-        res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival)
+        if obj.bundle.colour is not None and cfg.ok_max_colour < 1:
+            res.colour = self._colour(obj, replace(h, R=R, t=t, colour=None) if res.icp_applied else h)
+        shade = float("nan") if res.colour is None else res.colour
+        res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, colour=shade)
         if not res.reason and obj.stands_off and cfg.ok_max_flush < 1:  # the last figure, for an ok pose only
             res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid_K,
                                       h.grid_depth, cfg.inlier_distance, cfg.sensor)
-            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush)
-        if not res.reason and obj.bundle.colour is not None and cfg.ok_max_colour < 1:
-            res.colour = colour.colour_distance(obj.surface.points, R, t, K, rgb, depth_m, obj.bundle.colour,
-                                                cfg.inlier_distance, cfg.sensor)
-            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush or 0.0,
-                                       res.colour)
+            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush, shade)
         res.status = LOW_CONFIDENCE if res.reason else OK
 
     def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float,
@@ -539,7 +540,7 @@ class Estimator:
                     f"(< {cfg.ok_min_visible:.0%}): too little seen to trust")
         if rival > 0:
             return (f"another pose {rival * 1000:.0f} mm away fits the scene as well "
-                    f"(support within {cfg.ok_rival_margin:g}): ambiguous")
+                    f"(ok_rival_margin, ok_blob_margin): ambiguous")
         if flush > cfg.ok_max_flush:
             return (f"the scene runs on at the posed model's depth around {flush:.0%} of its outline "
                     f"(> {cfg.ok_max_flush:.0%}): the surface it lies in fits as well")
@@ -555,10 +556,10 @@ class Estimator:
             return False
         if self.config.ok_unique and self.config.register != "off":  # the check registers: keep it for _register
             r = self._register(obj, h, tm, done)
-            return not self.distrust(obj, r.confidence, r.coverage, r.visible, r.rival)
+            return not self.distrust(obj, r.confidence, r.coverage, r.visible, r.rival, colour=self._colour(obj, r))
         hr = self._refined(obj, h, tm) if self.config.refine else h
         self._cover(obj, hr)
-        if self.distrust(obj, hr.confidence, hr.coverage, hr.visible):
+        if self.distrust(obj, hr.confidence, hr.coverage, hr.visible, colour=self._colour(obj, hr)):
             return False
         if self.config.register != "always":
             done[id(h)] = (h, hr)
@@ -582,13 +583,13 @@ class Estimator:
         frames chosen by the votes, 8 chosen after registration)."""
         cfg = self.config
         if cfg.register == "off" or len(pool) < 2 or not self.distrust(obj, h.confidence, h.coverage, h.visible,
-                                                                           h.rival):
+                                                                           h.rival, colour=self._colour(obj, h)):
             return h  # an ok pose costs no figure more (the pool's coverage is only needed past here)
         for x in pool:
             self._cover(obj, x)
         if max(x.support for x in pool) >= cfg.min_voted_support:
             return h
-        return max([h] + [self._register(obj, x, tm, done) for x in pool], key=lambda x: x.rank)
+        return max([h] + [self._register(obj, x, tm, done) for x in pool], key=lambda x: self._rank(obj, x))
 
     def _registered(self, obj: ObjectModel, h: "_Hypothesis", tm: dict) -> "_Hypothesis":
         cfg = self.config
@@ -597,7 +598,7 @@ class Estimator:
         self._cover(obj, h)
         if cfg.register == "off":
             return h
-        ok = not self.distrust(obj, h.confidence, h.coverage, h.visible)
+        ok = not self.distrust(obj, h.confidence, h.coverage, h.visible, colour=self._colour(obj, h))
         if ok and cfg.register == "auto" and not cfg.ok_unique:
             return h
         t0 = time.perf_counter()
@@ -617,7 +618,7 @@ class Estimator:
                 else:
                     support = reg.support
                 return replace(h, rival=self._rival(h.support, support, gap))
-            return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible,
+            return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible, colour=None,
                            registered=True, rival=self._rival(reg.support, reg.rival_support, reg.rival_distance))
         finally:
             tm["register"] += time.perf_counter() - t0
@@ -625,16 +626,18 @@ class Estimator:
     def _elsewhere(self, obj: ObjectModel, h: "_Hypothesis", pool: list) -> float:
         """The rival (PoseResult.rival) of h elsewhere in the frame: among the poses the passes found,
         the nearest (ADD(-S)) whose model centre is more than config instance_separation x the diameter
-        from h's and that the scene supports within config ok_blob_margin of h, else 0. With one
-        instance of the object expected (config max_instances 1), a second place the object fits as
-        well is a look-alike or a second copy: the depth cannot say which one it is."""
+        from h's and whose rank (Estimator._rank: support, visible fraction, colour) is within config
+        ok_blob_margin of h's, else 0. With one instance of the object expected (config max_instances 1),
+        a second place the object fits as well is a look-alike or a second copy: the depth cannot say
+        which one it is. The rank, not the support: a mostly hidden copy's corner fits as well as any
+        corner would."""
         cfg, b = self.config, obj.bundle
         self._cover(obj, h)
         here = h.R @ obj.centre + h.t
         gaps = []
         for x in pool:
             self._cover(obj, x)
-            if (x.support >= h.support - cfg.ok_blob_margin
+            if (self._rank(obj, x) >= self._rank(obj, h) - cfg.ok_blob_margin
                     and np.linalg.norm(x.R @ obj.centre + x.t - here) > cfg.instance_separation * b.diameter):
                 gaps.append(metrics.add_or_adi(x.R, x.t, h.R, h.t, obj.rival_points, b.symmetric))
         return min(gaps, default=0.0)
@@ -652,9 +655,9 @@ class Estimator:
         R, t = register.refine(h.points, obj.surface, obj.bundle.diameter, h.R[None], h.t[None])
         a = surface_agreement(h.points, obj.surface, R[0], t[0], cfg.inlier_distance, cfg.sensor)
         tm["refine"] += time.perf_counter() - t0
-        return h if a < h.confidence else replace(h, R=R[0], t=t[0], confidence=a, coverage=None, visible=None)
+        return h if a < h.confidence else replace(h, R=R[0], t=t[0], confidence=a, coverage=None, visible=None, colour=None)
 
-    def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, rgb, depth_m, K,
+    def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
                    tm: dict, done: dict) -> list[PoseResult]:
         """The further instances: the first pass's single-blob poses (refined, and registered when
         not ok) the scene supports (agreement and coverage, config instance_min_*), best ranked
@@ -666,22 +669,23 @@ class Estimator:
         kept = [best.R @ centre + best.t]
         out: list[PoseResult] = []
         blob_hyps = [self._register(obj, h, tm, done) for h in blob_hyps]
-        for h in sorted(blob_hyps, key=lambda x: -x.rank):
+        for h in sorted(blob_hyps, key=lambda x: -self._rank(obj, x)):
             if len(out) + 1 >= cfg.max_instances:
                 break
-            if h.confidence < cfg.instance_min_agreement or (h.coverage or 0.0) < cfg.instance_min_coverage:
+            if (h.confidence < cfg.instance_min_agreement or (h.coverage or 0.0) < cfg.instance_min_coverage
+                    or self._colour(obj, h) > cfg.ok_max_colour):  # another thing of the part's shape
                 continue
             c = h.R @ centre + h.t
             if min(float(np.linalg.norm(c - k)) for k in kept) <= cfg.instance_separation * b.diameter:
                 continue
             kept.append(c)
             r = PoseResult(b.obj_id, b.name, ERROR, instance=len(out) + 1)
-            self._fill(obj, h, rgb, depth_m, K, r)
+            self._fill(obj, h, depth_m, K, r)
             tm["icp"] += r.timings.pop("icp", 0.0)
             out.append(r)
         return out
 
-    def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict) -> list[np.ndarray]:
+    def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, rgb_small, tm: dict) -> list[np.ndarray]:
         """The candidate blobs of one pass's masks (edge.candidates), largest first; [] when switched off."""
         cfg = self.config
         if cfg.candidates <= 1:
@@ -696,23 +700,23 @@ class Estimator:
         tm["vote"] += time.perf_counter() - t0
         return found
 
-    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, blobs: list,
+    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, rgb_small, blobs: list,
               tm: dict) -> tuple["_Hypothesis", list["_Hypothesis"]]:
         """One pass's pose, and every pose it found (the kept one among them). With 2 or more
         blobs, every segmented pixel together and each of the largest config.candidates blobs alone
         are posed, and the pose of largest rank is kept (ties: all pixels together); otherwise all
         pixels together, as without candidates (and no blob poses)."""
-        whole = self._hypothesis(obj, outputs, depth_small, Ks, window, tm)
+        whole = self._hypothesis(obj, outputs, depth_small, Ks, window, rgb_small, tm)
         whole.n_candidates = len(blobs)
         if len(blobs) < 2 or whole.reason:
             return whole, [] if whole.reason else [whole]
-        hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, tm, region=m, candidate=i)
+        hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, rgb_small, tm, region=m, candidate=i)
                           for i, m in enumerate(blobs[:self.config.candidates])]
         found = [h for h in hyps if h.reason == ""]
         for h in found:
             h.n_candidates = len(blobs)
             self._cover(obj, h)
-        return max(found, key=lambda h: h.rank), found
+        return max(found, key=lambda h: self._rank(obj, h)), found
 
     def _cover(self, obj: ObjectModel, h: "_Hypothesis") -> None:
         """h.coverage and h.visible, once (edge.candidates.coverage)."""
@@ -721,7 +725,24 @@ class Estimator:
             h.coverage, h.visible = candidates.coverage(h.points, obj.surface, h.R, h.t, h.grid_K, h.grid_depth,
                                                         cfg.inlier_distance, cfg.sensor)
 
-    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, tm: dict,
+    def _colour(self, obj: ObjectModel, h: "_Hypothesis") -> float:
+        """h.colour, once (edge.colour, on h's grid): the chromaticity distance of the pixels h shows from
+        the part's colour; NaN (passes every check) when the bundle knows no colour, or with config
+        ok_max_colour 1."""
+        if h.colour is None:
+            b, cfg = obj.bundle, self.config
+            h.colour = (float("nan") if b.colour is None or cfg.ok_max_colour >= 1 or h.grid_rgb is None else
+                        colour.colour_distance(obj.surface.points, h.R, h.t, h.grid_K, h.grid_rgb, h.grid_depth,
+                                               b.colour, cfg.inlier_distance, cfg.sensor))
+        return h.colour
+
+    def _rank(self, obj: ObjectModel, h: "_Hypothesis") -> float:
+        """h.rank against poses of other blobs or passes; a pose without the part's known colour ranks
+        below every pose with it (h.rank - 1): it sits on another thing of the part's shape."""
+        self._cover(obj, h)
+        return h.rank - (1.0 if self._colour(obj, h) > self.config.ok_max_colour else 0.0)
+
+    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, rgb_small, tm: dict,
                     region: np.ndarray | None = None, candidate: int = -1) -> "_Hypothesis":
         """One pass's pose: mask -> back-project -> vote -> Horn -> radial fit, and its confidence.
 
@@ -768,7 +789,7 @@ class Estimator:
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, window,
                            surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance, cfg.sensor),
-                           grid_K=Ks, grid_depth=depth_small, region=region, candidate=candidate)
+                           grid_K=Ks, grid_depth=depth_small, grid_rgb=rgb_small, region=region, candidate=candidate)
 
     def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the
