@@ -601,7 +601,8 @@ def _object(m: dict, d: dict, where: str, root: Path, real_root: Path, radius_sc
     """One object's Bundle of manifest m: its fields from d (schema 1: m itself, object.*; schema 2:
     objects[k].*); Bundle.manifest is m in both."""
     obj_where = where or "object."
-    name, obj_id, diameter, symmetric, colour = _parse_object(_get(d, "object", dict, "") if not where else d, obj_where)
+    fields = _get(d, "object", dict, "") if not where else d
+    name, obj_id, diameter, symmetric, colour = _parse_object(fields, obj_where)
     kps = _parse_keypoints(_get(d, "keypoints", list, where), where)
     zoom = _parse_zoom(d["zoom"], where) if d.get("zoom") is not None else None
     min_conf = _parse_confidence(d["confidence"], where) if d.get("confidence") is not None else None

@@ -539,8 +539,7 @@ class Estimator:
             return (f"{visible:.0%} of the posed model's camera-facing surface is in view "
                     f"(< {cfg.ok_min_visible:.0%}): too little seen to trust")
         if rival > 0:
-            return (f"another pose {rival * 1000:.0f} mm away fits the scene as well "
-                    f"(ok_rival_margin, ok_blob_margin): ambiguous")
+            return f"another pose {rival * 1000:.0f} mm away fits the scene as well: ambiguous"
         if flush > cfg.ok_max_flush:
             return (f"the scene runs on at the posed model's depth around {flush:.0%} of its outline "
                     f"(> {cfg.ok_max_flush:.0%}): the surface it lies in fits as well")
@@ -618,8 +617,9 @@ class Estimator:
                 else:
                     support = reg.support
                 return replace(h, rival=self._rival(h.support, support, gap))
-            return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible, colour=None,
-                           registered=True, rival=self._rival(reg.support, reg.rival_support, reg.rival_distance))
+            return replace(h, R=reg.R, t=reg.t, confidence=reg.agreement, coverage=reg.coverage, visible=reg.visible,
+                           colour=None, registered=True,
+                           rival=self._rival(reg.support, reg.rival_support, reg.rival_distance))
         finally:
             tm["register"] += time.perf_counter() - t0
 
@@ -655,7 +655,8 @@ class Estimator:
         R, t = register.refine(h.points, obj.surface, obj.bundle.diameter, h.R[None], h.t[None])
         a = surface_agreement(h.points, obj.surface, R[0], t[0], cfg.inlier_distance, cfg.sensor)
         tm["refine"] += time.perf_counter() - t0
-        return h if a < h.confidence else replace(h, R=R[0], t=t[0], confidence=a, coverage=None, visible=None, colour=None)
+        return h if a < h.confidence else replace(h, R=R[0], t=t[0], confidence=a, coverage=None, visible=None,
+                                                  colour=None)
 
     def _instances(self, obj: ObjectModel, best: "_Hypothesis", blob_hyps: list, depth_m, K,
                    tm: dict, done: dict) -> list[PoseResult]:

@@ -106,7 +106,8 @@ def test_the_parts_known_colour_goes_into_the_manifest(quantized, tmp_path):
     work, _ = quantized
     w = Path(shutil.copytree(work, tmp_path / "work"))
     obj = json.loads((w / "object.json").read_text())
-    assert "colour" not in obj and "colour" not in json.loads((_bundle_of(w, tmp_path / "a") / "manifest.json").read_text())["object"]
+    plain = json.loads((_bundle_of(w, tmp_path / "a") / "manifest.json").read_text())
+    assert "colour" not in obj and "colour" not in plain["object"]
     (w / "object.json").write_text(json.dumps(dict(obj, colour=[230, 140, 80])))
     assert load_bundle(_bundle_of(w, tmp_path / "b")).colour == (230, 140, 80)
 
