@@ -199,6 +199,17 @@ def _facing(R, t, P, N, K, depth):
     return owner[:f], xs[:f], zd[:f]
 
 
+def facing(surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+           depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One pose's model points that face the camera and fall on a pixel of the grid with depth:
+    their camera-frame position (F,3) and the grid's depth at their pixel (F,) (what the coverage
+    and the colour check read, edge.colour)."""
+    _, xs, zd = _facing(np.ascontiguousarray(R, np.float64)[None], np.ascontiguousarray(t, np.float64).reshape(1, 3),
+                        np.ascontiguousarray(surface.points), np.ascontiguousarray(surface.normals),
+                        np.asarray(K, np.float64), np.ascontiguousarray(depth, np.float64))
+    return xs, zd
+
+
 def coverage_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
                   depth: np.ndarray, distance: float, sensor: str = "none",
                   model_step: int = 1) -> tuple[np.ndarray, np.ndarray]:

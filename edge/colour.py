@@ -5,8 +5,9 @@ size is a peach to it, and where the peach itself is barely segmented the look-a
 fits the depth perfectly: no depth figure tells them apart. The integrator who gave the real
 colour (`new-object --colour`, manifest `colour`) gives what does.
 
-    P  the posed model's points that the scene shows: projected into the frame, with
-       |depth(p) - z(p)| <= thr(z(p)) (in front of an occluder or behind the surface: not seen)
+    P  the posed model's points that face the camera and that the scene shows: projected into
+       the frame, with |depth(p) - z(p)| <= thr(z(p)) (edge.candidates.facing; behind an occluder
+       or off the surface: not seen)
     c(x) = (R, G) / (R + G + B)   chromaticity of an sRGB colour: brightness (shading,
        exposure) drops out, hue and saturation stay
     distance = || median_{p in P, bright} c(rgb(p)) - c(colour) ||
@@ -19,7 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge import geometry, sensors
+from edge import candidates, geometry, sensors
+from edge.icp import ModelSurface
 
 DARK = 60  # R + G + B (0..765) below which a pixel's chromaticity is noise
 MIN_PIXELS = 20
@@ -32,26 +34,22 @@ def chromaticity(rgb: np.ndarray) -> np.ndarray:
     return np.where(s > 0, x[..., :2] / np.where(s > 0, s, 1.0), 1.0 / 3.0)
 
 
-def colour_distance(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, rgb: np.ndarray,
+def colour_distance(surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray, rgb: np.ndarray,
                     depth: np.ndarray, colour: tuple[int, int, int], distance: float, sensor: str = "none") -> float:
     """The chromaticity distance (0..~0.9) between the part's colour and the median of the pixels
     the pose shows (module docstring); NaN with fewer than MIN_PIXELS bright ones.
 
-    points (M,3) model points, metres; R (3,3), t (3,) model-to-camera; K (3,3), rgb (H,W,3) uint8
+    surface: the model (points, normals; edge.icp.model_surface), metres; R (3,3), t (3,) model-to-camera; K (3,3), rgb (H,W,3) uint8
     and depth (H,W) metres (0: none) of one frame; colour: the part's sRGB 0-255; distance, sensor:
     the inlier distance (metres) and sensor model of the agreement.
     """
     h, w = depth.shape
     if rgb.shape[:2] != (h, w):
         raise ValueError(f"rgb {rgb.shape[:2]} and depth {depth.shape} must be one grid")
-    x = geometry.transform(points, R, t)
-    x = x[x[:, 2] > 1e-6]
+    x, scene = candidates.facing(surface, R, t, K, depth)
+    x = x[np.abs(scene - x[:, 2]) <= sensors.inlier_thresholds(sensor, x[:, 2], distance)]
     u, v = np.floor(geometry.project(x, K) + 0.5).astype(np.int64).T
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    u, v, z = u[inside], v[inside], x[inside, 2]
-    scene = depth[v, u]
-    seen = (scene > 0) & (np.abs(scene - z) <= sensors.inlier_thresholds(sensor, z, distance))
-    px = rgb[v[seen], u[seen]].astype(np.float64)
+    px = rgb[v, u].astype(np.float64)
     px = px[px.sum(1) >= DARK]
     if len(px) < MIN_PIXELS:
         return float("nan")

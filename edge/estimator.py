@@ -432,7 +432,9 @@ class Estimator:
 
         # output grid: nearest depth sample per output pixel and K of that grid
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)
-        first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None, rgb[rows][:, cols])
+        coloured = b.colour is not None and cfg.ok_max_colour < 1  # the pass grids' colour is read (_colour)
+        first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None,
+                 rgb[rows][:, cols] if coloured else None)
         blobs = self._blobs(obj, *first, tm)
         h_first = None
         first_found: list[_Hypothesis] = []  # the first pass's poses (all pixels, and each blob alone)
@@ -456,7 +458,7 @@ class Estimator:
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window,
-                      np.where(inside[..., None], rgb[rows][:, cols], np.uint8(0)))
+                      np.where(inside[..., None], rgb[rows][:, cols], np.uint8(0)) if coloured else None)
             h_zoom, zoom_found = self._pass(obj, *second, self._blobs(obj, *second, tm), tm)
             hyps = [h_zoom]
             # both passes give a pose; the scene decides (zoom wins ties)
@@ -475,8 +477,6 @@ class Estimator:
             res.status, res.reason = NOT_FOUND, hyps[0].reason
             return []
         if any(x.n_candidates > 1 for x in found):  # candidates were compared: the passes compare alike
-            for x in found:
-                self._cover(obj, x)
             h = max(found, key=lambda x: self._rank(obj, x))
         else:
             h = max(found, key=lambda x: x.confidence)  # max keeps the first of equals: the zoom pass
@@ -632,12 +632,11 @@ class Estimator:
         which one it is. The rank, not the support: a mostly hidden copy's corner fits as well as any
         corner would."""
         cfg, b = self.config, obj.bundle
-        self._cover(obj, h)
         here = h.R @ obj.centre + h.t
+        least = self._rank(obj, h) - cfg.ok_blob_margin
         gaps = []
         for x in pool:
-            self._cover(obj, x)
-            if (self._rank(obj, x) >= self._rank(obj, h) - cfg.ok_blob_margin
+            if (self._rank(obj, x) >= least
                     and np.linalg.norm(x.R @ obj.centre + x.t - here) > cfg.instance_separation * b.diameter):
                 gaps.append(metrics.add_or_adi(x.R, x.t, h.R, h.t, obj.rival_points, b.symmetric))
         return min(gaps, default=0.0)
@@ -716,7 +715,6 @@ class Estimator:
         found = [h for h in hyps if h.reason == ""]
         for h in found:
             h.n_candidates = len(blobs)
-            self._cover(obj, h)
         return max(found, key=lambda h: self._rank(obj, h)), found
 
     def _cover(self, obj: ObjectModel, h: "_Hypothesis") -> None:
@@ -728,12 +726,12 @@ class Estimator:
 
     def _colour(self, obj: ObjectModel, h: "_Hypothesis") -> float:
         """h.colour, once (edge.colour, on h's grid): the chromaticity distance of the pixels h shows from
-        the part's colour; NaN (passes every check) when the bundle knows no colour, or with config
-        ok_max_colour 1."""
+        the part's colour; NaN (passes every check) when the grid's colour is not read (the bundle knows
+        no colour, or config ok_max_colour 1: _estimate_one)."""
         if h.colour is None:
             b, cfg = obj.bundle, self.config
-            h.colour = (float("nan") if b.colour is None or cfg.ok_max_colour >= 1 or h.grid_rgb is None else
-                        colour.colour_distance(obj.surface.points, h.R, h.t, h.grid_K, h.grid_rgb, h.grid_depth,
+            h.colour = (float("nan") if h.grid_rgb is None else
+                        colour.colour_distance(obj.surface, h.R, h.t, h.grid_K, h.grid_rgb, h.grid_depth,
                                                b.colour, cfg.inlier_distance, cfg.sensor))
         return h.colour
 
