@@ -257,7 +257,7 @@ def _grid_icp(scene, Rc, tc, index, origin, voxel, mpts, mnrm, nbrs, max_distanc
                 r = -(e0 * n0 + e1 * n1 + e2 * n2)
                 for a in range(6):
                     bvec[a] += row[a] * r
-                    for c in range(6):
+                    for c in range(a, 6):  # the upper triangle; A is symmetric
                         A[a, c] += row[a] * row[c]
                 pairs += 1
             if pairs < min_pairs:
@@ -266,6 +266,8 @@ def _grid_icp(scene, Rc, tc, index, origin, voxel, mpts, mnrm, nbrs, max_distanc
             any_moving = True
             for a in range(6):
                 A[a, a] += 1e-9
+                for c in range(a):
+                    A[a, c] = A[c, a]
             x = np.linalg.solve(A, bvec)
             for a in range(6):
                 step = max(step, abs(x[a]))

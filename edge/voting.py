@@ -211,6 +211,80 @@ def _refine_least_squares(points, radii, k_init, c_init, c_min, max_step, iters)
     return k, c, inl
 
 
+@nb.njit(cache=True, nogil=True)
+def _subvoxel(acc, k, j, i, origin, voxel):
+    """The centre (3,) of accumulator voxel (k, j, i) plus a 3-point parabola offset per axis (clamped to
+    +-0.5 voxel): the sub-voxel peak."""
+    nz, ny, nx = acc.shape
+    c = float(acc[k, j, i])
+    out = np.empty(3)
+    for axis in range(3):  # x, y, z; the accumulator is (z, y, x)
+        at = i if axis == 0 else (j if axis == 1 else k)
+        n = nx if axis == 0 else (ny if axis == 1 else nz)
+        off = 0.0
+        if 0 < at < n - 1:
+            if axis == 0:
+                m, p = float(acc[k, j, i - 1]), float(acc[k, j, i + 1])
+            elif axis == 1:
+                m, p = float(acc[k, j - 1, i]), float(acc[k, j + 1, i])
+            else:
+                m, p = float(acc[k - 1, j, i]), float(acc[k + 1, j, i])
+            den = m - 2 * c + p
+            if den < 0:
+                off = min(max(0.5 * (m - p) / den, -0.5), 0.5)
+        out[axis] = origin[axis] + (at + 0.5) * voxel + off * voxel
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _argmax3(acc):
+    """(value, k, j, i) of the first largest count (C order, as np.argmax)."""
+    nz, ny, nx = acc.shape
+    best, bk, bj, bi = acc[0, 0, 0], 0, 0, 0
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                if acc[k, j, i] > best:
+                    best, bk, bj, bi = acc[k, j, i], k, j, i
+    return best, bk, bj, bi
+
+
+@nb.njit(cache=True, nogil=True)
+def _fine_peak(acc_c, origin, vc, pf, rf, voxel, w, candidates, separation, min_ratio):
+    """Steps 2-3 of coarse-to-fine after the coarse vote: up to `candidates` coarse peaks at least
+    `separation` coarse voxels apart and >= min_ratio of the best (strongest first), each at its
+    sub-voxel centre; the one most fine spheres (pf (N,3), rf (N,)) pass within half a coarse voxel
+    of; the fine vote in the (2w+1)^3 window of `voxel` around it, and that accumulator's sub-voxel
+    peak. Returns (peak votes, keypoint (3,)); peak 0: no vote landed."""
+    work = acc_c.copy()
+    nz, ny, nx = work.shape
+    best_support, best_c = -1, np.zeros(3)
+    top = 0
+    for _ in range(candidates):
+        val, k, j, i = _argmax3(work)
+        if val <= 0 or (top > 0 and val < min_ratio * top):
+            break
+        if top == 0:
+            top = val
+        c = _subvoxel(acc_c, k, j, i, origin, vc)
+        support = 0
+        for n in range(pf.shape[0]):
+            d0, d1, d2 = pf[n, 0] - c[0], pf[n, 1] - c[1], pf[n, 2] - c[2]
+            if abs(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - rf[n]) < 0.5 * vc:
+                support += 1
+        if support > best_support:
+            best_support, best_c = support, c
+        work[max(0, k - separation):k + separation + 1, max(0, j - separation):j + separation + 1,
+             max(0, i - separation):i + separation + 1] = 0
+    if best_support < 0:
+        return 0, best_c
+    o_w = best_c - (w + 0.5) * voxel
+    acc = np.zeros((2 * w + 1, 2 * w + 1, 2 * w + 1), np.int32)
+    _cast_votes_slices(pf, rf, o_w, voxel, acc, 0, 2 * w + 1)
+    val, k, j, i = _argmax3(acc)
+    return val, _subvoxel(acc, k, j, i, o_w, voxel)
+
+
 # ---------------------------------------------------------------- helpers
 
 def _n_blocks() -> int:
@@ -241,46 +315,6 @@ def _vote(points: np.ndarray, radii: np.ndarray, origin: np.ndarray, voxel: floa
     else:  # one block: the same votes without numba's threading layer (threads may vote at once)
         _cast_votes_slices(points, radii, origin, voxel, acc, 0, shape_zyx[0])
     return acc
-
-
-def _centre(origin: np.ndarray, voxel: float, kji) -> np.ndarray:
-    k, j, i = kji
-    return origin + (np.array([i, j, k], dtype=np.float64) + 0.5) * voxel
-
-
-def _subvoxel(acc: np.ndarray, kji, origin: np.ndarray, voxel: float) -> np.ndarray:
-    """Peak centre plus a 3-point parabola offset per axis (clamped to +-0.5 voxel)."""
-    offs = np.zeros(3)
-    for axis_xyz, axis_arr in ((0, 2), (1, 1), (2, 0)):
-        idx = list(kji)
-        if 0 < idx[axis_arr] < acc.shape[axis_arr] - 1:
-            c = float(acc[tuple(idx)])
-            idx[axis_arr] -= 1
-            m = float(acc[tuple(idx)])
-            idx[axis_arr] += 2
-            p = float(acc[tuple(idx)])
-            den = m - 2 * c + p
-            if den < 0:
-                offs[axis_xyz] = float(np.clip(0.5 * (m - p) / den, -0.5, 0.5))
-    return _centre(origin, voxel, kji) + offs * voxel
-
-
-def _peaks(acc: np.ndarray, n: int, separation: int, min_ratio: float) -> list[tuple[int, int, int]]:
-    """Up to n strongest voxels at least `separation` voxels apart, each >= min_ratio of the best."""
-    work = acc.copy()
-    out: list[tuple[int, int, int]] = []
-    best = None
-    for _ in range(n):
-        flat = int(np.argmax(work))
-        kji = np.unravel_index(flat, work.shape)
-        val = int(work[kji])
-        if val <= 0 or (best is not None and val < min_ratio * best):
-            break
-        best = val if best is None else best
-        out.append(tuple(int(x) for x in kji))
-        sl = tuple(slice(max(0, c - separation), c + separation + 1) for c in kji)
-        work[sl] = 0
-    return out
 
 
 def subsample(n: int, cap: int) -> np.ndarray | slice:
@@ -353,8 +387,8 @@ def _vote_checked(p: np.ndarray, radii: np.ndarray, voxel_size: float, *, method
     if method == "full":
         origin, shape = _grid(p, float(r.max()), v, max_bytes)
         acc = _vote(p, r, origin, v, shape)
-        kji = tuple(int(x) for x in np.unravel_index(int(np.argmax(acc)), acc.shape))
-        k0, peak, grid_shape = _subvoxel(acc, kji, origin, v), int(acc[kji]), shape
+        peak, k, j, i = _argmax3(acc)
+        k0, grid_shape = _subvoxel(acc, k, j, i, origin, v), shape
     elif method == "coarse_to_fine":
         vc = v * coarse_factor
         origin, shape = _grid(p, float(r.max()), vc, max_bytes)
@@ -365,22 +399,11 @@ def _vote_checked(p: np.ndarray, radii: np.ndarray, voxel_size: float, *, method
         w = int(math.ceil(window * coarse_factor))
         # the strongest coarse peak is not always the keypoint (mirror image of
         # a one-sided view): pick the candidate most spheres pass near
-        best = None
-        for kji_c in _peaks(acc_c, candidates, separation=2, min_ratio=0.5):
-            c = _subvoxel(acc_c, kji_c, origin, vc)
-            support = int(np.count_nonzero(np.abs(np.linalg.norm(pf - c, axis=1) - rf) < 0.5 * vc))
-            if best is None or support > best[0]:
-                best = (support, c)
-        if best is None:
-            raise VotingError("no votes landed in the accumulator")
-        o_w = best[1] - (w + 0.5) * v
-        acc = _vote(pf, rf, o_w, v, (2 * w + 1,) * 3)
-        kji = tuple(int(x) for x in np.unravel_index(int(np.argmax(acc)), acc.shape))
-        best = (int(acc[kji]), _subvoxel(acc, kji, o_w, v))
-        peak, k0 = best
+        peak, k0 = _fine_peak(acc_c, origin, vc, pf, rf, v, w, candidates, 2, 0.5)
         grid_shape = shape
     else:
         raise VotingError(f"unknown voting method {method!r}")
+    peak = int(peak)
     if peak <= 0:
         raise VotingError("no votes landed in the accumulator")
     if not refine:

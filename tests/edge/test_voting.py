@@ -142,3 +142,25 @@ def test_memory_cap_refuses_room_sized_input():
 def test_bad_input_is_refused(points, radii, msg):
     with pytest.raises(VotingError, match=msg):
         vote_keypoint(points, radii)
+
+
+def test_subvoxel_finds_a_parabola_peak_between_voxels():
+    """Counts sampled from a parabola peaking 0.3 voxel past the x centre, 0.2 before the y one:
+    the sub-voxel peak is there (exact for a parabola), and on the voxel centre along z (flat)."""
+    from edge.voting import _subvoxel
+
+    z, y, x = np.meshgrid(*[np.arange(3) - 1] * 3, indexing="ij")
+    acc = np.round(1e6 - 1e5 * ((x - 0.3) ** 2 + (y + 0.2) ** 2 + z ** 2)).astype(np.int32)
+    origin, v = np.array([0.1, 0.2, 0.3]), 0.005
+    c = _subvoxel(acc, 1, 1, 1, origin, v)
+    np.testing.assert_allclose(c, origin + (np.array([1.5, 1.5, 1.5]) + [0.3, -0.2, 0.0]) * v, atol=0.01 * v)
+
+
+def test_argmax3_is_numpys_first_largest():
+    from edge.voting import _argmax3
+
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        acc = rng.integers(0, 4, size=(4, 5, 6)).astype(np.int32)  # many ties
+        val, k, j, i = _argmax3(acc)
+        assert (k, j, i) == np.unravel_index(int(np.argmax(acc)), acc.shape) and val == acc.max()
