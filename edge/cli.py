@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "record": ("edge.record", "main", "live OAK-D frames -> BOP scene folder"),
     "devices": ("edge.devices", "main", "list the OAK cameras this host sees (USB and PoE)"),
     "calibrate": ("edge.calibrate", "main", "hand-eye calibration from ChArUco views -> extrinsic JSON"),
+    "colour": ("edge.measure_colour", "main", "the parts' colour as the cell's camera sees it, from recorded frames"),
     "config": ("edge.config", "main", "config check FILE: validate a run config (TOML), print the settings"),
     "service": ("edge.service", "main", "service install | uninstall: a systemd unit for `run --config`"),
 }

@@ -34,14 +34,14 @@ def chromaticity(rgb: np.ndarray) -> np.ndarray:
     return np.where(s > 0, x[..., :2] / np.where(s > 0, s, 1.0), 1.0 / 3.0)
 
 
-def colour_distance(surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray, rgb: np.ndarray,
-                    depth: np.ndarray, colour: tuple[int, int, int], distance: float, sensor: str = "none") -> float:
-    """The chromaticity distance (0..~0.9) between the part's colour and the median of the pixels
-    the pose shows (module docstring); NaN with fewer than MIN_PIXELS bright ones.
+def seen_chromaticity(surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray, rgb: np.ndarray,
+                      depth: np.ndarray, distance: float, sensor: str = "none") -> np.ndarray:
+    """The median chromaticity (2,) of the bright pixels the pose shows (module docstring); NaN (2,)
+    with fewer than MIN_PIXELS of them.
 
-    surface: the model (points, normals; edge.icp.model_surface), metres; R (3,3), t (3,) model-to-camera; K (3,3), rgb (H,W,3) uint8
-    and depth (H,W) metres (0: none) of one frame; colour: the part's sRGB 0-255; distance, sensor:
-    the inlier distance (metres) and sensor model of the agreement.
+    surface: the model (points, normals; edge.icp.model_surface), metres; R (3,3), t (3,) model-to-camera;
+    K (3,3), rgb (H,W,3) uint8 and depth (H,W) metres (0: none) of one frame; distance, sensor: the
+    inlier distance (metres) and sensor model of the agreement.
     """
     h, w = depth.shape
     if rgb.shape[:2] != (h, w):
@@ -52,5 +52,22 @@ def colour_distance(surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.n
     px = rgb[v, u].astype(np.float64)
     px = px[px.sum(1) >= DARK]
     if len(px) < MIN_PIXELS:
-        return float("nan")
-    return float(np.linalg.norm(np.median(chromaticity(px), axis=0) - chromaticity(np.asarray(colour))))
+        return np.full(2, np.nan)
+    return np.median(chromaticity(px), axis=0)
+
+
+def colour_distance(surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray, rgb: np.ndarray,
+                    depth: np.ndarray, colour: tuple[int, int, int], distance: float, sensor: str = "none") -> float:
+    """The chromaticity distance (0..~0.9) between the part's colour (sRGB 0-255) and the pixels the
+    pose shows (seen_chromaticity, same arguments); NaN with fewer than MIN_PIXELS bright ones."""
+    seen = seen_chromaticity(surface, R, t, K, rgb, depth, distance, sensor)
+    return float(np.linalg.norm(seen - chromaticity(np.asarray(colour))))
+
+
+def colour_of(c: np.ndarray) -> tuple[int, int, int]:
+    """An sRGB colour (0-255 integers, brightest channel 255) of chromaticity c (2,): (r, g, 1 - r - g)
+    scaled, for a manifest's colour. Its own chromaticity is within rounding (~0.003) of c."""
+    rgb = np.array([c[0], c[1], 1.0 - c[0] - c[1]], np.float64)
+    if not (np.all(np.isfinite(rgb)) and rgb.min() >= 0 and rgb.max() > 0):
+        raise ValueError(f"chromaticity must be finite with r, g, 1 - r - g >= 0, got {np.asarray(c).tolist()}")
+    return tuple(int(v) for v in np.round(255 * rgb / rgb.max()))
