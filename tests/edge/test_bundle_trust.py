@@ -12,8 +12,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from tests.support import synthetic as synth
-from edge.bundle import (MANIFEST, BundleError, file_sha256, forbid_external_data, load_bundle, uses_external_data,
-                         write_manifest)
+from edge.bundle import MANIFEST, BundleError, file_sha256, forbid_external_data, load_bundle, uses_external_data
 from edge.infer import BundleNetworks, preprocess, session_options
 
 SHIPPED = Path(__file__).resolve().parents[2] / "sim_inputs" / "duck" / "bundle"
@@ -28,13 +27,6 @@ def pristine(tmp_path_factory):
 @pytest.fixture
 def root(pristine, tmp_path):
     return Path(shutil.copytree(pristine, tmp_path / "box"))
-
-
-def _edit(root: Path, fn) -> Path:
-    m = json.loads((root / MANIFEST).read_text())
-    fn(m)
-    write_manifest(root, m)
-    return root
 
 
 def _refused(root: Path, *parts: str, check_onnx: bool = True) -> str:
@@ -83,7 +75,7 @@ def _install(root: Path, net: Path) -> Path:
     """Make net the bundle's network (kp0.onnx), with its sha256 in the manifest."""
     if net != root / "kp0.onnx":
         shutil.move(net, root / "kp0.onnx")
-    return _edit(root, lambda m: m["networks"][0].update(sha256=file_sha256(root / "kp0.onnx")))
+    return synth.edit_manifest(root, lambda m: m["networks"][0].update(sha256=file_sha256(root / "kp0.onnx")))
 
 
 # --- the shipped bundle and the test builders pass with margin --------------------------------
@@ -111,41 +103,41 @@ def test_sessions_run_the_hashed_bytes_not_the_file_on_disk(root):
 
 @pytest.mark.parametrize("obj_id", [70000, 0, -1])
 def test_obj_id_must_fit_the_u16_wire_field(root, obj_id):
-    _edit(root, lambda m: m["object"].update(obj_id=obj_id))
+    synth.edit_manifest(root, lambda m: m["object"].update(obj_id=obj_id))
     _refused(root, f"manifest.json object.obj_id must be an integer in 1..65535, got {obj_id}")
 
 
 def test_obj_id_bounds_are_accepted(root):
     for obj_id in (1, 65535):
-        _edit(root, lambda m: m["object"].update(obj_id=obj_id))
+        synth.edit_manifest(root, lambda m: m["object"].update(obj_id=obj_id))
         assert load_bundle(root, check_onnx=False).obj_id == obj_id
 
 
 @pytest.mark.parametrize("value", ["false", 0, None])
 def test_symmetric_must_be_a_json_boolean(root, value):
-    _edit(root, lambda m: m["object"].update(symmetric=value))
+    synth.edit_manifest(root, lambda m: m["object"].update(symmetric=value))
     _refused(root, "manifest.json object.symmetric must be a JSON boolean (true/false), got")
 
 
 @pytest.mark.parametrize("value", [[255, 0], [256, 0, 0], [1.5, 2, 3], [True, 0, 0], "orange"])
 def test_colour_must_be_three_srgb_integers(root, value):
-    _edit(root, lambda m: m["object"].update(colour=value))
+    synth.edit_manifest(root, lambda m: m["object"].update(colour=value))
     _refused(root, "manifest.json object.colour must be")
 
 
 def test_colour_is_optional_and_read(root):
     assert load_bundle(root, check_onnx=False).colour is None
-    _edit(root, lambda m: m["object"].update(colour=[230, 140, 80]))
+    synth.edit_manifest(root, lambda m: m["object"].update(colour=[230, 140, 80]))
     b = load_bundle(root, check_onnx=False)
     assert b.colour == (230, 140, 80) and "colour 230,140,80" in b.summary()
 
 
 def test_other_fields_refuse_booleans_and_strings(root):
-    _edit(root, lambda m: m["networks"][0].update(keypoints=[True, 1, 2]))
+    synth.edit_manifest(root, lambda m: m["networks"][0].update(keypoints=[True, 1, 2]))
     _refused(root, "manifest.json networks[0].keypoints must be indices")
-    _edit(root, lambda m: (m["networks"][0].update(keypoints=[0, 1, 2]), m.update(keypoints=[[0, 0, "1"]] * 3)))
+    synth.edit_manifest(root, lambda m: (m["networks"][0].update(keypoints=[0, 1, 2]), m.update(keypoints=[[0, 0, "1"]] * 3)))
     _refused(root, "manifest.json keypoints[0] must be a list of 3 numbers")
-    _edit(root, lambda m: (m.update(keypoints=synth.keypoints_of().tolist()), m["units"].update(radius=["dm"])))
+    synth.edit_manifest(root, lambda m: (m.update(keypoints=synth.keypoints_of().tolist()), m["units"].update(radius=["dm"])))
     _refused(root, "manifest.json units.radius must be a string")
 
 
@@ -160,18 +152,18 @@ def _coincident(m):
 
 @pytest.mark.parametrize("edit", [_collinear, _coincident])
 def test_degenerate_keypoint_triangle_is_refused(root, edit):
-    _edit(root, edit)
+    synth.edit_manifest(root, edit)
     _refused(root, "manifest.json keypoints are collinear or coincident: triangle area", "need >= 0.001")
 
 
 def test_keypoints_far_from_the_model_are_refused(root):
-    _edit(root, lambda m: m["keypoints"][1].__setitem__(0, 1.0))  # 1 m away from a 11 cm box
+    synth.edit_manifest(root, lambda m: m["keypoints"][1].__setitem__(0, 1.0))  # 1 m away from a 11 cm box
     _refused(root, "manifest.json keypoints[1] is", "diameters from the model points' centre (at most 3)")
 
 
 @pytest.mark.parametrize("thr", [1e-300, 0.0, 0.995, float("nan")])
 def test_seg_threshold_must_be_sensible(root, thr):
-    _edit(root, lambda m: m.update(seg_threshold=thr))
+    synth.edit_manifest(root, lambda m: m.update(seg_threshold=thr))
     _refused(root, "manifest.json seg_threshold must be in [0.01, 0.99], got")
 
 
@@ -183,12 +175,12 @@ def test_seg_threshold_must_be_sensible(root, thr):
     ("mean", [0.4, 0.4], "manifest.json input.mean must be a list of 3 numbers"),
 ])
 def test_normalisation_must_be_finite(root, key, value, why):
-    _edit(root, lambda m: m["input"].update({key: value}))
+    synth.edit_manifest(root, lambda m: m["input"].update({key: value}))
     _refused(root, why)
 
 
 def test_input_size_is_bounded(root):
-    _edit(root, lambda m: m["input"].update(width=1 << 20))
+    synth.edit_manifest(root, lambda m: m["input"].update(width=1 << 20))
     _refused(root, "manifest.json input sizes must be in 1..4096")
 
 
@@ -197,18 +189,18 @@ def test_input_channels_default_to_rgb_and_unknown_ones_are_refused(root):
     assert load_bundle(SHIPPED, check_onnx=False).input.channels == m["input"].get("channels", "rgb")
     assert "channels" not in json.loads((root / MANIFEST).read_text())["input"]  # absent: rgb
     assert load_bundle(root).input.num_channels == 3
-    _edit(root, lambda m: m["input"].update(channels="rgbd"))
+    synth.edit_manifest(root, lambda m: m["input"].update(channels="rgbd"))
     _refused(root, "manifest.json input.channels must be one of rgb, rgbn, rgbns, got 'rgbd'", check_onnx=False)
-    _edit(root, lambda m: m["input"].update(channels=6))
+    synth.edit_manifest(root, lambda m: m["input"].update(channels=6))
     _refused(root, "manifest.json input.channels must be a string, got 6", check_onnx=False)
 
 
 def test_input_channels_must_match_the_networks_input(root, tmp_path):
-    _edit(root, lambda m: m["input"].update(channels="rgbn"))  # a 3-channel network
+    synth.edit_manifest(root, lambda m: m["input"].update(channels="rgbn"))  # a 3-channel network
     _refused(root, "kp0.onnx: input shape [1, 3, 128, 160] != [1, 6, 128, 160] (manifest.json input.channels 'rgbn'")
     n = synth.make_normals_bundle(tmp_path / "n")
     assert load_bundle(n).input.num_channels == 6
-    _edit(n, lambda m: m["input"].pop("channels"))  # a 6-channel network read as rgb
+    synth.edit_manifest(n, lambda m: m["input"].pop("channels"))  # a 6-channel network read as rgb
     _refused(n, "kp0.onnx: input shape [1, 6, 128, 160] != [1, 3, 128, 160] (manifest.json input.channels 'rgb'")
 
 
@@ -236,7 +228,7 @@ def test_manifest_symlinked_from_outside_is_refused(root, tmp_path):
 
 @pytest.mark.parametrize("name", ["../box/kp0.onnx", "/etc/hostname", ""])
 def test_file_names_must_be_relative_and_inside(root, name):
-    _edit(root, lambda m: m["networks"][0].update(file=name))
+    synth.edit_manifest(root, lambda m: m["networks"][0].update(file=name))
     _refused(root, f"manifest.json networks[0].file {name!r} must be a relative name inside the bundle")
 
 
@@ -254,7 +246,7 @@ def test_folder_in_place_of_a_file_is_refused(root):
 
 
 def test_huge_manifest_is_refused(root):
-    _edit(root, lambda m: m["training"].update(note="x" * (1 << 20)))
+    synth.edit_manifest(root, lambda m: m["training"].update(note="x" * (1 << 20)))
     _refused(root, ": manifest.json:", "bytes, over the 1048576-byte cap")
 
 
@@ -356,7 +348,7 @@ def test_seg_that_is_not_a_probability_is_refused(root, tmp_path):
 def test_verify_command_reports_the_refusal(root, capsys):
     from export import verify
 
-    _edit(root, lambda m: m["object"].update(obj_id=70000))
+    synth.edit_manifest(root, lambda m: m["object"].update(obj_id=70000))
     assert verify.main([str(root)]) == 1
     out = capsys.readouterr().out
     assert out == (f"INVALID: bundle {root}: manifest.json object.obj_id must be an integer in 1..65535, "
@@ -367,7 +359,7 @@ def test_verify_command_reports_the_refusal(root, capsys):
                                           ({"min_confidence": "high"}, "confidence.min_confidence"),
                                           (0.9, "confidence must be an object")])
 def test_the_ok_threshold_must_be_sensible(root, section, why):
-    _refused(_edit(root, lambda m: m.__setitem__("confidence", section)), why, check_onnx=False)
+    _refused(synth.edit_manifest(root, lambda m: m.__setitem__("confidence", section)), why, check_onnx=False)
 
 
 def test_the_bundle_threshold_applies_unless_the_config_sets_one(root):
@@ -375,14 +367,14 @@ def test_the_bundle_threshold_applies_unless_the_config_sets_one(root):
 
     assert load_bundle(root, check_onnx=False).min_confidence is None
     assert ok_threshold(load_bundle(root, check_onnx=False), EstimatorConfig()) == DEFAULT_MIN_CONFIDENCE
-    b = load_bundle(_edit(root, lambda m: m.__setitem__("confidence", {"min_confidence": 0.93})), check_onnx=False)
+    b = load_bundle(synth.edit_manifest(root, lambda m: m.__setitem__("confidence", {"min_confidence": 0.93})), check_onnx=False)
     assert b.min_confidence == 0.93 and "ok threshold 0.930" in b.summary()
     assert ok_threshold(b, EstimatorConfig()) == 0.93
     assert ok_threshold(b, EstimatorConfig(min_confidence=0.5)) == 0.5
     # a target precision not reached on the held-out frames: no confidence makes a pose ok
-    b = load_bundle(_edit(root, lambda m: m.__setitem__("confidence", {"min_confidence": 1.0, "reached": False})),
+    b = load_bundle(synth.edit_manifest(root, lambda m: m.__setitem__("confidence", {"min_confidence": 1.0, "reached": False})),
                     check_onnx=False)
     assert b.min_confidence == float("inf") and "ok threshold not reached" in b.summary()
     assert ok_threshold(b, EstimatorConfig()) == float("inf") and ok_threshold(b, EstimatorConfig(min_confidence=0.9)) == 0.9
-    _refused(_edit(root, lambda m: m.__setitem__("confidence", {"min_confidence": 1.0, "reached": 0})),
+    _refused(synth.edit_manifest(root, lambda m: m.__setitem__("confidence", {"min_confidence": 1.0, "reached": 0})),
              "confidence.reached", check_onnx=False)

@@ -9,6 +9,7 @@ from edge import colour, measure_colour
 from edge.bundle import load_bundle
 from edge.estimator import OK, Estimator, EstimatorConfig
 from edge.replay import DEMO_BUNDLE, DEMO_SCENES, scene_items
+from tests.support import synthetic as synth
 
 SCENE = DEMO_SCENES / "000001"
 FRAMES = 6
@@ -70,8 +71,7 @@ def test_the_measured_colour_keeps_the_ok_poses_ok_and_a_wrong_one_does_not(tmp_
     assert _statuses(out) == before  # the colour check on, with the measured colour: the same ok poses
 
     # the same bundle told a wrong colour (a blue part): the check turns those poses down
-    manifest = json.loads((out / "manifest.json").read_text())
-    (out / "manifest.json").write_text(json.dumps(measure_colour.with_colours(manifest, {1: (30, 60, 220)})))
+    synth.edit_manifest(out, lambda m: m["object"].update(colour=[30, 60, 220]))
     wrong = _statuses(out)
     assert all(s != OK for s, _ in wrong)
     assert any("colour" in reason for s, reason in wrong if s != OK)

@@ -132,14 +132,7 @@ def test_a_pose_is_not_ok_when_another_blob_fits_the_object_as_well(tmp_path):
 
 
 def _with_colour(root, rgb):
-    import json
-
-    from edge.bundle import MANIFEST, write_manifest
-
-    m = json.loads((root / MANIFEST).read_text())
-    m["object"]["colour"] = list(rgb)
-    write_manifest(root, m)
-    return load_bundle(root)
+    return load_bundle(synth.edit_manifest(root, lambda m: m["object"].update(colour=list(rgb))))
 
 
 def test_a_pose_whose_pixels_lack_the_parts_known_colour_is_not_ok(tmp_path):

@@ -10,12 +10,13 @@ the estimator, it must give back the known pose: real accuracy, no mocks.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import file_sha256, write_manifest
+from edge.bundle import MANIFEST, file_sha256, write_manifest
 
 FRAME_W, FRAME_H = 640, 480
 K_DEFAULT = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
@@ -187,6 +188,14 @@ def make_multi_bundle(out: Path, objects: list[tuple[Box, str, dict | None]], bo
                       "outputs": {"seg": "seg", "radius": "radius"}}]
     write_manifest(out, m)
     return out
+
+
+def edit_manifest(root: Path, fn) -> Path:
+    """Bundle folder root with fn(manifest dict) applied to its manifest.json in place; returns root."""
+    m = json.loads((Path(root) / MANIFEST).read_text())
+    fn(m)
+    write_manifest(root, m)
+    return Path(root)
 
 
 def tiny_manifest(name: str, obj_id: int, diameter: float, keypoints: np.ndarray, networks: list[dict],
