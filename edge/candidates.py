@@ -145,9 +145,13 @@ def split_wide(points: np.ndarray, labels: np.ndarray, max_extent: float, max_pa
 
 
 def _narrow(points: np.ndarray, max_extent: float) -> bool:
-    """extent(points) <= max_extent, without the pairwise distances when the bounding box's diagonal,
-    which bounds every one of them, is short enough."""
-    return float(np.linalg.norm(np.ptp(points, axis=0))) <= max_extent or extent(points) <= max_extent
+    """extent(points) <= max_extent, without the pairwise distances when a bound on every one of them
+    is short enough: the bounding box's diagonal, or twice the largest distance from the centroid."""
+    if float(np.linalg.norm(np.ptp(points, axis=0))) <= max_extent:
+        return True
+    if 2.0 * float(np.sqrt(np.max(np.sum((points - points.mean(0)) ** 2, axis=1)))) <= max_extent:
+        return True
+    return extent(points) <= max_extent
 
 
 def coverage(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: np.ndarray, K: np.ndarray,
@@ -252,8 +256,7 @@ def agreement_many(points: np.ndarray, surface: ModelSurface, R: np.ndarray, t: 
     thr = sensors.inlier_thresholds(sensor, pts[:, 2], distance)
     if coarse:
         return grid_inliers(pts, thr, surface, R, t)
-    xm = np.einsum("hni,hij->hnj", pts[None] - t[:, None, :], R)  # (H,N,3)
-    return np.mean(cells.within(surface.points, xm.reshape(-1, 3), np.tile(thr, len(R))).reshape(len(R), -1), axis=1)
+    return cells.fraction_within_posed(surface.points, pts, thr, R, t)
 
 
 def support(agreement: float, covered: float) -> float:

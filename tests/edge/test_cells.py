@@ -45,3 +45,20 @@ def test_empty_inputs_and_bad_radii():
         cells.within(np.zeros((1, 3)), np.zeros((1, 3)), -1.0)
     with pytest.raises(ValueError, match="radii"):
         cells.within(np.zeros((1, 3)), np.zeros((1, 3)), np.inf)
+
+
+def test_fraction_within_posed_is_the_trees_answer_in_each_pose():
+    from edge.register import rotations
+
+    rng = np.random.default_rng(3)
+    model = rng.normal(size=(800, 3)) * 0.04
+    R = rotations(6)
+    t = rng.normal(size=(6, 3)) * 0.01 + [0.0, 0.0, 0.7]
+    # camera-frame points: the model seen in pose 0, half of them jittered off it
+    q = model[:400] @ R[0].T + t[0] + rng.normal(size=(400, 3)) * np.r_[np.zeros(200), np.full(200, 0.01)][:, None]
+    r = rng.uniform(0.002, 0.01, size=len(q))
+    got = cells.fraction_within_posed(model, q, r, R, t)
+    want = [np.mean(_tree(model, (q - t[h]) @ R[h], r)) for h in range(len(R))]
+    np.testing.assert_array_equal(got, want)
+    assert got[0] > 0.5 > got[1:].max()  # the pose the points came from, and the others
+    assert cells.fraction_within_posed(model[:0], q, r, R, t).tolist() == [0.0] * 6
