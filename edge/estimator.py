@@ -209,7 +209,7 @@ class _Hypothesis:
     window: zoom.Window | None = None
     confidence: float = 0.0
     reason: str = ""  # set when the pass found too few points (no pose)
-    grid_K: np.ndarray | None = None  # the pass's grid (intrinsics, depth), for the coverage
+    grid_K: np.ndarray | None = None  # the grid its figures are read on (intrinsics, depth): _hypothesis's judge
     grid_depth: np.ndarray | None = None
     grid_rgb: np.ndarray | None = None  # (h,w,3) uint8 of that grid, for the colour
     region: np.ndarray | None = None  # the blob posed (grid bool mask); None: every segmented pixel
@@ -433,8 +433,8 @@ class Estimator:
         # output grid: nearest depth sample per output pixel and K of that grid
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)
         coloured = b.colour is not None and cfg.ok_max_colour < 1  # the pass grids' colour is read (_colour)
-        first = (outputs, depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), None,
-                 rgb[rows][:, cols] if coloured else None)
+        grid = (depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), rgb[rows][:, cols] if coloured else None)
+        first = (outputs, grid[0], grid[1], None, grid)  # its poses are judged on its own grid
         blobs = self._blobs(obj, *first, tm)
         h_first = None
         first_found: list[_Hypothesis] = []  # the first pass's poses (all pixels, and each blob alone)
@@ -457,8 +457,10 @@ class Estimator:
             zoomed = obj.networks.run(zoomed_input, grid=(window.h, window.w))
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
+            whole = zoom.whole_frame(window, depth_m.shape)
+            wr, wc, _ = whole.frame_pixels(depth_m.shape)
             second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window,
-                      np.where(inside[..., None], rgb[rows][:, cols], np.uint8(0)) if coloured else None)
+                      (depth_m[wr][:, wc], whole.intrinsics(K), rgb[wr][:, wc] if coloured else None))
             h_zoom, zoom_found = self._pass(obj, *second, self._blobs(obj, *second, tm), tm)
             hyps = [h_zoom]
             # both passes give a pose; the scene decides (zoom wins ties)
@@ -685,7 +687,7 @@ class Estimator:
             out.append(r)
         return out
 
-    def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, rgb_small, tm: dict) -> list[np.ndarray]:
+    def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, judge, tm: dict) -> list[np.ndarray]:
         """The candidate blobs of one pass's masks (edge.candidates), largest first; [] when switched off."""
         cfg = self.config
         if cfg.candidates <= 1:
@@ -700,17 +702,17 @@ class Estimator:
         tm["vote"] += time.perf_counter() - t0
         return found
 
-    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, rgb_small, blobs: list,
+    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, judge, blobs: list,
               tm: dict) -> tuple["_Hypothesis", list["_Hypothesis"]]:
         """One pass's pose, and every pose it found (the kept one among them). With 2 or more
         blobs, every segmented pixel together and each of the largest config.candidates blobs alone
         are posed, and the pose of largest rank is kept (ties: all pixels together); otherwise all
         pixels together, as without candidates (and no blob poses)."""
-        whole = self._hypothesis(obj, outputs, depth_small, Ks, window, rgb_small, tm)
+        whole = self._hypothesis(obj, outputs, depth_small, Ks, window, judge, tm)
         whole.n_candidates = len(blobs)
         if len(blobs) < 2 or whole.reason:
             return whole, [] if whole.reason else [whole]
-        hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, rgb_small, tm, region=m, candidate=i)
+        hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, judge, tm, region=m, candidate=i)
                           for i, m in enumerate(blobs[:self.config.candidates])]
         found = [h for h in hyps if h.reason == ""]
         for h in found:
@@ -741,11 +743,13 @@ class Estimator:
         self._cover(obj, h)
         return h.rank - (1.0 if self._colour(obj, h) > self.config.ok_max_colour else 0.0)
 
-    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, rgb_small, tm: dict,
+    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, judge, tm: dict,
                     region: np.ndarray | None = None, candidate: int = -1) -> "_Hypothesis":
         """One pass's pose: mask -> back-project -> vote -> Horn -> radial fit, and its confidence.
 
         region: (h,w) bool, pose only the segmented pixels in it (a blob); candidate: its index.
+        judge: (depth, K, rgb or None) of the grid the pose's figures are read on (_Hypothesis.grid_*):
+        the pass's own, or for a zoom pass the whole frame at its scale (edge.zoom.whole_frame).
         Adds its time to tm's vote, horn and fit; reason is set (and no pose) when too few points.
         """
         b, cfg = obj.bundle, self.config
@@ -788,7 +792,7 @@ class Estimator:
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
         return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, window,
                            surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance, cfg.sensor),
-                           grid_K=Ks, grid_depth=depth_small, grid_rgb=rgb_small, region=region, candidate=candidate)
+                           grid_depth=judge[0], grid_K=judge[1], grid_rgb=judge[2], region=region, candidate=candidate)
 
     def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the

@@ -64,6 +64,18 @@ class Window:
         return geometry.affine_intrinsics(K, self.sx, self.sy, self.bx, self.by)
 
 
+def whole_frame(window: Window, frame_shape: tuple[int, int]) -> Window:
+    """The whole frame at window's scale (pixel centres as the first pass's): the grid a zoom pass's
+    poses are judged on (coverage, visible share, colour, outline). A pose of the window's blob that
+    reaches out of the window is judged on what the frame shows there, not on the few of its points
+    that fall inside it (a registered sliver's pose 56 mm behind the sugar box showed 52 of its 898
+    camera-facing points in the window, and passed as half in view)."""
+    H, W = frame_shape
+    sx, sy = window.sx, window.sy
+    return Window(sx, sy, sx / 2 - 0.5, sy / 2 - 0.5, max(1, int(round(H * sy))), max(1, int(round(W * sx))),
+                  window.zoom)
+
+
 def object_side(mask: np.ndarray) -> int:
     """Longest side (px) of the bounding box of a boolean mask (0 when empty)."""
     ys, xs = np.nonzero(mask)

@@ -313,3 +313,42 @@ def test_preprocess_window_adds_the_windows_scale_for_rgbns():
     # the zoom magnifies: a grid pixel spans fewer millimetres than on the first pass's grid
     first = depth_scale(depth[::2, ::2], K / np.array([[2], [2], [1]]))[0, 0, 0]
     assert x[0, 6, 120, 160] < first - 0.5
+
+
+def test_the_whole_frame_at_a_windows_scale():
+    from edge.zoom import whole_frame
+
+    w = zoom_window(_mask(100, 100, 26), (480, 640), SPEC, ZOOM)  # sx = 1: the frame's own pixels
+    f = whole_frame(w, (480, 640))
+    assert (f.h, f.w, f.sx, f.sy, f.zoom) == (480, 640, w.sx, w.sy, w.zoom)
+    rows, cols, inside = f.frame_pixels((480, 640))
+    assert inside.all() and np.array_equal(rows, np.arange(480)) and np.array_equal(cols, np.arange(640))
+    np.testing.assert_allclose(f.intrinsics(K), K)
+    half = Window(0.5, 0.5, 0.0, 0.0, 10, 10, 1.0)  # the first pass's convention at half scale
+    np.testing.assert_allclose(whole_frame(half, (480, 640)).intrinsics(K), scale_intrinsics(K, (240, 320), (480, 640)))
+
+
+def test_a_pose_reaching_out_of_the_window_is_judged_on_the_whole_frame():
+    """The blob's points lie in the window only; the pose's surface goes on beyond it. On the
+    window's grid the pose looks fully explained; on the whole frame (what the zoom pass's poses
+    are judged on) the part out of the window is seen and unexplained."""
+    from edge import candidates, icp
+    from edge.zoom import whole_frame
+
+    box = synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT)
+    rgb, depth_mm, masks = synth.render([box])
+    depth = depth_mm.astype(np.float32) / 1000
+    surface = icp.model_surface(synth.box_points(synth.EXTENT))
+    ys, xs = np.nonzero(masks[0])
+    x_mid = int(np.median(xs))
+    w = Window(1.0, 1.0, -(x_mid - 128.0), -(int(ys.mean()) - 64.0), 128, 128, 2.0)  # its right edge halves the box
+    rows, cols, inside = w.frame_pixels(depth.shape)
+    d_win = np.where(inside, depth[rows][:, cols], 0)
+    seg = masks[0][rows][:, cols] & inside
+    points, _ = backproject(d_win, w.intrinsics(K), seg)
+    c_win, v_win = candidates.coverage(points, surface, box.R, box.t, w.intrinsics(K), d_win, 0.01)
+    f = whole_frame(w, depth.shape)
+    fr, fc, _ = f.frame_pixels(depth.shape)
+    c_all, v_all = candidates.coverage(points, surface, box.R, box.t, f.intrinsics(K), depth[fr][:, fc], 0.01)
+    assert c_win > 0.95 and v_win > 0.95  # inside the window: all explained and in view
+    assert v_all > 0.95 and c_all < 0.75  # the whole frame: in view, but half of it not explained by the blob
