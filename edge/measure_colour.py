@@ -97,6 +97,7 @@ class ObjectColour:
     known: tuple[int, int, int] | None
     known_distance: float | None
     rgb: tuple[int, int, int] | None
+    farthest: tuple[int, int, float] | None = None  # (scene_id, im_id, |c - median|) of the pose farthest off
     no_threshold: bool = False  # the bundle reached no ok threshold on its held-out frames (none given either)
 
     def as_dict(self) -> dict:
@@ -105,7 +106,9 @@ class ObjectColour:
                 "spread_median": round(self.spread[0], 4), "spread_p95": round(self.spread[1], 4),
                 "bundle_colour": list(self.known) if self.known else None,
                 "bundle_colour_distance": None if self.known_distance is None else round(self.known_distance, 4),
-                "measured_colour": list(self.rgb) if self.rgb else None}
+                "measured_colour": list(self.rgb) if self.rgb else None,
+                "farthest": None if self.farthest is None else
+                {"scene_id": self.farthest[0], "im_id": self.farthest[1], "distance": round(self.farthest[2], 4)}}
 
 
 def summarise(name: str, obj_id: int, reading: Reading, known: tuple[int, int, int] | None) -> ObjectColour:
@@ -116,8 +119,9 @@ def summarise(name: str, obj_id: int, reading: Reading, known: tuple[int, int, i
     m = np.median(c, axis=0)
     d = np.linalg.norm(c - m, axis=1)
     far = None if known is None else float(np.linalg.norm(colour.chromaticity(np.asarray(known)) - m))
+    i = int(np.argmax(d))
     return ObjectColour(name, obj_id, len(c), m, (float(np.median(d)), float(np.percentile(d, 95))), known, far,
-                        colour.colour_of(m))
+                        colour.colour_of(m), (*reading.frames[i], float(d[i])))
 
 
 def with_colours(manifest: dict, colours: dict[int, tuple[int, int, int]]) -> dict:
@@ -230,5 +234,5 @@ def _report(found: list[ObjectColour], frames: int, as_json: bool, min_poses: in
                  f"bundle colour {','.join(map(str, f.known))} is {f.known_distance:.3f} from it")
         few = "" if f.n >= min_poses else f"; fewer than {min_poses} poses: not written"
         print(f"  {f.name} (obj_id {f.obj_id}): {f.n} ok poses, chromaticity {f.median[0]:.3f} {f.median[1]:.3f} "
-              f"(sRGB {','.join(map(str, f.rgb))}), spread median {f.spread[0]:.3f} / p95 {f.spread[1]:.3f}; "
-              f"{known}{few}")
+              f"(sRGB {','.join(map(str, f.rgb))}), spread median {f.spread[0]:.3f} / p95 {f.spread[1]:.3f} "
+              f"(farthest {f.farthest[2]:.3f}: scene {f.farthest[0]} frame {f.farthest[1]}); {known}{few}")

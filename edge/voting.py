@@ -257,7 +257,6 @@ def _fine_peak(acc_c, origin, vc, pf, rf, voxel, w, candidates, separation, min_
     of; the fine vote in the (2w+1)^3 window of `voxel` around it, and that accumulator's sub-voxel
     peak. Returns (peak votes, keypoint (3,)); peak 0: no vote landed."""
     work = acc_c.copy()
-    nz, ny, nx = work.shape
     best_support, best_c = -1, np.zeros(3)
     top = 0
     for _ in range(candidates):

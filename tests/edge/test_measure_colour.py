@@ -46,11 +46,13 @@ def test_with_colours_sets_the_named_objects_only():
 
 
 def test_summarise_gives_the_median_and_the_spread_about_it():
-    r = measure_colour.Reading(chroma=[np.array([0.5, 0.3]), np.array([0.52, 0.3]), np.array([0.5, 0.28])])
+    r = measure_colour.Reading(chroma=[np.array([0.5, 0.3]), np.array([0.52, 0.3]), np.array([0.5, 0.28])],
+                               frames=[(1, 0), (1, 1), (2, 5)])
     s = measure_colour.summarise("duck", 1, r, (255, 0, 0))
     np.testing.assert_allclose(s.median, [0.5, 0.3])
     assert s.n == 3 and s.spread[0] == pytest.approx(0.02) and s.spread[1] <= 0.02 + 1e-12
     assert s.known_distance == pytest.approx(np.hypot(0.5, 0.3))  # red is (1, 0)
+    assert s.farthest[:2] == (1, 1) and s.farthest[2] == pytest.approx(0.02)  # the first of the two 0.02 off
     assert measure_colour.summarise("duck", 1, measure_colour.Reading(), None).rgb is None
 
 
