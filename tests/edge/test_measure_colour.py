@@ -105,3 +105,12 @@ def test_nothing_measured_without_enough_ok_poses(tmp_path, capsys):
                                 "--min-poses", "10", "--out", str(out)]) == 3
     assert "nothing measured" in capsys.readouterr().err
     assert not any(Path(out).iterdir())
+
+
+def test_the_command_is_rcvpose_edge_colour():
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "edge.cli", "colour", "-h"], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[2], timeout=120)
+    assert p.returncode == 0 and "--out" in p.stdout and "--min-poses" in p.stdout
