@@ -23,7 +23,7 @@ A bundle that reached no ok threshold on its held-out frames has no ok pose to m
 
 Exit codes: 0 measured (the report names any object with too few ok poses); 2 refused (options,
 bundle, scene, --out); 3 no frame estimated, or no object with --min-poses ok poses (nothing
-measured); 6 --out could not be written; 130 interrupted.
+measured); 6 --out could not be written; 130 (Ctrl-C) or 143 (SIGTERM) interrupted, nothing written.
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ from edge import colour
 from edge.app import StartupError, add_estimator_options, estimator_config
 from edge.bundle import MANIFEST, BundleError, load_objects, write_manifest
 from edge.estimator import OK, Estimator
-from edge.exitcodes import ExitCode
+from edge.exitcodes import ExitCode, interrupted_code
 from edge.files import read_json
 from edge.loop import FrameRecord, Sink, run_frames
 from edge.outputs import OutputError, check_output_dir
@@ -199,7 +199,7 @@ def main(argv: list[str]) -> int:
     outcome = run_frames(Prefetch(scene_items(scenes, a.max_side)), estimator, [sink], stop, limit=a.limit)
     if outcome.interrupted or stopped(stop):
         print(f"{prog}: interrupted after {sink.frames} frames; nothing written", file=sys.stderr)
-        return int(ExitCode.INTERRUPTED)
+        return interrupted_code(getattr(stop, "signal_name", None))
     found = [replace(summarise(o.bundle.name, o.bundle.obj_id, sink.readings[o.bundle.obj_id], o.bundle.colour),
                      no_threshold=math.isinf(o.min_confidence)) for o in estimator.objects]
     _report(found, sink.frames, a.json, a.min_poses)

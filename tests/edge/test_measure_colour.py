@@ -114,3 +114,18 @@ def test_the_command_is_rcvpose_edge_colour():
     p = subprocess.run([sys.executable, "-m", "edge.cli", "colour", "-h"], capture_output=True, text=True,
                        cwd=Path(__file__).resolve().parents[2], timeout=120)
     assert p.returncode == 0 and "--out" in p.stdout and "--min-poses" in p.stdout
+
+
+def test_a_stop_ends_it_with_nothing_written(tmp_path, monkeypatch, capsys):
+    from edge import stop as stop_module
+
+    class Stopped(stop_module.StopFlag):
+        def install(self):
+            self.set("SIGTERM")  # as if SIGTERM came before the first frame
+            return self
+
+    monkeypatch.setattr(measure_colour, "StopFlag", Stopped)
+    out = tmp_path / "b"
+    assert measure_colour.main([str(SCENE), "--bundle", str(DEMO_BUNDLE), "--out", str(out)]) == 143
+    assert "interrupted" in capsys.readouterr().err
+    assert not any(out.iterdir())
