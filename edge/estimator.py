@@ -196,6 +196,28 @@ class EstimatorConfig:
     providers: list[str] | None = None
 
 
+@dataclass(frozen=True)
+class _Grid:
+    """The grid a pose's figures (coverage, visible share, colour, outline, registration support)
+    are read on: depth (h,w) metres, its intrinsics K (3,3), and its colour (h,w,3) uint8, or None
+    when the colour is not read (Estimator._colour)."""
+    depth: np.ndarray
+    K: np.ndarray
+    rgb: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class _Pass:
+    """One network pass over a grid: its outputs (edge.infer), the nearest depth (h,w) and the K of
+    that grid, its zoom window (None: the first pass, on the whole frame) and the grid its poses are
+    judged on: its own, or for a zoom pass the whole frame at the window's scale (edge.zoom.whole_frame)."""
+    outputs: list
+    depth: np.ndarray
+    K: np.ndarray
+    window: zoom.Window | None
+    judge: _Grid
+
+
 @dataclass
 class _Hypothesis:
     """A pose from one pass (first or zoomed) with what ICP and the result need."""
@@ -209,9 +231,7 @@ class _Hypothesis:
     window: zoom.Window | None = None
     confidence: float = 0.0
     reason: str = ""  # set when the pass found too few points (no pose)
-    grid_K: np.ndarray | None = None  # the grid its figures are read on (intrinsics, depth): _hypothesis's judge
-    grid_depth: np.ndarray | None = None
-    grid_rgb: np.ndarray | None = None  # (h,w,3) uint8 of that grid, for the colour
+    grid: _Grid | None = None  # the grid its figures are read on (its pass's judge)
     region: np.ndarray | None = None  # the blob posed (grid bool mask); None: every segmented pixel
     candidate: int = -1
     n_candidates: int = 0
@@ -433,9 +453,10 @@ class Estimator:
         # output grid: nearest depth sample per output pixel and K of that grid
         rows, cols = output_to_frame_pixels(hw, depth_m.shape)
         coloured = b.colour is not None and cfg.ok_max_colour < 1  # the pass grids' colour is read (_colour)
-        grid = (depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape), rgb[rows][:, cols] if coloured else None)
-        first = (outputs, grid[0], grid[1], None, grid)  # its poses are judged on its own grid
-        blobs = self._blobs(obj, *first, tm)
+        grid = _Grid(depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape),
+                     rgb[rows][:, cols] if coloured else None)
+        first = _Pass(outputs, grid.depth, grid.K, None, grid)  # its poses are judged on its own grid
+        blobs = self._blobs(obj, first, tm)
         h_first = None
         first_found: list[_Hypothesis] = []  # the first pass's poses (all pixels, and each blob alone)
         zoom_found: list[_Hypothesis] = []
@@ -444,7 +465,7 @@ class Estimator:
         if cfg.zoom != "off" and b.zoom is not None:
             seg = outputs[0].seg > b.seg_threshold
             if len(blobs) > 1 or cfg.zoom == "auto":  # the scene picks a blob first, and the zoom looks closer at it
-                h_first, first_found = self._pass(obj, *first, blobs, tm)
+                h_first, first_found = self._pass(obj, first, blobs, tm)
                 if h_first.region is not None:
                     seg = h_first.region
             if cfg.zoom == "always" or not self._trusted(obj, h_first, tm, done):
@@ -459,22 +480,22 @@ class Estimator:
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             whole = zoom.whole_frame(window, depth_m.shape)
             if whole.sx == whole.sy == 1:  # the frame's own pixels: no copy of it
-                judge = (depth_m, K, rgb if coloured else None)
+                judge = _Grid(depth_m, K, rgb if coloured else None)
             else:
                 wr, wc, _ = whole.frame_pixels(depth_m.shape)
-                judge = (depth_m[wr][:, wc], whole.intrinsics(K), rgb[wr][:, wc] if coloured else None)
-            second = (zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K), window,
-                      judge)
-            h_zoom, zoom_found = self._pass(obj, *second, self._blobs(obj, *second, tm), tm)
+                judge = _Grid(depth_m[wr][:, wc], whole.intrinsics(K), rgb[wr][:, wc] if coloured else None)
+            second = _Pass(zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K),
+                           window, judge)
+            h_zoom, zoom_found = self._pass(obj, second, self._blobs(obj, second, tm), tm)
             hyps = [h_zoom]
             # both passes give a pose; the scene decides (zoom wins ties)
             if cfg.zoom_keep_best:
                 if h_first is None:
-                    h_first, first_found = self._pass(obj, *first, blobs, tm)
+                    h_first, first_found = self._pass(obj, first, blobs, tm)
                 hyps.append(h_first)
         else:
             if h_first is None:
-                h_first, first_found = self._pass(obj, *first, blobs, tm)
+                h_first, first_found = self._pass(obj, first, blobs, tm)
             hyps = [h_first]
 
         found = [h for h in hyps if h.reason == ""]
@@ -511,7 +532,7 @@ class Estimator:
             res.timings["icp"] = res.timings.get("icp", 0.0) + time.perf_counter() - t4
         res.R, res.t = R, t
         if res.icp_applied:
-            res.coverage, res.visible = candidates.coverage(h.points, obj.surface, R, t, h.grid_K, h.grid_depth,
+            res.coverage, res.visible = candidates.coverage(h.points, obj.surface, R, t, h.grid.K, h.grid.depth,
                                                             cfg.inlier_distance, cfg.sensor)
         else:
             self._cover(obj, h)
@@ -521,8 +542,8 @@ class Estimator:
         shade = float("nan") if res.colour is None else res.colour
         res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, colour=shade)
         if not res.reason and obj.stands_off and cfg.ok_max_flush < 1:  # the last figure, for an ok pose only
-            res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid_K,
-                                      h.grid_depth, cfg.inlier_distance, cfg.sensor)
+            res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid.K,
+                                      h.grid.depth, cfg.inlier_distance, cfg.sensor)
             res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush, shade)
         res.status = LOW_CONFIDENCE if res.reason else OK
 
@@ -609,7 +630,7 @@ class Estimator:
         t0 = time.perf_counter()
         try:
             b = obj.bundle
-            reg = register.register(h.points, obj.surface, b.diameter, h.grid_K, h.grid_depth,
+            reg = register.register(h.points, obj.surface, b.diameter, h.grid.K, h.grid.depth,
                                     cfg.inlier_distance, cfg.sensor, hint=(h.R, h.t),
                                     settings=register.RegisterSettings(starts=cfg.register_starts),
                                     symmetric=b.symmetric)
@@ -691,32 +712,31 @@ class Estimator:
             out.append(r)
         return out
 
-    def _blobs(self, obj: ObjectModel, outputs, depth_small, Ks, window, judge, tm: dict) -> list[np.ndarray]:
+    def _blobs(self, obj: ObjectModel, ps: _Pass, tm: dict) -> list[np.ndarray]:
         """The candidate blobs of one pass's masks (edge.candidates), largest first; [] when switched off."""
         cfg = self.config
         if cfg.candidates <= 1:
             return []
         t0 = time.perf_counter()
-        seg = outputs[0].seg > obj.bundle.seg_threshold
-        for o in outputs[1:]:
+        seg = ps.outputs[0].seg > obj.bundle.seg_threshold
+        for o in ps.outputs[1:]:
             seg = seg | (o.seg > obj.bundle.seg_threshold)
         d = obj.bundle.diameter
-        found = candidates.blobs(seg, depth_small, Ks, cfg.candidate_gap * d, cfg.min_points,
+        found = candidates.blobs(seg, ps.depth, ps.K, cfg.candidate_gap * d, cfg.min_points,
                                  max_extent=cfg.split_extent * d if cfg.split_extent > 0 else None)
         tm["vote"] += time.perf_counter() - t0
         return found
 
-    def _pass(self, obj: ObjectModel, outputs, depth_small, Ks, window, judge, blobs: list,
-              tm: dict) -> tuple["_Hypothesis", list["_Hypothesis"]]:
+    def _pass(self, obj: ObjectModel, ps: _Pass, blobs: list, tm: dict) -> tuple["_Hypothesis", list["_Hypothesis"]]:
         """One pass's pose, and every pose it found (the kept one among them). With 2 or more
         blobs, every segmented pixel together and each of the largest config.candidates blobs alone
         are posed, and the pose of largest rank is kept (ties: all pixels together); otherwise all
         pixels together, as without candidates (and no blob poses)."""
-        whole = self._hypothesis(obj, outputs, depth_small, Ks, window, judge, tm)
+        whole = self._hypothesis(obj, ps, tm)
         whole.n_candidates = len(blobs)
         if len(blobs) < 2 or whole.reason:
             return whole, [] if whole.reason else [whole]
-        hyps = [whole] + [self._hypothesis(obj, outputs, depth_small, Ks, window, judge, tm, region=m, candidate=i)
+        hyps = [whole] + [self._hypothesis(obj, ps, tm, region=m, candidate=i)
                           for i, m in enumerate(blobs[:self.config.candidates])]
         found = [h for h in hyps if h.reason == ""]
         for h in found:
@@ -727,7 +747,7 @@ class Estimator:
         """h.coverage and h.visible, once (edge.candidates.coverage)."""
         if h.coverage is None:
             cfg = self.config
-            h.coverage, h.visible = candidates.coverage(h.points, obj.surface, h.R, h.t, h.grid_K, h.grid_depth,
+            h.coverage, h.visible = candidates.coverage(h.points, obj.surface, h.R, h.t, h.grid.K, h.grid.depth,
                                                         cfg.inlier_distance, cfg.sensor)
 
     def _colour(self, obj: ObjectModel, h: "_Hypothesis") -> float:
@@ -736,8 +756,8 @@ class Estimator:
         no colour, or config ok_max_colour 1: _estimate_one)."""
         if h.colour is None:
             b, cfg = obj.bundle, self.config
-            h.colour = (float("nan") if h.grid_rgb is None else
-                        colour.colour_distance(obj.surface, h.R, h.t, h.grid_K, h.grid_rgb, h.grid_depth,
+            h.colour = (float("nan") if h.grid.rgb is None else
+                        colour.colour_distance(obj.surface, h.R, h.t, h.grid.K, h.grid.rgb, h.grid.depth,
                                                b.colour, cfg.inlier_distance, cfg.sensor))
         return h.colour
 
@@ -747,13 +767,12 @@ class Estimator:
         self._cover(obj, h)
         return h.rank - (1.0 if self._colour(obj, h) > self.config.ok_max_colour else 0.0)
 
-    def _hypothesis(self, obj: ObjectModel, outputs, depth_small, Ks, window, judge, tm: dict,
-                    region: np.ndarray | None = None, candidate: int = -1) -> "_Hypothesis":
+    def _hypothesis(self, obj: ObjectModel, ps: _Pass, tm: dict, region: np.ndarray | None = None,
+                    candidate: int = -1) -> "_Hypothesis":
         """One pass's pose: mask -> back-project -> vote -> Horn -> radial fit, and its confidence.
 
         region: (h,w) bool, pose only the segmented pixels in it (a blob); candidate: its index.
-        judge: (depth, K, rgb or None) of the grid the pose's figures are read on (_Hypothesis.grid_*):
-        the pass's own, or for a zoom pass the whole frame at its scale (edge.zoom.whole_frame).
+        The pose's figures are read on the pass's judge grid (_Pass, _Hypothesis.grid).
         Adds its time to tm's vote, horn and fit; reason is set (and no pose) when too few points.
         """
         b, cfg = obj.bundle, self.config
@@ -763,15 +782,15 @@ class Estimator:
         all_points, masks, n_points = [], [], 0
         votes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # points, radii, keypoint index
         try:
-            for o in outputs:
+            for o in ps.outputs:
                 mask = o.seg > b.seg_threshold
                 if region is not None:
                     mask &= region
                 masks.append(mask)
-                points, pixels = geometry.backproject(depth_small, Ks, mask)
+                points, pixels = geometry.backproject(ps.depth, ps.K, mask)
                 n_points = max(n_points, len(points))
                 if len(points) < cfg.min_points:
-                    return _Hypothesis(n_points=n_points, window=window, region=region, candidate=candidate,
+                    return _Hypothesis(n_points=n_points, window=ps.window, region=region, candidate=candidate,
                                        reason=f"{len(points)} segmented pixels with depth (< {cfg.min_points})")
                 radii = o.radius[:, pixels[:, 1], pixels[:, 0]].T.astype(np.float32) * np.float32(b.radius_scale)
                 sel = voting.subsample(len(points), cfg.max_points)
@@ -794,9 +813,9 @@ class Estimator:
             R, t = f.R, f.t
             tm["fit"] += time.perf_counter() - t4
         pts = all_points[0] if len(all_points) == 1 else np.unique(np.concatenate(all_points), axis=0)
-        return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, window,
+        return _Hypothesis(R, t, scene_kps, scores, pts, masks, n_points, ps.window,
                            surface_agreement(pts, obj.surface, R, t, cfg.inlier_distance, cfg.sensor),
-                           grid_depth=judge[0], grid_K=judge[1], grid_rgb=judge[2], region=region, candidate=candidate)
+                           grid=ps.judge, region=region, candidate=candidate)
 
     def _refine(self, obj: ObjectModel, depth_m, K, masks, window, seg_points, R, t):
         """ICP on the depth pixels around the segmented object; kept only when the
