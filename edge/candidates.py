@@ -31,7 +31,7 @@ coverage asks how much of the surface the pose would show the blob explains, and
 model surface floating in front of the scene counts against it. An occluder hiding
 part of a right pose costs it nothing in coverage (else a wrong pose that shows the
 visible patch on a side nothing hides beats it). Between blobs, v counts only below
-v_enough (VISIBLE_ENOUGH, the ok rule's least visible share): a corner peeking from
+v_enough (VISIBLE_ENOUGH, below the ok rule's least visible share): a corner peeking from
 behind a board, or a wrong pose that hides most of itself behind the scene, loses to
 the object seen well; but the target half behind another thing must not lose to a
 look-alike seen whole (as s * v made it: the peach behind a ball, 8 of 24 frames

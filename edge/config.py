@@ -87,7 +87,7 @@ SPEC: dict[str, Setting] = {
                                            "pose is not ok, every blob is registered and the best ranked kept (0: off)"),
     "estimator.ok_min_coverage": Setting("float", 0.9, _range(0, 1),
                                          "an ok pose explains at least this fraction of the surface it shows"),
-    "estimator.ok_min_visible": Setting("float", 0.4, _range(0, 1),
+    "estimator.ok_min_visible": Setting("float", 0.5, _range(0, 1),
                                         "an ok pose has at least this fraction of its camera-facing surface in view"),
     "estimator.ok_unique": Setting("bool", True, None,
                                    "an ok pose is the only pose the scene supports (registration on ok poses too)"),

@@ -23,7 +23,6 @@ import numpy as np
 
 from edge import candidates, cells, colour, geometry, horn, icp, metrics, outline, radial_fit, register, voting, zoom
 from edge.bundle import Bundle
-from edge.candidates import VISIBLE_ENOUGH
 from edge.infer import BundleNetworks, output_to_frame_pixels, preprocess, scale_intrinsics, session_key
 
 # "vote" includes masking and back-projection (a few % of it)
@@ -166,7 +165,9 @@ class EstimatorConfig:
     # an ok pose also explains the surface it would show and shows enough of it: a small patch in
     # view fits wrong poses as closely as the right one (agreement ~1)
     ok_min_coverage: float = 0.9
-    ok_min_visible: float = VISIBLE_ENOUGH
+    # (above the blob rank's VISIBLE_ENOUGH: the half-hidden ok poses were the wrong ones on another
+    # renderer, docs/training.md session 18)
+    ok_min_visible: float = 0.5
     # an ok pose is also the only answer the scene supports: the registration runs on it too, and
     # another pose more than a tenth of the diameter away (ADD(-S)) with a support (agreement x
     # coverage) within ok_rival_margin of its own makes it low_confidence (half an object in view

@@ -33,11 +33,18 @@ def test_a_mostly_hidden_pose_is_not_ok_even_when_right(tmp_path):
     assert r.visible < 0.4 and r.coverage > 0.9
     lenient = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9, ok_min_visible=0.2)).estimate(rgb, d, K)[0]
     assert lenient.status == "ok" and lenient.reason == ""
-    # less hidden: ok
+    # about half hidden: not ok by default (0.5), ok for a cell that accepts 40%
     boxes = [BOX, _board(0.0)]
     b = load_bundle(synth.make_bundle(tmp_path / "c", boxes, which=0))
     r = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9)).estimate(*_frame(boxes), K)[0]
-    assert r.status == "ok" and r.visible > 0.4
+    assert r.status == "low_confidence" and 0.4 < r.visible < 0.5
+    r = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9, ok_min_visible=0.4)).estimate(*_frame(boxes), K)[0]
+    assert r.status == "ok"
+    # less hidden: ok
+    boxes = [BOX, _board(-0.02)]
+    b = load_bundle(synth.make_bundle(tmp_path / "d", boxes, which=0))
+    r = Estimator([b], EstimatorConfig(threads=1, min_confidence=0.9)).estimate(*_frame(boxes), K)[0]
+    assert r.status == "ok" and r.visible > 0.5
 
 
 def test_a_pose_that_explains_part_of_its_surface_is_not_ok(tmp_path):
