@@ -209,12 +209,12 @@ class _Grid:
 
 @dataclass(frozen=True)
 class _Pass:
-    """One network pass over a grid: its outputs (edge.infer), the nearest depth (h,w) and the K of
-    that grid, its zoom window (None: the first pass, on the whole frame) and the grid its poses are
-    judged on: its own, or for a zoom pass the whole frame at the window's scale (edge.zoom.whole_frame)."""
+    """One network pass: its outputs (edge.infer), its own grid (the nearest frame depth of each
+    output pixel and that grid's K), its zoom window (None: the first pass, on the whole frame) and
+    the grid its poses are judged on: its own, or for a zoom pass the whole frame at the window's
+    scale (edge.zoom.whole_frame)."""
     outputs: list
-    depth: np.ndarray
-    K: np.ndarray
+    grid: _Grid
     window: zoom.Window | None
     judge: _Grid
 
@@ -456,7 +456,7 @@ class Estimator:
         coloured = b.colour is not None and cfg.ok_max_colour < 1  # the pass grids' colour is read (_colour)
         grid = _Grid(depth_m[rows][:, cols], scale_intrinsics(K, hw, depth_m.shape),
                      rgb[rows][:, cols] if coloured else None)
-        first = _Pass(outputs, grid.depth, grid.K, None, grid)  # its poses are judged on its own grid
+        first = _Pass(outputs, grid, None, grid)  # its poses are judged on its own grid
         blobs = self._blobs(obj, first, tm)
         h_first = None
         first_found: list[_Hypothesis] = []  # the first pass's poses (all pixels, and each blob alone)
@@ -485,7 +485,7 @@ class Estimator:
             else:
                 wr, wc, _ = whole.frame_pixels(depth_m.shape)
                 judge = _Grid(depth_m[wr][:, wc], whole.intrinsics(K), rgb[wr][:, wc] if coloured else None)
-            second = _Pass(zoomed, np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K),
+            second = _Pass(zoomed, _Grid(np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K)),
                            window, judge)
             h_zoom, zoom_found = self._pass(obj, second, self._blobs(obj, second, tm), tm)
             hyps = [h_zoom]
@@ -723,7 +723,7 @@ class Estimator:
         for o in ps.outputs[1:]:
             seg = seg | (o.seg > obj.bundle.seg_threshold)
         d = obj.bundle.diameter
-        found = candidates.blobs(seg, ps.depth, ps.K, cfg.candidate_gap * d, cfg.min_points,
+        found = candidates.blobs(seg, ps.grid.depth, ps.grid.K, cfg.candidate_gap * d, cfg.min_points,
                                  max_extent=cfg.split_extent * d if cfg.split_extent > 0 else None)
         tm["vote"] += time.perf_counter() - t0
         return found
@@ -788,7 +788,7 @@ class Estimator:
                 if region is not None:
                     mask &= region
                 masks.append(mask)
-                points, pixels = geometry.backproject(ps.depth, ps.K, mask)
+                points, pixels = geometry.backproject(ps.grid.depth, ps.grid.K, mask)
                 n_points = max(n_points, len(points))
                 if len(points) < cfg.min_points:
                     return _Hypothesis(n_points=n_points, window=ps.window, region=region, candidate=candidate,
