@@ -6,8 +6,11 @@ to the network's resize size (e.g. 320x240, as the edge resizes frames):
     depth (N,h,w) uint16, noise-free depth in 0.1 mm (nearest resize): the radius targets
     depth_sensor (N,h,w) uint16, the sensor model's depth, same unit and sampling: what the
           edge sees, so the normals input comes from it (caches written before it: none)
-    mask  (N,h,w) uint8, visible mask of the object (nearest resize)
+    mask  (N,h,w) uint8, visible mask of the object (nearest resize): 1 on it, 0 elsewhere
     R (N,3,3), t (N,3) metres, K (N,3,3) of the resized frame
+and, in a cache of heaps (WORK/bins/cache: export.sim.bin_scene, several objects and copies a frame),
+mask j+1 on instance j, obj (N,) the object index of instance 0 (R, t), more_obj (N,J) those of
+instances 1..J (-1: none), more_R (N,J,3,3), more_t (N,J,3)
 plus ``DIR/cache_PPPPPP.json`` per writer (count, sizes, seed, render speed).
 
 Crops: the network is fully convolutional, so it trains on crops (e.g.
@@ -36,6 +39,7 @@ from edge.geometry import check_input_kind, depth_channels
 from export.targets import radius_targets, resize_sample, sample_like_edge
 
 DEPTH_UNIT = 1e-4  # metres per cached depth unit (0.1 mm)
+MAX_INSTANCES = 15  # instances of a heap frame beyond its first (the more_* arrays' J as written)
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
 
@@ -51,13 +55,31 @@ class Cache:
     depth_sensor: np.ndarray | None = None  # (N,h,w) uint16; None in caches written before it
     # (N,) int: which object of a multi-object network each frame shows (concat_caches); None: object 0
     obj: np.ndarray | None = None
+    # heap frames (export.sim.bin_scene): mask value j+2 is instance j of these (N,J) objects (-1: none),
+    # (N,J,3,3) rotations and (N,J,3) translations; mask value 1 is obj / R / t's instance. None: one a frame
+    more_obj: np.ndarray | None = None
+    more_R: np.ndarray | None = None
+    more_t: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.rgb)
 
     def object_of(self, i: int) -> int:
-        """Index of the object frame i shows (0 in a single-object cache)."""
+        """Index of the object frame i shows (0 in a single-object cache; its first instance's in a heap)."""
         return 0 if self.obj is None else int(self.obj[i])
+
+    def instances(self, i: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """(object index, R (3,3), t (3,)) of frame i's instances; instance j's pixels are mask == j + 1."""
+        out = [(self.object_of(i), self.R[i], self.t[i])]
+        if self.more_obj is not None:
+            out += [(int(o), self.more_R[i, j], self.more_t[i, j]) for j, o in enumerate(self.more_obj[i]) if o >= 0]
+        return out
+
+    def single(self) -> np.ndarray:
+        """(N,) bool: frames of one instance (the held-out figures are taken on these alone)."""
+        if self.more_obj is None:
+            return np.ones(len(self), bool)
+        return (self.more_obj < 0).all(axis=1)
 
     def depth_m(self, i: int) -> np.ndarray:
         return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
@@ -94,28 +116,37 @@ def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     buf: dict[str, list] = {k: [] for k in ("rgb", "depth", "depth_sensor", "mask", "R", "t", "K")}
+    heap: dict[str, list] = {k: [] for k in ("obj", "more_obj", "more_R", "more_t")}
     shard, count, t0 = 0, 0, time.time()
 
     def flush():
         nonlocal shard
         if buf["rgb"]:
             arrays = {k: np.stack(v) for k, v in buf.items()}
+            arrays.update({k: np.stack(v) for k, v in heap.items() if v})
             np.savez(out / f"shard_{part:06d}_{shard:04d}.npz", **arrays)
             shard += 1
-            for v in buf.values():
+            for v in (*buf.values(), *heap.values()):
                 v.clear()
 
     for s in tqdm(samples, total=n, desc="render", unit="frame", disable=not progress):
-        rgb, depth, mask, K = resize_sample(np.asarray(s.rgb), np.asarray(s.depth, np.float32),
-                                            np.asarray(s.mask_visib).astype(bool), np.asarray(s.K), width, height)
+        label, poses = instance_label(s)
+        rgb, depth, mask, K = resize_sample(np.asarray(s.rgb), np.asarray(s.depth, np.float32), label,
+                                            np.asarray(s.K), width, height)
         buf["rgb"].append(rgb.astype(np.uint8))
         buf["depth"].append(_depth_units(depth))
         noisy = np.asarray(s.depth_noisy, np.float32)
         buf["depth_sensor"].append(_depth_units(sample_like_edge(noisy, (height, width))))
-        buf["mask"].append(mask.astype(np.uint8))
-        buf["R"].append(np.asarray(s.R, np.float64))
-        buf["t"].append(np.asarray(s.t, np.float64).reshape(3))
+        buf["mask"].append(mask)
+        buf["R"].append(poses[0][1])
+        buf["t"].append(poses[0][2])
         buf["K"].append(K)
+        if hasattr(s, "instances"):
+            more = poses[1:] + [(-1, np.zeros((3, 3)), np.zeros(3))] * (MAX_INSTANCES - len(poses))
+            heap["obj"].append(poses[0][0])
+            heap["more_obj"].append(np.array([o for o, _, _ in more], np.int64))
+            heap["more_R"].append(np.stack([R for _, R, _ in more]))
+            heap["more_t"].append(np.stack([t for _, _, t in more]))
         count += 1
         if len(buf["rgb"]) >= shard_size:
             flush()
@@ -127,6 +158,22 @@ def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int,
     info.update(meta or {})
     (out / f"cache_{part:06d}.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
+
+
+def instance_label(s) -> tuple[np.ndarray, list[tuple[int, np.ndarray, np.ndarray]]]:
+    """A rendered sample's instances: label (H,W) uint8 (0: none, j+1: instance j's visible pixels) and
+    their (object index, R (3,3), t (3,)) -- one (index -1: set by concat_caches) for a single-object
+    sample (mask_visib, R, t), several for a heap (export.sim.bin_scene.BinSample.instances)."""
+    if not hasattr(s, "instances"):
+        return (np.asarray(s.mask_visib).astype(np.uint8),
+                [(-1, np.asarray(s.R, np.float64), np.asarray(s.t, np.float64).reshape(3))])
+    if not 0 < len(s.instances) <= MAX_INSTANCES + 1:
+        raise ValueError(f"a heap frame holds 1 to {MAX_INSTANCES + 1} instances, got {len(s.instances)}")
+    label = np.zeros(np.asarray(s.rgb).shape[:2], np.uint8)
+    for j, (_, _, _, m) in enumerate(s.instances):
+        label[np.asarray(m, bool)] = j + 1
+    return label, [(int(o), np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3))
+                   for o, R, t, _ in s.instances]
 
 
 def _depth_units(depth_m: np.ndarray) -> np.ndarray:
@@ -152,8 +199,9 @@ def load_cache(cache_dir: str | Path) -> Cache:
         raise FileNotFoundError(f"no training cache in {d} (render it first)")
     parts = [np.load(f, allow_pickle=False) for f in files]
     cache = Cache(*(np.concatenate([p[k] for p in parts]) for k in ("rgb", "depth", "mask", "R", "t", "K")))
-    if all("depth_sensor" in p.files for p in parts):
-        cache.depth_sensor = np.concatenate([p["depth_sensor"] for p in parts])
+    for k in ("depth_sensor", "obj", "more_obj", "more_R", "more_t"):
+        if all(k in p.files for p in parts):
+            setattr(cache, k, np.concatenate([p[k] for p in parts]))
     return cache
 
 
@@ -165,8 +213,9 @@ def per_object(keypoints: np.ndarray) -> np.ndarray:
 
 def concat_caches(caches: list[Cache]) -> Cache:
     """One cache of the frames of K single-object caches, frame by frame marked with its object
-    (Cache.obj = k for the frames of caches[k]): the training set of one network for K objects.
-    Each frame shows one object; the network learns the others' channels there as background."""
+    (Cache.obj = k for the frames of caches[k]; a heap cache keeps its own): the training set of one
+    network for K objects. A single-object frame shows one object, the network learns the others'
+    channels there as background; a heap frame labels every instance it shows."""
     if not caches:
         raise ValueError("no caches to concatenate")
     sizes = {c.rgb.shape[1:3] for c in caches}
@@ -176,7 +225,19 @@ def concat_caches(caches: list[Cache]) -> Cache:
     out = Cache(*(np.concatenate([getattr(c, f) for c in caches]) for f in fields))
     if all(c.depth_sensor is not None for c in caches):
         out.depth_sensor = np.concatenate([c.depth_sensor for c in caches])
-    out.obj = np.concatenate([np.full(len(c), k, np.int64) for k, c in enumerate(caches)])
+    out.obj = np.concatenate([np.full(len(c), k, np.int64) if c.obj is None else c.obj for k, c in enumerate(caches)])
+    if any(c.more_obj is not None for c in caches):
+        J = max(c.more_obj.shape[1] for c in caches if c.more_obj is not None)
+
+        def pad(c: Cache, field: str, fill, tail: tuple) -> np.ndarray:
+            a = getattr(c, field)
+            full = np.full((len(c), J) + tail, fill, np.int64 if field == "more_obj" else np.float64)
+            if a is not None:
+                full[:, :a.shape[1]] = a
+            return full
+        out.more_obj = np.concatenate([pad(c, "more_obj", -1, ()) for c in caches])
+        out.more_R = np.concatenate([pad(c, "more_R", 0.0, (3, 3)) for c in caches])
+        out.more_t = np.concatenate([pad(c, "more_t", 0.0, (3,)) for c in caches])
     return out
 
 
@@ -248,7 +309,8 @@ class CropSampler:
     float32 (object pixel with depth: where the radius loss applies).
     keypoints (k,3), or (O,k,3) for a network of O objects (a concat_caches cache): then
     mask is (O,c,c), radius (O*k,c,c) and valid (O*k,c,c), the frame's object in its own
-    channels (seg o, radius o*k..o*k+k-1) and zeros elsewhere.
+    channels (seg o, radius o*k..o*k+k-1) and zeros elsewhere; a heap frame's instances each in
+    their object's channels, the copies of one object side by side in the same ones.
     """
 
     def __init__(self, cache: Cache, keypoints: np.ndarray, crop: int = 128, radius_scale: float = 0.1,
@@ -258,11 +320,15 @@ class CropSampler:
         self.objects = len(self.kps)
         self.crop, self.radius_scale = int(crop), float(radius_scale)
         self.object_fraction, self.augment = object_fraction, augment
+        self.heap = ~cache.single()  # (N,) frames of several instances
 
     def _origin(self, i: int, rng: np.random.Generator) -> tuple[int, int]:
         h, w = self.cache.mask.shape[1:]
         c = self.crop
-        ys, xs = np.nonzero(self.cache.mask[i])
+        label = self.cache.mask[i]
+        if self.heap[i]:  # around one of its instances
+            label = label == rng.integers(1, len(self.cache.instances(i)) + 1)
+        ys, xs = np.nonzero(label)
         if len(xs) and rng.random() < self.object_fraction:
             cx = (xs.min() + xs.max()) / 2 + rng.uniform(-c / 3, c / 3)
             cy = (ys.min() + ys.max()) / 2 + rng.uniform(-c / 3, c / 3)
@@ -277,7 +343,6 @@ class CropSampler:
         # intersection of the crop with the frame
         fy0, fx0, fy1, fx1 = max(y0, 0), max(x0, 0), min(y0 + c, h), min(x0 + c, w)
         k, n = self.kps.shape[1], self.objects
-        o = cache.object_of(i) if n > 1 else 0
         img = np.zeros((self.in_channels, c, c), np.float32)
         mask = np.zeros((n, c, c), np.float32)
         radius = np.zeros((n * k, c, c), np.float32)
@@ -289,15 +354,21 @@ class CropSampler:
             if self.channels != "rgb":  # geometry: not augmented, not normalised
                 img[3:, sl[0], sl[1]] = cache.depth_channels(i, self.channels, slice(fy0, fy1),
                                                              slice(fx0, fx1)).transpose(2, 0, 1)
-            m = cache.mask[i, fy0:fy1, fx0:fx1].astype(bool)
+            label = cache.mask[i, fy0:fy1, fx0:fx1]
             K = cache.K[i].copy()
             K[0, 2] -= fx0
             K[1, 2] -= fy0
-            r, v = radius_targets(cache.depth_m(i)[fy0:fy1, fx0:fx1], K, m, cache.R[i], cache.t[i], self.kps[o],
-                                  self.radius_scale)
-            mask[o, sl[0], sl[1]] = m
-            radius[radius_slice(o, k), sl[0], sl[1]] = r
-            valid[0 if n == 1 else radius_slice(o, k), sl[0], sl[1]] = v
+            depth = cache.depth_m(i)[fy0:fy1, fx0:fx1]
+            for j, (o, R, t) in enumerate(cache.instances(i)):
+                m = label == j + 1
+                if not m.any():
+                    continue
+                o = o if n > 1 else 0
+                r, v = radius_targets(depth, K, m, R, t, self.kps[o], self.radius_scale)
+                # instances are disjoint: each writes its own pixels of its object's channels
+                mask[o, sl[0], sl[1]][m] = 1.0
+                radius[radius_slice(o, k), sl[0], sl[1]][:, m] = r[:, m]
+                valid[0 if n == 1 else radius_slice(o, k), sl[0], sl[1]][..., v] = 1.0
         return img, mask, radius, valid
 
     def batch(self, indices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, ...]:

@@ -4,7 +4,8 @@ network for all of them, a schema-2 bundle).
 Steps (each also a subcommand, all resumable through the work folder):
   1. object    object.json + model_points.npy from the mesh (keypoints: 3
                corners of the bounding box scaled x0.5 about its centre)
-  2. samples   render the training frames into WORK/cache (skipped if there)
+  2. samples   render the training frames into WORK/cache (skipped if there), and with
+               several meshes heaps of them all into WORK/bins (--bin-frames)
   3. train     one shared backbone (default) or one network per keypoint, on
                RGB + surface normals from depth + the pixels' metric scale (--input
                rgbns, default), RGB + normals (rgbn) or RGB,
@@ -27,6 +28,7 @@ from pathlib import Path
 # scenes and their two replays (2.4-3 min on the 2-core EPYC)
 EXPORT_RESERVE_MIN = 1.0
 CALIBRATION_MIN_PER_OBJECT = 3.0
+BIN_FRAMES_MULTI = 1500
 
 
 def main(argv: list[str]) -> int:
@@ -45,6 +47,10 @@ def main(argv: list[str]) -> int:
                    help="mesh units -> metres (0.001 for mm meshes; default 1); one for all meshes, or one per --mesh")
     p.add_argument("--work", help="work folder (default: work_dirs/NAME)")
     p.add_argument("--frames", type=int, default=3000, help="rendered training frames")
+    p.add_argument("--bin-frames", type=int, default=None,
+                   help="heap frames (every object a target, copies touching, the types hiding each other; "
+                        f"WORK/bins) trained on beside the objects' own (default: {BIN_FRAMES_MULTI} with "
+                        "several meshes, 0 with one)")
     p.add_argument("--render-seed", type=int, default=0)
     p.add_argument("--render-workers", type=int, default=0,
                    help="processes rendering the training frames (0: one per CPU core)")
@@ -83,13 +89,15 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         p.error(f"--colour: {e}")
     multi = len(a.mesh) > 1
+    if a.bin_frames is not None and a.bin_frames < 0:
+        p.error(f"--bin-frames must be 0 or more, got {a.bin_frames}")
     work = Path(a.work or Path("work_dirs") / "_".join(a.name))
     t0 = time.time()
 
     from export.dataset import cache_info
-    from export.samples import render_frames
+    from export.samples import render_bins, render_frames
     from export.sim.objects import load_mesh_object, with_colour
-    from export.workdir import define_object, define_objects
+    from export.workdir import BINS, define_object, define_objects
 
     # one object: WORK is its folder; several: WORK/objects/NAME each, and WORK/objects.json
     folders = [work / "objects" / n if multi else work for n in a.name]
@@ -115,6 +123,15 @@ def main(argv: list[str]) -> int:
         if have < a.frames:
             render_frames(folder, a.frames, seed=a.render_seed, poses=a.poses, sensor=a.sensor,
                           workers=a.render_workers)
+    bin_frames = (BIN_FRAMES_MULTI if multi else 0) if a.bin_frames is None else a.bin_frames
+    if bin_frames > 0:
+        info = cache_info(work / BINS / "cache")
+        if info and info.get("sensor") != a.sensor:
+            raise ValueError(f"{work / BINS / 'cache'}: frames rendered for sensor {info.get('sensor')!r}, "
+                             f"not {a.sensor!r}; use another --work folder")
+        print(f"[2/7] heaps of {', '.join(a.name)} ({a.sensor} depth): {info.get('count', 0)} cached, "
+              f"{bin_frames} wanted")
+        render_bins(work, bin_frames, seed=a.render_seed, sensor=a.sensor, workers=a.render_workers)
 
     from export.train import network_plan, train_all
 

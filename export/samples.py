@@ -15,6 +15,9 @@ import numpy as np
 
 from export.dataset import write_cache
 from export.sim.depth_noise import SENSOR_NOISE
+from export.workdir import BINS
+
+BIN_FRAMES_PER_SCENE = 20  # camera views of one heap
 
 
 def stable_poses(obj, threshold: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
@@ -145,30 +148,72 @@ def _render_part(args: tuple) -> dict:
     return render_cache(work, count, seed, start=start, progress=progress, poses=poses, sensor=sensor)
 
 
-def render_frames(work: str | Path, total: int, seed: int = 0, poses: str = "uniform", sensor: str = "oak-d",
-                  workers: int = 0, chunk: int = 500) -> int:
-    """Render what the cache lacks of frames 0..total-1 (missing_ranges), in `workers` processes
-    (0: one per CPU core; rendering is single-threaded); returns the frames rendered."""
+def _render_bins_part(args: tuple) -> dict:
+    work, start, count, seed, sensor, progress = args
+    for stale in (Path(work) / BINS / "cache").glob(f"shard_{start:06d}_*.npz"):
+        stale.unlink()
+    return render_bins_cache(work, count, seed, start=start, progress=progress, sensor=sensor)
+
+
+def _run_parts(cache_dir: Path, total: int, chunk: int, workers: int, part, job) -> int:
+    """part(job(start, count, show progress)) for the (start, count) chunks cache_dir lacks of frames
+    0..total-1 (missing_ranges), in `workers` processes (0: one per CPU core; rendering is
+    single-threaded); returns the frames rendered."""
     import multiprocessing as mp
     import os
 
-    todo = missing_ranges(Path(work) / "cache", total, chunk)
+    todo = missing_ranges(cache_dir, total, chunk)
     if not todo:
         return 0
     workers = min(len(todo), workers or os.cpu_count() or 1)
-    jobs = [(str(work), a, n, seed, poses, sensor, i == 0 and workers == 1) for i, (a, n) in enumerate(todo)]
+    jobs = [job(a, n, i == 0 and workers == 1) for i, (a, n) in enumerate(todo)]
     if workers == 1:
         for j in jobs:
-            _render_part(j)
+            part(j)
     else:
         from tqdm import tqdm
 
         with mp.get_context("spawn").Pool(workers) as pool:
             bar = tqdm(total=sum(n for _, n in todo), desc=f"render ({workers} processes)", unit="frame")
-            for info in pool.imap_unordered(_render_part, jobs):
+            for info in pool.imap_unordered(part, jobs):
                 bar.update(info["count"])
             bar.close()
     return sum(n for _, n in todo)
+
+
+def render_frames(work: str | Path, total: int, seed: int = 0, poses: str = "uniform", sensor: str = "oak-d",
+                  workers: int = 0, chunk: int = 500) -> int:
+    """Render what WORK/cache lacks of frames 0..total-1, in `workers` processes (_run_parts);
+    returns the frames rendered."""
+    return _run_parts(Path(work) / "cache", total, chunk, workers, _render_part,
+                      lambda a, n, show: (str(work), a, n, seed, poses, sensor, show))
+
+
+def render_bins_cache(work: str | Path, count: int, seed: int = 0, width: int = 640, height: int = 480,
+                      resize_width: int = 320, resize_height: int = 240, start: int = 0, progress: bool = True,
+                      sensor: str = "oak-d", frames_per_scene: int = BIN_FRAMES_PER_SCENE) -> dict:
+    """Render heap frames start .. start+count-1 of WORK's objects (export.sim.bin_scene.bin_training_frames:
+    every object of WORK a target, with copies) into WORK/bins/cache; returns the part's info."""
+    from export.sim.bin_scene import bin_training_frames
+    from export.sim.camera import default_K
+    from export.sim.depth_noise import sensor_noise
+    from export.workdir import load_object_mesh, read_objects
+
+    objects = [load_object_mesh(o) for o in read_objects(work)]
+    frames = bin_training_frames(objects, seed, start, count, width, height, default_K(width, height),
+                                 frames_per_scene, noise=sensor_noise(sensor))
+    meta = {"seed": seed, "kind": "bins", "objects": [o.name for o in objects], "frames_per_scene": frames_per_scene,
+            "render_width": width, "render_height": height, "sensor": sensor}
+    return write_cache(frames, Path(work) / BINS / "cache", resize_width, resize_height, count, meta=meta,
+                       progress=progress, part=start)
+
+
+def render_bins(work: str | Path, total: int, seed: int = 0, sensor: str = "oak-d", workers: int = 0,
+                chunk: int = 25 * BIN_FRAMES_PER_SCENE) -> int:
+    """Render what WORK/bins/cache lacks of heap frames 0..total-1 (parts of whole heaps), in `workers`
+    processes; returns the frames rendered."""
+    return _run_parts(Path(work) / BINS / "cache", total, chunk, workers, _render_bins_part,
+                      lambda a, n, show: (str(work), a, n, seed, sensor, show))
 
 
 def main(argv: list[str]) -> int:

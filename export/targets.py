@@ -58,7 +58,7 @@ def resize_sample(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.
     h, w = depth_m.shape
     rgb2 = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
     depth2 = sample_like_edge(np.asarray(depth_m, np.float32), (height, width))
-    mask2 = sample_like_edge(np.asarray(mask, bool), (height, width))
+    mask2 = sample_like_edge(np.asarray(mask), (height, width))  # bool, or a uint8 instance label
     return rgb2, depth2, mask2, scale_intrinsics(K, width / w, height / h)
 
 

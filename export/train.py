@@ -126,6 +126,14 @@ def split(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarra
     return np.sort(idx[nv:]), np.sort(idx[:nv])
 
 
+def split_frames(cache: Cache, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """split over the cache's single-instance frames (the held-out figures are of one object a frame,
+    as before heaps); its heap frames all train."""
+    single = np.flatnonzero(cache.single())
+    train, val = split(len(single), val_fraction, seed)
+    return np.sort(np.concatenate([single[train], np.flatnonzero(~cache.single())])), single[val]
+
+
 def pick_device():
     import torch
 
@@ -306,8 +314,9 @@ def train_network(cache: Cache, keypoints: np.ndarray, keypoint_ids: list[int], 
         if progress:
             print(f"{out.name}: starting from the weights of {cfg.init_from}"
                   f"{'' if head else ' (backbone; a new output layer for these outputs)'}")
-    train_idx, val_idx = split(len(cache), cfg.val_fraction, cfg.seed)
-    cfg = resolve_sizes(cfg, cache.mask[train_idx[:: max(1, len(train_idx) // 500)]])
+    train_idx, val_idx = split_frames(cache, cfg.val_fraction, cfg.seed)
+    sized = np.intersect1d(train_idx, np.flatnonzero(cache.single()))  # one object a frame: its size
+    cfg = resolve_sizes(cfg, cache.mask[sized[:: max(1, len(sized) // 500)]])
     if progress and start == 0:
         print(f"{out.name}: crops {cfg.crop} px, batch {cfg.batch}, {'bf16 autocast' if bf16 else 'fp32'}"
               f"{', channels_last' if cfg.channels_last else ''}"

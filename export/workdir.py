@@ -10,7 +10,11 @@
 A work folder of several objects behind one network (a schema-2 bundle) holds
 WORK/objects.json instead of object.json: {"objects": [FOLDER, ...]}, each
 FOLDER (relative to WORK, or absolute) a single-object work folder with its own
-object.json, model points and cache; nets/ and onnx/ are WORK's.
+object.json, model points and cache; nets/ and onnx/ are WORK's. Either kind may hold
+
+    WORK/bins/cache/       heaps of its objects, several copies touching and the types
+                           hiding each other (export.sim.bin_scene, export.samples.render_bins),
+                           every instance labelled; trained on beside the objects' frames
 
 No pickle: JSON and .npy (allow_pickle=False) only.
 """
@@ -24,6 +28,7 @@ import numpy as np
 OBJECT_JSON = "object.json"
 OBJECTS_JSON = "objects.json"
 MODEL_POINTS = "model_points.npy"
+BINS = "bins"
 
 
 def mirror_planes(vertices: np.ndarray, tolerance: float = 0.03) -> list[int]:
@@ -206,13 +211,17 @@ def read_objects(work: str | Path) -> list[dict]:
 
 def work_cache(work: str | Path):
     """The training frames of WORK: its cache, or the objects' caches concatenated (frames marked
-    with their object: export.dataset.concat_caches), each pose canonical under its object's
-    symmetries (canonicalize)."""
+    with their object: export.dataset.concat_caches), then its heaps (WORK/bins/cache) when it has
+    some, each pose canonical under its object's symmetries (canonicalize)."""
     from export.dataset import concat_caches, load_cache
 
     folders = object_folders(work)
     single = folders == [Path(work)]
-    cache = load_cache(Path(work) / "cache") if single else concat_caches([load_cache(f / "cache") for f in folders])
+    caches = [load_cache(Path(work) / "cache")] if single else [load_cache(f / "cache") for f in folders]
+    bins = Path(work) / BINS / "cache"
+    if any(bins.glob("shard_*.npz")):
+        caches.append(load_cache(bins))
+    cache = caches[0] if len(caches) == 1 else concat_caches(caches)
     canonicalize(cache, read_objects(work))
     return cache
 
@@ -231,3 +240,7 @@ def canonicalize(cache, objs: list[dict]) -> None:
             continue
         idx = np.arange(len(cache)) if cache.obj is None else np.flatnonzero(cache.obj == o)
         cache.R[idx], cache.t[idx] = canonical_poses(cache.R[idx], cache.t[idx], discrete, continuous)
+        if cache.more_obj is not None:  # the other instances of heap frames
+            f, j = np.nonzero(cache.more_obj == o)
+            cache.more_R[f, j], cache.more_t[f, j] = canonical_poses(cache.more_R[f, j], cache.more_t[f, j],
+                                                                     discrete, continuous)

@@ -8,6 +8,7 @@ common centre. One seeded generator draws everything, as in TableScene.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -17,7 +18,7 @@ import pybullet as pb
 
 from .appearance import photometric, procedural_texture, random_light
 from .camera import look_at, project
-from .depth_noise import StereoNoise, apply_stereo_noise
+from .depth_noise import SensorNoise, StereoNoise, apply_sensor_noise
 from .objects import MeshObject
 from .render import Renderer
 from .scenes import _rot_z, _upright, add_table
@@ -68,18 +69,20 @@ class BinFrame:
 
 
 def _looks(obj: MeshObject, rng: np.random.Generator) -> tuple[MeshObject, np.ndarray | None, tuple]:
-    """An object's texture and colour: its own texture if it has one, else a procedural one."""
+    """An object's texture and colour: its own texture if it has one, else a procedural one (on a copy
+    with planar UVs, so that the next scene of the same objects draws its own)."""
     if obj.uv is not None or getattr(obj, "render_mesh", None) is not None:
         return obj, None, (1.0, 1.0, 1.0, 1.0)
-    obj.render_mesh = (obj.vertices, obj.faces, _planar_uv(obj.vertices), None)
-    return obj, procedural_texture(rng, 128), (1.0, 1.0, 1.0, 1.0)
+    looks = copy.copy(obj)
+    looks.render_mesh = (obj.vertices, obj.faces, _planar_uv(obj.vertices), None)
+    return looks, procedural_texture(rng, 128), (1.0, 1.0, 1.0, 1.0)
 
 
 class BinScene:
     """Objects (type, copies) settled on a table, rendered from orbiting cameras."""
 
     def __init__(self, objects: list[tuple[MeshObject, int]], width: int, height: int, K: np.ndarray, seed: int,
-                 config: BinSceneConfig = BinSceneConfig(), noise: StereoNoise = StereoNoise()):
+                 config: BinSceneConfig = BinSceneConfig(), noise: SensorNoise = StereoNoise()):
         self.W, self.H, self.K = int(width), int(height), np.asarray(K, np.float64)
         self.cfg, self.noise = config, noise
         self.rng = rng = np.random.default_rng(seed)
@@ -178,7 +181,7 @@ class BinScene:
                 raise RuntimeError(f"no camera pose shows every instance in {max_tries} tries")
             rgb = np.where((res.seg < 0)[..., None], self.background, res.rgb)
             rgb = photometric(rgb, self.rng, self.cfg.photometric_strength, False)
-            noisy = apply_stereo_noise(res.depth, self.rng, self.noise, fx=self.K[0, 0])
+            noisy = apply_sensor_noise(res.depth, self.rng, self.noise, fx=self.K[0, 0], rgb=rgb, K=self.K)
             yield BinFrame(rgb, noisy, res.depth, self.K.copy(), insts)
 
 
@@ -211,3 +214,75 @@ def write_bin_scene(out, scene_id: int, objects: list[tuple[MeshObject, int]], f
     finally:
         scene.close()
     return scene_dir
+
+
+# Training heaps: wider camera ranges than the recorded scene's, fewer visible pixels required.
+TRAINING_BINS = BinSceneConfig(distance=(0.35, 1.0), elevation_deg=(25.0, 80.0), min_visib_px=60)
+
+
+@dataclass
+class BinSample:
+    """One training frame of a heap (export.dataset.write_cache): rgb (H,W,3) uint8, depth / depth_noisy (H,W)
+    float32 m, K (3,3), and its instances as (channel, R (3,3), t (3,) model-to-camera m, mask_visib (H,W) bool),
+    channel: the object's index in the objects given to bin_training_frames."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    depth_noisy: np.ndarray
+    K: np.ndarray
+    instances: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]
+
+
+def heap_composition(n_objects: int, rng: np.random.Generator, max_copies: int = 3,
+                     max_others: int = 6) -> list[tuple[int, int]]:
+    """(object index, copies) of one training heap: a random type first, as a row of 1..max_copies touching
+    copies, then up to max_others other types in random order with 1 or 2 copies each (BinScene's layout;
+    at most 15 instances)."""
+    order = rng.permutation(n_objects)
+    out = [(int(order[0]), int(rng.integers(1, max_copies + 1)))]
+    return out + [(int(k), int(rng.integers(1, 3))) for k in order[1:1 + max_others]]
+
+
+def _heap_frames(objects: list[MeshObject], seed: int, s: int, count: int, width: int, height: int,
+                 K: np.ndarray, config: BinSceneConfig, noise: SensorNoise) -> Iterator[BinSample]:
+    """The count frames of training heap s: when no camera shows a heap whole, the rest come from the
+    next heap drawn for s (try 1, 2, ...), so every heap has its count frames."""
+    channel = {o.obj_id: k for k, o in enumerate(objects)}
+    done, attempt = 0, 0
+    while done < count:
+        rng = np.random.default_rng([seed, s, attempt])
+        comp = heap_composition(len(objects), rng)
+        scene = BinScene([(objects[k], c) for k, c in comp], width, height, K, int(rng.integers(2**62)),
+                         config, noise)
+        try:
+            frames = scene.frames(count - done, max_tries=60)
+            while done < count:
+                try:
+                    f = next(frames)
+                except RuntimeError:
+                    break
+                done += 1
+                yield BinSample(f.rgb, f.depth, f.depth_noisy, f.K,
+                                [(channel[i.obj.obj_id], i.R, i.t, i.mask_visib) for i in f.instances])
+        finally:
+            scene.close()
+        attempt += 1
+
+
+def bin_training_frames(objects: list[MeshObject], seed: int, start: int, n: int, width: int, height: int,
+                        K: np.ndarray, frames_per_scene: int = 20, config: BinSceneConfig = TRAINING_BINS,
+                        noise: SensorNoise = StereoNoise()) -> Iterator[BinSample]:
+    """Frames start .. start+n-1 of a seeded stream of heaps of these objects (heap s: frames
+    s*frames_per_scene ... of it, its composition heap_composition, drawn from (seed, s)): every object a
+    target, the copies touching, the types hiding each other. A frame depends only on (seed, index) and
+    the arguments."""
+    index = start
+    while index < start + n:
+        s, first = divmod(index, frames_per_scene)
+        for j, f in enumerate(_heap_frames(objects, seed, s, frames_per_scene, width, height, K, config, noise)):
+            if j < first:
+                continue
+            yield f
+            index += 1
+            if index >= start + n:
+                return
