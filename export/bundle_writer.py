@@ -103,7 +103,7 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     zoom_px: the manifest's zoom.object_px (None: auto_zoom_px from the training frames; 0: no zoom pass).
     """
     from export.dynamic_grid import dynamic_file
-    from export.workdir import MODEL_POINTS, object_folders, read_objects
+    from export.workdir import BINS, MODEL_POINTS, object_folders, read_objects
 
     work, out = Path(work), Path(out)
     objs = read_objects(work)
@@ -148,6 +148,9 @@ def write_bundle(work: str | Path, out: str | Path, prefer: str = "int8", width:
     data = [cache_info(f / "cache") for f in folders]
     if data[0]:
         training["data"] = data[0] if len(objs) == 1 else data
+    bins = cache_info(work / BINS / "cache")
+    if bins:
+        training["bins"] = bins
     training["layout"] = "shared" if len(networks) == 1 else "per_keypoint"
     training.update(extra or {})
     m = build_manifest(obj, networks, points[0], input_spec(width, height, resize_width, resize_height, channels),

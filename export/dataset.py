@@ -142,7 +142,7 @@ def write_cache(samples: Iterable, out_dir: str | Path, width: int, height: int,
         buf["t"].append(poses[0][2])
         buf["K"].append(K)
         if hasattr(s, "instances"):
-            more = poses[1:] + [(-1, np.zeros((3, 3)), np.zeros(3))] * (MAX_INSTANCES - len(poses))
+            more = poses[1:] + [(-1, np.zeros((3, 3)), np.zeros(3))] * (MAX_INSTANCES + 1 - len(poses))
             heap["obj"].append(poses[0][0])
             heap["more_obj"].append(np.array([o for o, _, _ in more], np.int64))
             heap["more_R"].append(np.stack([R for _, R, _ in more]))

@@ -216,6 +216,7 @@ def write_bin_scene(out, scene_id: int, objects: list[tuple[MeshObject, int]], f
     return scene_dir
 
 
+MAX_HEAP_TRIES = 8  # heaps drawn for one training heap before giving up
 # Training heaps: wider camera ranges than the recorded scene's, fewer visible pixels required.
 TRAINING_BINS = BinSceneConfig(distance=(0.35, 1.0), elevation_deg=(25.0, 80.0), min_visib_px=60)
 
@@ -250,6 +251,10 @@ def _heap_frames(objects: list[MeshObject], seed: int, s: int, count: int, width
     channel = {o.obj_id: k for k, o in enumerate(objects)}
     done, attempt = 0, 0
     while done < count:
+        if attempt == MAX_HEAP_TRIES:
+            raise RuntimeError(f"heap {s}: no camera showed {MAX_HEAP_TRIES} heaps of "
+                               f"{', '.join(o.name for o in objects)} whole with {config.min_visib_px} px of each "
+                               f"at {config.distance[0]}-{config.distance[1]} m (objects too small or too large?)")
         rng = np.random.default_rng([seed, s, attempt])
         comp = heap_composition(len(objects), rng)
         scene = BinScene([(objects[k], c) for k, c in comp], width, height, K, int(rng.integers(2**62)),

@@ -37,6 +37,13 @@ def test_new_object_end_to_end(tmp_path, capsys):
     assert "OK" in capsys.readouterr().out
 
 
+def test_new_object_refuses_a_negative_heap_count_before_it_starts(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        new_object.main(["--mesh", "a.ply", "--name", "a", "--out", str(tmp_path / "b"), "--bin-frames", "-1"])
+    assert e.value.code == 2 and "--bin-frames must be 0 or more, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
 def test_new_object_refuses_a_scale_count_that_is_neither_one_nor_one_per_mesh(tmp_path, capsys):
     args = ["--mesh", "a.ply", "--name", "a", "--mesh", "b.ply", "--name", "b", "--out", str(tmp_path / "b")]
     with pytest.raises(SystemExit) as e:
@@ -64,8 +71,8 @@ def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys
     out, work = tmp_path / "bundle", tmp_path / "work"
     rc = new_object.main([*meshes, "--obj-id", "4", "--obj-id", "9", "--scale", "1", "--scale", "0.001",
                           "--out", str(out), "--work", str(work),
-                          "--frames", "6", "--epochs", "1", "--batch", "4", "--crop", "64", "--width", "0.125",
-                          "--validation-frames", "2"])
+                          "--frames", "6", "--bin-frames", "2", "--epochs", "1", "--batch", "4", "--crop", "64",
+                          "--width", "0.125", "--validation-frames", "2"])
     assert rc == 0
     objs = load_objects(out)
     assert [(b.name, b.obj_id) for b in objs] == [("box", 4), ("bar", 9)]
@@ -74,6 +81,7 @@ def test_new_object_with_two_meshes_writes_one_network_for_both(tmp_path, capsys
     assert objs[0].networks[0].file == objs[1].networks[0].file and objs[1].networks[0].radius_channels == (3, 4, 5)
     m = json.loads((out / "manifest.json").read_text())
     assert m["schema_version"] == 2 and [d["count"] for d in m["training"]["data"]] == [6, 6]
+    assert m["training"]["bins"]["count"] == 2 and m["training"]["bins"]["objects"] == ["box", "bar"]
     assert (work / "objects" / "bar" / "cache").is_dir() and (work / "objects.json").is_file()
     for o in m["objects"]:  # an ok threshold per object, each on its own validation scenes
         assert o["confidence"]["chosen_on"]["frames"] == 4 and 0.9 <= o["confidence"]["min_confidence"] <= 1.0
