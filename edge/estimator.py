@@ -480,11 +480,7 @@ class Estimator:
             tm["infer"] += time.perf_counter() - t2b
             rows, cols, inside = window.frame_pixels(depth_m.shape)
             whole = zoom.whole_frame(window, depth_m.shape)
-            if whole.sx == whole.sy == 1:  # the frame's own pixels: no copy of it
-                judge = _Grid(depth_m, K, rgb if coloured else None)
-            else:
-                wr, wc, _ = whole.frame_pixels(depth_m.shape)
-                judge = _Grid(depth_m[wr][:, wc], whole.intrinsics(K), rgb[wr][:, wc] if coloured else None)
+            judge = _Grid(whole.sample(depth_m), whole.intrinsics(K), whole.sample(rgb) if coloured else None)
             second = _Pass(zoomed, _Grid(np.where(inside, depth_m[rows][:, cols], np.float32(0)), window.intrinsics(K)),
                            window, judge)
             h_zoom, zoom_found = self._pass(obj, second, self._blobs(obj, second, tm), tm)

@@ -59,6 +59,14 @@ class Window:
         inside = ((v >= 0) & (v < H))[:, None] & ((u >= 0) & (u < W))[None, :]
         return np.clip(v, 0, H - 1), np.clip(u, 0, W - 1), inside
 
+    def sample(self, image: np.ndarray) -> np.ndarray:
+        """image (H,W,...)'s nearest pixel at every grid pixel (h,w,...), clipped into it; the image itself
+        (no copy) when the grid is its own pixels."""
+        if (self.sx, self.sy, self.bx, self.by, self.h, self.w) == (1, 1, 0, 0, *image.shape[:2]):
+            return image
+        rows, cols, _ = self.frame_pixels(image.shape[:2])
+        return image[rows][:, cols]
+
     def intrinsics(self, K: np.ndarray) -> np.ndarray:
         """K of the grid: fx' = sx fx, cx' = sx cx + bx (same for y)."""
         return geometry.affine_intrinsics(K, self.sx, self.sy, self.bx, self.by)

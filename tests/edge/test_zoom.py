@@ -326,6 +326,12 @@ def test_the_whole_frame_at_a_windows_scale():
     np.testing.assert_allclose(f.intrinsics(K), K)
     half = Window(0.5, 0.5, 0.0, 0.0, 10, 10, 1.0)  # the first pass's convention at half scale
     np.testing.assert_allclose(whole_frame(half, (480, 640)).intrinsics(K), scale_intrinsics(K, (240, 320), (480, 640)))
+    # sampled: the frame itself at scale 1 (no copy), its nearest pixels at another
+    img = np.arange(480 * 640, dtype=np.float32).reshape(480, 640)
+    assert f.sample(img) is img
+    small = whole_frame(Window(0.5, 0.5, 0.0, 0.0, 10, 10, 1.0), (480, 640))
+    rows, cols = output_to_frame_pixels((240, 320), (480, 640))
+    assert np.array_equal(small.sample(img), img[rows][:, cols])
 
 
 def test_a_pose_reaching_out_of_the_window_is_judged_on_the_whole_frame():
