@@ -11,9 +11,11 @@ from edge.bundle import load_objects
 
 ROOT = Path(__file__).resolve().parents[2] / "sim_inputs" / "multi"
 BUNDLE = ROOT / "bundle"
-# duck instances with visib >= 0.5 right (ADD < 10% d), both copies, 2 poses per object: the
-# many-objects issue's goal is 85%; the shipped INT8 bundle measures 35 of 39 (89.7%)
+# instances with visib >= 0.5 right (ADD < 10% d), both duck copies, 2 poses per object: the
+# many-objects issue's goal is 85%; the shipped INT8 bundle measures duck 38 of 39, mug 15 of 20,
+# pear 19 of 20 (72 of 79)
 DUCK_FLOOR = 0.8
+ALL_FLOOR = 0.8
 
 
 @pytest.fixture(scope="module")
@@ -31,9 +33,11 @@ def test_the_bundle_holds_three_objects_behind_one_network():
 
 
 @pytest.mark.slow
-def test_duck_instances_floor_and_no_false_instances(figures):
+def test_instances_floor_and_no_false_instances(figures):
     duck = figures["by_visibility"]["1"]["visib >= 0.5"]
     assert duck["n"] == 39 and duck["right"] / duck["n"] >= DUCK_FLOOR, figures
+    seen = [figures["by_visibility"][o]["visib >= 0.5"] for o in ("1", "2", "3")]
+    assert sum(b["right"] for b in seen) / sum(b["n"] for b in seen) >= ALL_FLOOR, figures
     assert figures["false_positives"] == 0
 
 
