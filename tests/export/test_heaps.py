@@ -119,3 +119,16 @@ def test_symmetric_instances_of_heaps_are_canonical_too(heaps):
     d, k = model_symmetries(objs[0])
     R, _ = canonical_poses(_rz(1.0)[None], np.array([[-0.03, 0, 0.52]]), d, k)
     assert np.allclose(c.more_R[16, 0], R[0]) and np.allclose(c.more_R[16, 1], _rz(2.0))  # object 1 as it was
+
+
+def test_a_single_object_work_folder_trains_on_heaps_of_its_copies(tmp_path):
+    work = make_work(tmp_path / "one", n=8)
+    copies = [(0, -0.10, 0.50, 0.3), (0, -0.03, 0.52, 1.0), (0, 0.06, 0.48, 2.0)]
+    write_cache([heap_sample(copies)], work / BINS / "cache", W, H, 1, progress=False)
+    c = work_cache(work)
+    assert len(c) == 9 and c.single().tolist() == [True] * 8 + [False]
+    kps = read_objects(work)[0]["keypoints"]
+    img, mask, radius, valid = CropSampler(c, kps, crop=96, augment=False, object_fraction=1.0).item(
+        8, np.random.default_rng(0))
+    assert mask.shape == (1, 96, 96) and valid.shape == (1, 96, 96) and radius.shape == (3, 96, 96)
+    assert mask.sum() == valid.sum() == (c.mask[8] > 0).sum()  # every copy in the one channel
