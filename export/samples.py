@@ -142,16 +142,11 @@ def missing_ranges(cache_dir: str | Path, total: int, chunk: int = 500) -> list[
 
 def _render_part(args: tuple) -> dict:
     work, start, count, seed, poses, sensor, progress = args
-    cache = Path(work) / "cache"
-    for stale in cache.glob(f"shard_{start:06d}_*.npz"):  # an interrupted earlier try of this part
-        stale.unlink()
     return render_cache(work, count, seed, start=start, progress=progress, poses=poses, sensor=sensor)
 
 
 def _render_bins_part(args: tuple) -> dict:
     work, start, count, seed, sensor, progress = args
-    for stale in (Path(work) / BINS / "cache").glob(f"shard_{start:06d}_*.npz"):
-        stale.unlink()
     return render_bins_cache(work, count, seed, start=start, progress=progress, sensor=sensor)
 
 
@@ -165,6 +160,9 @@ def _run_parts(cache_dir: Path, total: int, chunk: int, workers: int, part, job)
     todo = missing_ranges(cache_dir, total, chunk)
     if not todo:
         return 0
+    for a, _ in todo:  # shards of an interrupted earlier try of a part
+        for stale in Path(cache_dir).glob(f"shard_{a:06d}_*.npz"):
+            stale.unlink()
     workers = min(len(todo), workers or os.cpu_count() or 1)
     jobs = [job(a, n, i == 0 and workers == 1) for i, (a, n) in enumerate(todo)]
     if workers == 1:

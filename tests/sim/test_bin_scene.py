@@ -87,7 +87,11 @@ def test_render_bins_fills_the_work_folders_heap_cache(tmp_path):
         o.source, o.scale = str(_mesh_file(o, tmp_path)), 1.0  # the file holds metres
         define_object(tmp_path / o.name, o, symmetry="none")
     define_objects(tmp_path / "w", [str(tmp_path / "duck"), str(tmp_path / "can")])
+    stale = tmp_path / "w" / BINS / "cache" / "shard_000000_0007.npz"  # an interrupted try's, no cache json
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"half a shard")
     assert render_bins(tmp_path / "w", 3, seed=1, workers=1) == 3
+    assert not stale.exists()
     c = load_cache(tmp_path / "w" / BINS / "cache")
     assert len(c) == 3 and c.mask.shape == (3, 240, 320) and not c.single().any()
     assert {o for i in range(3) for o, _, _ in c.instances(i)} == {0, 1}
