@@ -252,7 +252,7 @@ def _heap_frames(objects: list[MeshObject], seed: int, s: int, count: int, width
     done, attempt = 0, 0
     while done < count:
         if attempt == MAX_HEAP_TRIES:
-            raise RuntimeError(f"heap {s}: no camera showed {MAX_HEAP_TRIES} heaps of "
+            raise ValueError(f"heap {s}: no camera showed {MAX_HEAP_TRIES} heaps of "
                                f"{', '.join(o.name for o in objects)} whole with {config.min_visib_px} px of each "
                                f"at {config.distance[0]}-{config.distance[1]} m (objects too small or too large?)")
         rng = np.random.default_rng([seed, s, attempt])

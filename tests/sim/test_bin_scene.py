@@ -103,7 +103,8 @@ def test_a_heap_no_camera_can_show_whole_is_an_error_not_a_hang():
 
     tiny = duck(1)
     tiny.vertices = tiny.vertices * 0.02  # 2 mm: never 60 px in view
-    with pytest.raises(RuntimeError, match=f"no camera showed {MAX_HEAP_TRIES} heaps of duck"):
+    # a refused input (the objects' size), so the export CLI says it in one line
+    with pytest.raises(ValueError, match=f"no camera showed {MAX_HEAP_TRIES} heaps of duck"):
         next(bin_training_frames([tiny], 0, 0, 1, 160, 120, default_K(160, 120), frames_per_scene=1))
 
 
