@@ -75,11 +75,15 @@ class Cache:
             out += [(int(o), self.more_R[i, j], self.more_t[i, j]) for j, o in enumerate(self.more_obj[i]) if o >= 0]
         return out
 
+    def instance_counts(self) -> np.ndarray:
+        """(N,) int: instances of each frame (1 but in heaps)."""
+        if self.more_obj is None:
+            return np.ones(len(self), np.int64)
+        return 1 + (self.more_obj >= 0).sum(axis=1)
+
     def single(self) -> np.ndarray:
         """(N,) bool: frames of one instance (the held-out figures are taken on these alone)."""
-        if self.more_obj is None:
-            return np.ones(len(self), bool)
-        return (self.more_obj < 0).all(axis=1)
+        return self.instance_counts() == 1
 
     def depth_m(self, i: int) -> np.ndarray:
         return self.depth[i].astype(np.float32) * np.float32(DEPTH_UNIT)
@@ -320,14 +324,14 @@ class CropSampler:
         self.objects = len(self.kps)
         self.crop, self.radius_scale = int(crop), float(radius_scale)
         self.object_fraction, self.augment = object_fraction, augment
-        self.heap = ~cache.single()  # (N,) frames of several instances
+        self.counts = cache.instance_counts()  # (N,): a heap frame's crops centre on one of its instances
 
     def _origin(self, i: int, rng: np.random.Generator) -> tuple[int, int]:
         h, w = self.cache.mask.shape[1:]
         c = self.crop
         label = self.cache.mask[i]
-        if self.heap[i]:  # around one of its instances
-            label = label == rng.integers(1, len(self.cache.instances(i)) + 1)
+        if self.counts[i] > 1:  # around one of its instances
+            label = label == rng.integers(1, self.counts[i] + 1)
         ys, xs = np.nonzero(label)
         if len(xs) and rng.random() < self.object_fraction:
             cx = (xs.min() + xs.max()) / 2 + rng.uniform(-c / 3, c / 3)

@@ -31,6 +31,18 @@ CALIBRATION_MIN_PER_OBJECT = 3.0
 BIN_FRAMES_MULTI = 1500
 
 
+def _cached_for(cache_dir: Path, sensor: str) -> dict:
+    """cache_info of a cache whose frames went through the depth model of `sensor` (older caches: oak-d);
+    ValueError naming the cache when they went through another."""
+    from export.dataset import cache_info
+
+    info = cache_info(cache_dir)
+    if info.get("count", 0) and info.get("sensor", "oak-d") != sensor:
+        raise ValueError(f"{cache_dir}: frames rendered for sensor {info.get('sensor', 'oak-d')!r}, not {sensor!r}; "
+                         f"use another --work folder")
+    return info
+
+
 def main(argv: list[str]) -> int:
     from export.sim.depth_noise import SENSOR_NOISE
     from export.train import add_train_args, config_from_args
@@ -94,7 +106,6 @@ def main(argv: list[str]) -> int:
     work = Path(a.work or Path("work_dirs") / "_".join(a.name))
     t0 = time.time()
 
-    from export.dataset import cache_info
     from export.samples import render_bins, render_frames
     from export.sim.objects import load_mesh_object, with_colour
     from export.workdir import BINS, define_object, define_objects
@@ -114,21 +125,15 @@ def main(argv: list[str]) -> int:
     if multi:
         define_objects(work, [str(f.relative_to(work)) for f in folders])
     for name, folder in zip(a.name, folders):
-        info = cache_info(folder / "cache")
+        info = _cached_for(folder / "cache", a.sensor)
         have = info.get("count", 0)
-        if have and info.get("sensor", "oak-d") != a.sensor:
-            raise ValueError(f"{folder / 'cache'}: frames rendered for sensor {info.get('sensor', 'oak-d')!r}, "
-                             f"not {a.sensor!r}; use another --work folder")
         print(f"[2/7] training frames of {name!r} ({a.sensor} depth): {have} cached, {a.frames} wanted")
         if have < a.frames:
             render_frames(folder, a.frames, seed=a.render_seed, poses=a.poses, sensor=a.sensor,
                           workers=a.render_workers)
     bin_frames = (BIN_FRAMES_MULTI if multi else 0) if a.bin_frames is None else a.bin_frames
     if bin_frames > 0:
-        info = cache_info(work / BINS / "cache")
-        if info and info.get("sensor") != a.sensor:
-            raise ValueError(f"{work / BINS / 'cache'}: frames rendered for sensor {info.get('sensor')!r}, "
-                             f"not {a.sensor!r}; use another --work folder")
+        info = _cached_for(work / BINS / "cache", a.sensor)
         print(f"[2/7] heaps of {', '.join(a.name)} ({a.sensor} depth): {info.get('count', 0)} cached, "
               f"{bin_frames} wanted")
         render_bins(work, bin_frames, seed=a.render_seed, sensor=a.sensor, workers=a.render_workers)

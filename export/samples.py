@@ -17,8 +17,6 @@ from export.dataset import write_cache
 from export.sim.depth_noise import SENSOR_NOISE
 from export.workdir import BINS
 
-BIN_FRAMES_PER_SCENE = 20  # camera views of one heap
-
 
 def stable_poses(obj, threshold: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Rotations (n,3,3) world-from-model of the object resting on a z-up plane, and their probabilities.
@@ -189,28 +187,30 @@ def render_frames(work: str | Path, total: int, seed: int = 0, poses: str = "uni
 
 def render_bins_cache(work: str | Path, count: int, seed: int = 0, width: int = 640, height: int = 480,
                       resize_width: int = 320, resize_height: int = 240, start: int = 0, progress: bool = True,
-                      sensor: str = "oak-d", frames_per_scene: int = BIN_FRAMES_PER_SCENE) -> dict:
+                      sensor: str = "oak-d") -> dict:
     """Render heap frames start .. start+count-1 of WORK's objects (export.sim.bin_scene.bin_training_frames:
     every object of WORK a target, with copies) into WORK/bins/cache; returns the part's info."""
-    from export.sim.bin_scene import bin_training_frames
+    from export.sim.bin_scene import FRAMES_PER_HEAP, bin_training_frames
     from export.sim.camera import default_K
     from export.sim.depth_noise import sensor_noise
     from export.workdir import load_object_mesh, read_objects
 
     objects = [load_object_mesh(o) for o in read_objects(work)]
     frames = bin_training_frames(objects, seed, start, count, width, height, default_K(width, height),
-                                 frames_per_scene, noise=sensor_noise(sensor))
-    meta = {"seed": seed, "kind": "bins", "objects": [o.name for o in objects], "frames_per_scene": frames_per_scene,
+                                 noise=sensor_noise(sensor))
+    meta = {"seed": seed, "kind": "bins", "objects": [o.name for o in objects], "frames_per_scene": FRAMES_PER_HEAP,
             "render_width": width, "render_height": height, "sensor": sensor}
     return write_cache(frames, Path(work) / BINS / "cache", resize_width, resize_height, count, meta=meta,
                        progress=progress, part=start)
 
 
 def render_bins(work: str | Path, total: int, seed: int = 0, sensor: str = "oak-d", workers: int = 0,
-                chunk: int = 25 * BIN_FRAMES_PER_SCENE) -> int:
+                heaps_per_part: int = 25) -> int:
     """Render what WORK/bins/cache lacks of heap frames 0..total-1 (parts of whole heaps), in `workers`
     processes; returns the frames rendered."""
-    return _run_parts(Path(work) / BINS / "cache", total, chunk, workers, _render_bins_part,
+    from export.sim.bin_scene import FRAMES_PER_HEAP
+
+    return _run_parts(Path(work) / BINS / "cache", total, heaps_per_part * FRAMES_PER_HEAP, workers, _render_bins_part,
                       lambda a, n, show: (str(work), a, n, seed, sensor, show))
 
 

@@ -129,9 +129,10 @@ def split(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarra
 def split_frames(cache: Cache, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """split over the cache's single-instance frames (the held-out figures are of one object a frame,
     as before heaps); its heap frames all train."""
-    single = np.flatnonzero(cache.single())
+    one = cache.single()
+    single = np.flatnonzero(one)
     train, val = split(len(single), val_fraction, seed)
-    return np.sort(np.concatenate([single[train], np.flatnonzero(~cache.single())])), single[val]
+    return np.sort(np.concatenate([single[train], np.flatnonzero(~one)])), single[val]
 
 
 def pick_device():

@@ -217,6 +217,7 @@ def write_bin_scene(out, scene_id: int, objects: list[tuple[MeshObject, int]], f
 
 
 MAX_HEAP_TRIES = 8  # heaps drawn for one training heap before giving up
+FRAMES_PER_HEAP = 20  # camera views of one training heap
 # Training heaps: wider camera ranges than the recorded scene's, fewer visible pixels required.
 TRAINING_BINS = BinSceneConfig(distance=(0.35, 1.0), elevation_deg=(25.0, 80.0), min_visib_px=60)
 
@@ -275,7 +276,7 @@ def _heap_frames(objects: list[MeshObject], seed: int, s: int, count: int, width
 
 
 def bin_training_frames(objects: list[MeshObject], seed: int, start: int, n: int, width: int, height: int,
-                        K: np.ndarray, frames_per_scene: int = 20, config: BinSceneConfig = TRAINING_BINS,
+                        K: np.ndarray, frames_per_scene: int = FRAMES_PER_HEAP, config: BinSceneConfig = TRAINING_BINS,
                         noise: SensorNoise = StereoNoise()) -> Iterator[BinSample]:
     """Frames start .. start+n-1 of a seeded stream of heaps of these objects (heap s: frames
     s*frames_per_scene ... of it, its composition heap_composition, drawn from (seed, s)): every object a
