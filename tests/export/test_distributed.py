@@ -77,74 +77,82 @@ def test_the_ranks_shares_make_the_global_batch(work):
 
 WORKER = r'''
 import copy
+import gc
 import torch, torch.distributed as dist
 from torch.testing import assert_close
 from export import distributed as D
 from export.losses import rcvpose_loss
 from export.network import NetworkConfig, RCVPoseNet
 
+def check(w):
+    cpu = torch.device("cpu")
+    torch.manual_seed(0)  # the same tensors on both ranks
+
+    # SyncBatchNorm2d on 2 ranks == BatchNorm2d on the whole batch: outputs, input and weight gradients, running stats
+    ref = torch.nn.BatchNorm2d(4)
+    with torch.no_grad():
+        ref.weight.uniform_(0.5, 1.5), ref.bias.normal_()
+    bn = D.sync_batchnorm(torch.nn.Sequential(copy.deepcopy(ref)), cpu)[0]
+    assert type(bn) is D.SyncBatchNorm2d and bn.state_dict().keys() == ref.state_dict().keys()
+    x, g = torch.randn(5, 4, 3, 3) * 3 + 1, torch.randn(5, 4, 3, 3)
+    lo, hi = D.share(5, 2, w.rank)  # 3 and 2 samples
+    xr = x.clone().requires_grad_()
+    yr = ref(xr)
+    (yr * g).sum().backward()
+    xl = x[lo:hi].clone().requires_grad_()
+    yl = bn(xl)
+    (yl * g[lo:hi]).sum().backward()  # the ranks' losses sum to the whole batch's
+    assert_close(yl, yr[lo:hi].detach(), rtol=1e-5, atol=1e-5)
+    assert_close(xl.grad, xr.grad[lo:hi], rtol=1e-5, atol=1e-6)
+    for p, q in ((bn.weight, ref.weight), (bn.bias, ref.bias)):
+        grad = p.grad.clone()
+        dist.all_reduce(grad)
+        assert_close(grad, q.grad, rtol=1e-5, atol=1e-6)
+    assert_close(bn.running_mean, ref.running_mean)
+    assert_close(bn.running_var, ref.running_var)
+    assert int(bn.num_batches_tracked) == 1
+
+    # DDP + global_batch_loss: the averaged gradients are those of rcvpose_loss on the whole batch in one process
+    torch.manual_seed(1)
+    net = RCVPoseNet(NetworkConfig(18, 0.125, 2))
+    one = copy.deepcopy(net)
+    img = torch.randn(6, 3, 32, 32)
+    mask = (torch.rand(6, 1, 32, 32) > 0.6).float()
+    target = torch.rand(6, 2, 32, 32)
+    valid = mask * (torch.rand(6, 1, 32, 32) > torch.linspace(0.1, 0.9, 6).view(6, 1, 1, 1)).float()  # unequal
+    logit, pred = one.forward_logits(img)
+    loss1, parts1 = rcvpose_loss(logit, pred, mask, target, valid, 1.5, "bce")
+    loss1.backward()
+    model = D.data_parallel(D.sync_batchnorm(net, cpu), cpu)
+    lo, hi = D.share(6, 2, w.rank)
+    logit, pred = model(img[lo:hi])
+    loss, parts = D.global_batch_loss(logit, pred, mask[lo:hi], target[lo:hi], valid[lo:hi], 1.5, "bce", hi - lo, 6)
+    loss.backward()
+    for k in parts1:
+        assert abs(parts[k] - parts1[k]) <= 1e-5 * abs(parts1[k]), (k, parts[k], parts1[k])
+    for (name, p), q in zip(net.named_parameters(), one.parameters()):
+        assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-6, msg=name)
+
+    # bf16 autocast under DDP: the parameters and their (averaged) gradients stay fp32
+    model.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logit, pred = model(img[lo:hi].contiguous(memory_format=torch.channels_last))
+    loss, _ = D.global_batch_loss(logit.float(), pred.float(), mask[lo:hi], target[lo:hi], valid[lo:hi], 1.5, "bce",
+                                  hi - lo, 6)
+    loss.backward()
+    assert all(p.dtype == p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all() for p in net.parameters())
+
+    # rank 0's record on every rank
+    assert D.broadcast_json({"rank": w.rank, "x": [1, 2.5, None]}, w, cpu) == {"rank": 0, "x": [1, 2.5, None]}
+
+
+# as export.train does: the DDP model and its tensors are gone before the group is destroyed
+# (a Reducer outliving the gloo group can abort the process at exit)
 dist.init_process_group("gloo")
 w = D.world()
 assert w.size == 2
-cpu = torch.device("cpu")
-torch.manual_seed(0)  # the same tensors on both ranks
-
-# SyncBatchNorm2d on 2 ranks == BatchNorm2d on the whole batch: outputs, input and weight gradients, running stats
-ref = torch.nn.BatchNorm2d(4)
-with torch.no_grad():
-    ref.weight.uniform_(0.5, 1.5), ref.bias.normal_()
-bn = D.sync_batchnorm(torch.nn.Sequential(copy.deepcopy(ref)), cpu)[0]
-assert type(bn) is D.SyncBatchNorm2d and bn.state_dict().keys() == ref.state_dict().keys()
-x, g = torch.randn(5, 4, 3, 3) * 3 + 1, torch.randn(5, 4, 3, 3)
-lo, hi = D.share(5, 2, w.rank)  # 3 and 2 samples
-xr = x.clone().requires_grad_()
-yr = ref(xr)
-(yr * g).sum().backward()
-xl = x[lo:hi].clone().requires_grad_()
-yl = bn(xl)
-(yl * g[lo:hi]).sum().backward()  # the ranks' losses sum to the whole batch's
-assert_close(yl, yr[lo:hi].detach(), rtol=1e-5, atol=1e-5)
-assert_close(xl.grad, xr.grad[lo:hi], rtol=1e-5, atol=1e-6)
-for p, q in ((bn.weight, ref.weight), (bn.bias, ref.bias)):
-    grad = p.grad.clone()
-    dist.all_reduce(grad)
-    assert_close(grad, q.grad, rtol=1e-5, atol=1e-6)
-assert_close(bn.running_mean, ref.running_mean)
-assert_close(bn.running_var, ref.running_var)
-assert int(bn.num_batches_tracked) == 1
-
-# DDP + global_batch_loss: the averaged gradients are those of rcvpose_loss on the whole batch in one process
-torch.manual_seed(1)
-net = RCVPoseNet(NetworkConfig(18, 0.125, 2))
-one = copy.deepcopy(net)
-img = torch.randn(6, 3, 32, 32)
-mask = (torch.rand(6, 1, 32, 32) > 0.6).float()
-target = torch.rand(6, 2, 32, 32)
-valid = mask * (torch.rand(6, 1, 32, 32) > torch.linspace(0.1, 0.9, 6).view(6, 1, 1, 1)).float()  # unequal
-logit, pred = one.forward_logits(img)
-loss1, parts1 = rcvpose_loss(logit, pred, mask, target, valid, 1.5, "bce")
-loss1.backward()
-model = D.data_parallel(D.sync_batchnorm(net, cpu), cpu)
-lo, hi = D.share(6, 2, w.rank)
-logit, pred = model(img[lo:hi])
-loss, parts = D.global_batch_loss(logit, pred, mask[lo:hi], target[lo:hi], valid[lo:hi], 1.5, "bce", hi - lo, 6)
-loss.backward()
-for k in parts1:
-    assert abs(parts[k] - parts1[k]) <= 1e-5 * abs(parts1[k]), (k, parts[k], parts1[k])
-for (name, p), q in zip(net.named_parameters(), one.parameters()):
-    assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-6, msg=name)
-
-# bf16 autocast under DDP: the parameters and their (averaged) gradients stay fp32
-model.zero_grad()
-with torch.autocast("cpu", dtype=torch.bfloat16):
-    logit, pred = model(img[lo:hi].contiguous(memory_format=torch.channels_last))
-loss, _ = D.global_batch_loss(logit.float(), pred.float(), mask[lo:hi], target[lo:hi], valid[lo:hi], 1.5, "bce",
-                              hi - lo, 6)
-loss.backward()
-assert all(p.dtype == p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all() for p in net.parameters())
-
-# rank 0's record on every rank
-assert D.broadcast_json({"rank": w.rank, "x": [1, 2.5, None]}, w, cpu) == {"rank": 0, "x": [1, 2.5, None]}
+check(w)
+gc.collect()
 dist.destroy_process_group()
 print("worker ok", w.rank)
 '''
