@@ -168,8 +168,9 @@ class EstimatorConfig:
     # (above the blob rank's VISIBLE_ENOUGH: the half-hidden ok poses were the wrong ones on another
     # renderer, docs/training.md session 18)
     ok_min_visible: float = 0.5
-    # an ok pose is also the only answer the scene supports: the registration runs on it too, and
-    # another pose more than a tenth of the diameter away (ADD(-S)) with a support (agreement x
+    # an ok pose is also the only answer the scene supports: the registration runs on it too, and so
+    # do its turns about the model's principal axes (edge.register.turned_rival: a mug whose handle is
+    # hidden); another pose more than a tenth of the diameter away (ADD(-S)) with a support (agreement x
     # coverage) within ok_rival_margin of its own makes it low_confidence (half an object in view
     # can fit a whole one in another pose as well)
     ok_unique: bool = True
@@ -538,10 +539,17 @@ class Estimator:
             res.colour = self._colour(obj, replace(h, R=R, t=t, colour=None) if res.icp_applied else h)
         shade = float("nan") if res.colour is None else res.colour
         res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, colour=shade)
+        if not res.reason and cfg.ok_unique and cfg.register != "off":  # the last rival search, for an ok pose
+            t5 = time.perf_counter()
+            support, gap = register.turned_rival(h.points, obj.surface, obj.bundle.diameter, R, t, h.grid.K,
+                                                 h.grid.depth, cfg.inlier_distance, cfg.sensor, obj.bundle.symmetric)
+            res.rival = self._rival(candidates.support(res.confidence, res.coverage), support, gap)
+            res.timings["register"] = res.timings.get("register", 0.0) + time.perf_counter() - t5
+            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, res.rival, colour=shade)
         if not res.reason and obj.stands_off and cfg.ok_max_flush < 1:  # the last figure, for an ok pose only
             res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid.K,
                                       h.grid.depth, cfg.inlier_distance, cfg.sensor)
-            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, h.rival, res.flush, shade)
+            res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, res.rival, res.flush, shade)
         res.status = LOW_CONFIDENCE if res.reason else OK
 
     def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float,

@@ -14,6 +14,10 @@ model's surface, and the model can be fitted to them without the radii:
    hint are refined on more points; the best supported of them on all points is the
    registration, unless it beats the hint's own refinement by less than a margin.
 
+For the ok rule's last check, ``turned_rival`` turns a pose about the model's principal axes and
+refines each turn: a second answer near the kept one (a near-symmetric part turned about its
+axis) that the spread starts seldom reach.
+
 The support, not the ICP residual, decides: a rotation that lays the visible patch onto the
 model's far side fits as closely, but explains less of the surface the model would show.
 """
@@ -23,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge import candidates, horn, icp, metrics, voting
+from edge import candidates, geometry, horn, icp, metrics, voting
 
 MODES = ("off", "auto", "always")  # when the estimator registers (EstimatorConfig.register)
 
@@ -141,6 +145,52 @@ def _rival(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, sup: np.ndar
             best, gap = float(sup[j]), float(d)
             break
     return best, gap
+
+
+TURNS = np.deg2rad([20.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0, 340.0])  # about each principal axis
+
+
+def turns(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pose R (3,3), t (3,) turned about each principal axis of the model (through its centre)
+    by each of TURNS: (R (3T,3,3), t (3T,3)). The model centre stays where the pose puts it."""
+    p = surface.points
+    c = p.mean(0)
+    _, axes = np.linalg.eigh((p - c).T @ (p - c))
+    dR = geometry.rotation_vectors((axes.T[:, None, :] * TURNS[None, :, None]).reshape(-1, 3))
+    Rs = np.asarray(R, np.float64) @ dR
+    return Rs, np.asarray(t, np.float64) + R @ c - Rs @ c
+
+
+def turned_rival(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np.ndarray, t: np.ndarray,
+                 K: np.ndarray, depth: np.ndarray, distance: float, sensor: str = "none", symmetric: bool = False,
+                 settings: RegisterSettings = RegisterSettings()) -> tuple[float, float]:
+    """(support, ADD(-S) distance) of the best supported of the pose's turns (turns) farther than
+    RIVAL_DISTANCE x the diameter from the pose; (0, 0) when none is. Each turn takes the
+    coarse steps on a sample of the blob's points (N,3) (settings.coarse_points, pair threshold from a
+    tenth of the diameter); the settings.keep best supported take the fine step (refine).
+
+    The registration's starts are spread over SO(3), so a pose a few tens of degrees about a
+    near-symmetry axis from the kept one (a mug whose handle is hidden) is seldom among those it
+    refines; turned from the kept pose, it is found where the scene cannot tell the two apart."""
+    pts = np.asarray(points, np.float64)
+    if len(pts) < 3:
+        return 0.0, 0.0
+    Rs, ts = turns(surface, R, t)
+    sample = pts[voting.subsample(len(pts), settings.coarse_points)]
+    b = icp.refine_many(sample, surface, Rs, ts, max_distance=0.1 * diameter, iterations=settings.coarse_iterations,
+                        lookup=settings.lookup)
+    s = (candidates.agreement_many(sample, surface, b.R, b.t, distance, sensor, coarse=True)
+         * candidates.coverage_many(sample, surface, b.R, b.t, K, depth, distance, sensor, settings.model_step)[0])
+    # the best supported turns refined as the registration's fine step: one that slides back towards
+    # the pose ends on it, not a few millimetres past the rival distance
+    best = np.argsort(-s, kind="stable")[:settings.keep]
+    fR, ft = refine(pts, surface, diameter, b.R[best], b.t[best], settings)
+    a = candidates.agreement_many(pts, surface, fR, ft, distance, sensor)
+    cov, _ = candidates.coverage_many(pts, surface, fR, ft, K, depth, distance, sensor)
+    R_all = np.concatenate([np.asarray(R, np.float64)[None], fR])
+    t_all = np.concatenate([np.asarray(t, np.float64)[None], ft])
+    sup = np.concatenate([[np.inf], a * cov])  # the pose itself is never its own rival
+    return _rival(surface, R_all, t_all, sup, 0, RIVAL_DISTANCE * diameter, symmetric)
 
 
 def refine(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np.ndarray, t: np.ndarray,

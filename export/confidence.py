@@ -17,7 +17,9 @@ least MIN_OK right poses above it: 0 wrong of 3 would be as likely at 30% wrong 
 The estimator registers a pose that is not ok (EstimatorConfig.register "auto",
 edge.register), so what a frame returns depends on tau: its voted pose (c_i, right_i)
 when c_i >= tau, else the pose it returns with registration always on (c'_i, right'_i).
-Both are measured once, and every tau is scored on the poses it would give.
+Both are measured once, and every tau is scored on the poses it would give. The voted
+pose is measured as the edge runs it above tau (register "auto", every pose over the
+threshold): checked for a rival (ok_unique), so an ambiguous one counts with c_i = 0.
 When no tau reaches the precision (a wrong pose scores as high as any right
 one), tau* = 1 and the manifest says the target was not reached. The figures
 go into the manifest's `confidence` section, which the edge reads
@@ -105,7 +107,7 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
     return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames, VALIDATION_LOOKALIKES)
 
 
-def pose_outcomes(bundle, scenes: list[Path], register: str = "off") -> tuple[np.ndarray, np.ndarray]:
+def pose_outcomes(bundle, scenes: list[Path], register: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """Confidence (N,) and right (N,) of every ground-truth instance on the scenes for one bundle
     object (edge.bundle.Bundle; edge.loop + edge.scoring, as replay scores; every pose counted,
     whatever its status; confidence 0 and wrong where it got none), with EstimatorConfig.register.

@@ -12,8 +12,8 @@ from edge.bundle import load_objects
 ROOT = Path(__file__).resolve().parents[2] / "sim_inputs" / "multi"
 BUNDLE = ROOT / "bundle"
 # instances with visib >= 0.5 right (ADD < 10% d), both duck copies, 2 poses per object: the
-# many-objects issue's goal is 85%; the shipped INT8 bundle measures duck 38 of 39, mug 15 of 20,
-# pear 19 of 20 (72 of 79)
+# many-objects issue's goal is 85%; the shipped INT8 bundle measures duck 38 of 39, mug 16 of 20,
+# pear 19 of 20 (73 of 79)
 DUCK_FLOOR = 0.8
 ALL_FLOOR = 0.8
 
@@ -43,6 +43,6 @@ def test_instances_floor_and_no_false_instances(figures):
 
 @pytest.mark.slow
 def test_ok_poses_are_right(figures):
-    # the mug's and the pear's thresholds were not reached on their validation renders, so only
-    # duck poses can be ok (measured 27, all right)
-    assert figures["ok_wrong"] == 0 and figures["statuses"]["ok"] >= 20, figures
+    # the duck's and the mug's thresholds were reached on their validation renders, the pear's was
+    # not, so only duck and mug poses can be ok (measured 27 and 10, all right)
+    assert figures["ok_wrong"] == 0 and figures["statuses"]["ok"] >= 30, figures

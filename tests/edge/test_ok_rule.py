@@ -4,7 +4,7 @@ the right one, so agreement alone trusted wrong poses on occluded scenes."""
 import numpy as np
 import pytest
 
-from edge import metrics
+from edge import metrics, register
 from edge.bundle import load_bundle
 from edge.estimator import Estimator, EstimatorConfig
 from tests.support import synthetic as synth
@@ -103,7 +103,7 @@ def test_no_refine_on_the_command_line():
     assert not estimator_config(p.parse_args(["--no-refine"])).refine
 
 
-def test_an_ok_pose_the_scene_supports_another_way_is_not_ok(tmp_path):
+def test_an_ok_pose_the_scene_supports_another_way_is_not_ok(tmp_path, monkeypatch):
     # a box turned half about an axis shows the same surface: declared asymmetric, its right pose
     # has a rival as well supported, 0.1 d or more away; declared symmetric, the rival is the same pose
     b = load_bundle(synth.make_bundle(tmp_path / "b", [BOX], symmetric=False))
@@ -113,6 +113,14 @@ def test_an_ok_pose_the_scene_supports_another_way_is_not_ok(tmp_path):
     r = Estimator([b], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
     assert metrics.add(r.R, r.t, BOX.R, BOX.t, b.model_points) < 0.02 * b.diameter  # the pose stays
     assert r.status == "low_confidence" and "fits the scene as well" in r.reason and r.rival > 0.1 * b.diameter
+    # with no spread starts the registration only refines the pose itself: the pose's turns about
+    # the model's axes (edge.register.turned_rival) find the rival
+    hint_only = Estimator([b], EstimatorConfig(threads=1, register_starts=0))
+    r = hint_only.estimate(rgb, d, K)[0]
+    assert r.status == "low_confidence" and "fits the scene as well" in r.reason and r.rival > 0.1 * b.diameter
+    with monkeypatch.context() as m:
+        m.setattr(register, "turned_rival", lambda *a, **k: (0.0, 0.0))
+        assert hint_only.estimate(rgb, d, K)[0].status == "ok"
     sym = load_bundle(synth.make_bundle(tmp_path / "s", [BOX]))
     r = Estimator([sym], EstimatorConfig(threads=1)).estimate(rgb, d, K)[0]
     assert r.status == "ok" and r.rival == 0.0

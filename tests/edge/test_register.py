@@ -180,3 +180,57 @@ def test_refine_brings_a_pose_a_few_millimetres_off_home(surface):
     assert R.shape == (2, 3, 3) and t.shape == (2, 3)
     for k in range(2):  # the far pose comes home, the right one stays
         assert rotation_angle_deg(R[k] @ R_TRUE.T) < 0.5 and np.linalg.norm(t[k] - T_TRUE) < 0.001
+
+
+
+def _cylinder(n: int = 4000) -> np.ndarray:
+    """Points (N,3) of a closed cylinder, radius 5 cm, height 12 cm, axis z."""
+    rng = np.random.default_rng(3)
+    a, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(-0.06, 0.06, n)
+    r, b = 0.05 * np.sqrt(rng.uniform(0, 1, n // 4)), rng.uniform(0, 2 * np.pi, n // 4)
+    caps = np.stack([r * np.cos(b), r * np.sin(b), np.where(np.arange(n // 4) % 2, 0.06, -0.06)], 1)
+    return np.concatenate([np.stack([0.05 * np.cos(a), 0.05 * np.sin(a), z], 1), caps])
+
+
+def _seen(points: np.ndarray, K: np.ndarray, shape=(120, 160)) -> tuple[np.ndarray, np.ndarray]:
+    """The camera-frame points (N,3) a camera at the origin sees (a z-buffer on K's grid), and that depth (h,w)."""
+    px = np.round((points @ K.T)[:, :2] / points[:, 2:]).astype(int)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < shape[1]) & (px[:, 1] >= 0) & (px[:, 1] < shape[0])
+    depth = np.full(shape, np.inf)
+    np.minimum.at(depth, (px[inside, 1], px[inside, 0]), points[inside, 2])
+    front = np.zeros(len(points), bool)
+    front[inside] = points[inside, 2] <= depth[px[inside, 1], px[inside, 0]] + 0.002
+    return points[front], np.where(np.isfinite(depth), depth, 0.0)
+
+
+def test_the_turns_keep_the_centre_where_the_pose_puts_it(surface):
+    Rs, ts = register.turns(surface, R_TRUE, T_TRUE)
+    centre = surface.points.mean(0)
+    assert Rs.shape == (3 * len(register.TURNS), 3, 3) and ts.shape == (3 * len(register.TURNS), 3)
+    assert np.allclose(Rs @ centre + ts, R_TRUE @ centre + T_TRUE)
+    angles = rotation_angle_deg(Rs @ R_TRUE.T)
+    assert np.allclose(np.sort(angles), np.sort(np.tile(np.degrees(np.minimum(register.TURNS,
+                                                                              2 * np.pi - register.TURNS)), 3)))
+
+
+def test_a_turned_pose_is_a_rival_only_where_the_scene_cannot_tell_it_apart(surface):
+    # a cylinder seen from its side: turned about its axis, it explains the view as well (a mug
+    # whose handle is hidden); not symmetric by its flag, so the turn is another answer (ADD)
+    cyl = icp.model_surface(_cylinder())
+    d = _diameter(cyl.points[::8])
+    Kg = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+    R, t = synth.rotation(-1.2, 0.0, 0.3), np.array([0.0, 0.0, 0.45])
+    pts, depth = _seen(cyl.points @ R.T + t, Kg)
+    own = candidates.agreement_many(pts, cyl, R[None], t[None], 0.004)[0] * \
+        candidates.coverage_many(pts, cyl, R[None], t[None], Kg, depth, 0.004)[0][0]
+    rival, gap = register.turned_rival(pts, cyl, d, R, t, Kg, depth, 0.004)
+    margin = EstimatorConfig().ok_rival_margin  # within it, the estimator's ok rule calls it a rival
+    assert own > 0.95 and rival >= own - margin and gap > register.RIVAL_DISTANCE * d
+    # the L: no turn of it fits its view
+    pts, depth = _view()
+    d = _diameter(surface.points)
+    own = candidates.agreement_many(pts, surface, R_TRUE[None], T_TRUE[None], 0.005)[0] * \
+        candidates.coverage_many(pts, surface, R_TRUE[None], T_TRUE[None], K, depth, 0.005)[0][0]
+    rival, gap = register.turned_rival(pts, surface, d, R_TRUE, T_TRUE, K, depth, 0.005)
+    assert own > 0.9 and rival < own - 0.1
+    assert register.turned_rival(pts[:2], surface, d, R_TRUE, T_TRUE, K, depth, 0.005) == (0.0, 0.0)
