@@ -24,6 +24,12 @@ When no tau reaches the precision (a wrong pose scores as high as any right
 one), tau* = 1 and the manifest says the target was not reached. The figures
 go into the manifest's `confidence` section, which the edge reads
 (edge.bundle, edge.estimator.ok_threshold).
+
+The same frames decide whether the object keeps its zoom pass (edge.zoom, the manifest's
+`zoom`): it is kept only where more validation poses are right with it than without it
+(keeps_zoom); else the target moves into `confidence.zoom_pass.target` (the edge then runs no
+zoom pass for that object, and a later calibration starts from it again), and the threshold is
+chosen on the poses without it.
 """
 from __future__ import annotations
 
@@ -107,16 +113,24 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
     return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames, VALIDATION_LOOKALIKES)
 
 
-def pose_outcomes(bundle, scenes: list[Path], register: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+def keeps_zoom(right_with: int, right_without: int) -> bool:
+    """Whether an object keeps its zoom pass: strictly more right validation poses with it (a tie
+    drops it: the same poses for one network run less per frame)."""
+    return right_with > right_without
+
+
+def pose_outcomes(bundle, scenes: list[Path], register: str = "auto",
+                  zoom: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """Confidence (N,) and right (N,) of every ground-truth instance on the scenes for one bundle
     object (edge.bundle.Bundle; edge.loop + edge.scoring, as replay scores; every pose counted,
-    whatever its status; confidence 0 and wrong where it got none), with EstimatorConfig.register.
+    whatever its status; confidence 0 and wrong where it got none), with EstimatorConfig.register
+    and .zoom.
     A pose the ok rule distrusts whatever the threshold (too little coverage or surface in view,
     edge.estimator.Estimator.distrust) counts with confidence 0: no threshold makes it ok."""
     from edge.estimator import OK, Estimator, EstimatorConfig
     from edge.replay import replay
 
-    est = Estimator([bundle], EstimatorConfig(min_confidence=0.0, register=register))
+    est = Estimator([bundle], EstimatorConfig(min_confidence=0.0, register=register, zoom=zoom))
     ts = replay(scenes, est, []).targets
     return (np.array([(t.confidence or 0.0) if t.status == OK else 0.0 for t in ts], np.float64),
             np.array([t.correct and t.confidence is not None for t in ts], bool))
@@ -124,13 +138,22 @@ def pose_outcomes(bundle, scenes: list[Path], register: str = "auto") -> tuple[n
 
 def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION_FRAMES,
               precision: float = PRECISION, keep_scenes: bool = False) -> list[dict]:
-    """Render the validation scenes of each object, choose its tau*, write the manifest's confidence
-    section (schema 2: each objects[k]'s); returns the sections, in object order."""
+    """Render the validation scenes of each object, decide its zoom pass, choose its tau*, write the
+    manifest's confidence section (schema 2: each objects[k]'s) and zoom; returns the sections, in
+    object order."""
     from edge.bundle import MANIFEST, load_objects, write_manifest
     from export.workdir import object_folders
 
     bundle_dir, work = Path(bundle_dir), Path(work)
-    objects = load_objects(bundle_dir)  # refuse a bad bundle before rendering anything
+    load_objects(bundle_dir)  # refuse a bad bundle before touching or rendering anything
+    manifest = json.loads((bundle_dir / MANIFEST).read_text())
+    entries = manifest["objects"] if "objects" in manifest else [manifest]
+    for e in entries:  # a zoom pass an earlier calibration dropped is a candidate again
+        dropped = (e.get("confidence") or {}).get("zoom_pass", {}).get("target")
+        if dropped and e.get("zoom") is None:
+            e["zoom"] = dropped
+    write_manifest(bundle_dir, manifest)
+    objects = load_objects(bundle_dir)
     folders = object_folders(work)
     if len(folders) != len(objects):
         raise ValueError(f"{work} has {len(folders)} objects, bundle {bundle_dir} {len(objects)}")
@@ -141,7 +164,14 @@ def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION
     for b, folder in zip(objects, folders):
         scenes = render_validation(folder, root if len(objects) == 1 else root / b.name, frames)
         c, right = pose_outcomes(b, scenes)
-        below = pose_outcomes(b, scenes, register="always")
+        zoom, zoom_pass = "auto", None
+        if b.zoom is not None:
+            c_off, right_off = pose_outcomes(b, scenes, zoom="off")
+            kept = keeps_zoom(int(right.sum()), int(right_off.sum()))
+            zoom_pass = {"right_with": int(right.sum()), "right_without": int(right_off.sum()), "kept": kept}
+            if not kept:
+                c, right, zoom = c_off, right_off, "off"
+        below = pose_outcomes(b, scenes, register="always", zoom=zoom)
         tau, reached = choose_threshold(c, right, precision, below=below)
         c, right = at_threshold(tau, c, right, below)
         above = c >= tau
@@ -150,9 +180,12 @@ def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION
                                        "frames": 2 * frames, "targets": int(len(c)), "right": int(right.sum())},
                          "ok_at_threshold": {"right": int((right & above).sum()),
                                              "wrong": int((~right & above).sum())}})
-    manifest = json.loads((bundle_dir / MANIFEST).read_text())
-    for k, section in enumerate(sections):
-        (manifest["objects"][k] if "objects" in manifest else manifest)["confidence"] = section
+        if zoom_pass is not None:
+            sections[-1]["zoom_pass"] = zoom_pass
+    for e, section in zip(entries, sections):
+        e["confidence"] = section
+        if not section.get("zoom_pass", {"kept": True})["kept"]:
+            section["zoom_pass"]["target"] = e.pop("zoom")
     write_manifest(bundle_dir, manifest)
     load_objects(bundle_dir)
     if not keep_scenes:

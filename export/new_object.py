@@ -14,7 +14,8 @@ Steps (each also a subcommand, all resumable through the work folder):
   5. quantize  U8S8 static QDQ + accuracy gate (fp32 kept where it fails)
   6. bundle    manifest + ONNX + model points into --out, verified
   7. confidence the ok threshold, chosen on validation scenes rendered with
-               seeds used nowhere else (export.confidence), into the manifest
+               seeds used nowhere else (export.confidence), into the manifest;
+               the same scenes decide whether each object keeps its zoom pass
 """
 from __future__ import annotations
 
@@ -181,6 +182,10 @@ def main(argv: list[str]) -> int:
         print(f"      {b.name}: min_confidence {c['min_confidence']:.3f} ({'' if c['reached'] else 'NOT '}reaching "
               f"{c['precision_target']:.0%} right ok poses on {c['chosen_on']['targets']} instances: "
               f"{c['ok_at_threshold']['right']} right, {c['ok_at_threshold']['wrong']} wrong above it)")
+        if "zoom_pass" in c:
+            z = c["zoom_pass"]
+            print(f"      {b.name}: zoom pass {'kept' if z['kept'] else 'dropped'} ({z['right_with']} right poses "
+                  f"with it, {z['right_without']} without)")
     for b in load_objects(a.out):
         print(b.summary())
     print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))

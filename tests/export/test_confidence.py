@@ -72,3 +72,44 @@ def test_each_threshold_is_scored_on_the_poses_it_gives():
     assert choose_threshold(c, right, below=worse, min_ok=1) == (pytest.approx(0.998), True)
     with pytest.raises(ValueError, match="same length"):
         at_threshold(0.9, c, right, (c[:2], right[:2]))
+
+
+def test_a_zoom_pass_is_kept_only_where_it_makes_more_poses_right(tmp_path, monkeypatch):
+    import json
+
+    from edge.bundle import load_bundle
+    from export import confidence, workdir
+    from tests.support import synthetic as synth
+
+    zoom = {"object_px": 52.0, "max_zoom": 2.0}
+    bundle = synth.make_decoder_bundle(tmp_path / "b", synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT),
+                                       zoom=zoom)
+    c = np.linspace(0.999, 0.95, 24)  # 24 validation poses, the least confident ones wrong
+    right = {"auto": np.arange(24) < 12, "off": np.arange(24) < 20}  # which zoom setting makes more right
+    calls = []
+
+    def outcomes(b, scenes, register="auto", zoom="auto"):
+        calls.append((register, zoom))
+        return c, right[zoom]
+
+    monkeypatch.setattr(confidence, "render_validation", lambda folder, out, frames: out.mkdir(parents=True) or [])
+    monkeypatch.setattr(confidence, "pose_outcomes", outcomes)
+    monkeypatch.setattr(workdir, "object_folders", lambda work: [tmp_path / "work"])
+    assert confidence.keeps_zoom(5, 4) and not confidence.keeps_zoom(4, 4) and not confidence.keeps_zoom(3, 4)
+
+    # without it more poses are right: the target moves aside, the threshold is chosen on the poses without it
+    [s] = confidence.calibrate(bundle, tmp_path / "work")
+    assert calls == [("auto", "auto"), ("auto", "off"), ("always", "off")]
+    assert s["zoom_pass"] == {"right_with": 12, "right_without": 20, "kept": False, "target": zoom}
+    assert s["chosen_on"]["right"] == 20 and s["reached"]
+    m = json.loads((bundle / "manifest.json").read_text())
+    assert "zoom" not in m and m["confidence"] == s and load_bundle(bundle).zoom is None
+
+    # calibrated again where the zoom pass helps: the target is a candidate again, and comes back
+    right["auto"], right["off"] = right["off"], right["auto"]
+    calls.clear()
+    [s] = confidence.calibrate(bundle, tmp_path / "work")
+    assert calls == [("auto", "auto"), ("auto", "off"), ("always", "auto")]
+    assert s["zoom_pass"] == {"right_with": 20, "right_without": 12, "kept": True}
+    assert json.loads((bundle / "manifest.json").read_text())["zoom"] == zoom
+    assert load_bundle(bundle).zoom is not None
