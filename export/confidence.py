@@ -145,7 +145,10 @@ def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION
     from export.workdir import object_folders
 
     bundle_dir, work = Path(bundle_dir), Path(work)
-    load_objects(bundle_dir)  # refuse a bad bundle before touching or rendering anything
+    n = len(load_objects(bundle_dir))  # refuse a bad bundle (or work folder) before touching or rendering anything
+    folders = object_folders(work)
+    if len(folders) != n:
+        raise ValueError(f"{work} has {len(folders)} objects, bundle {bundle_dir} {n}")
     manifest = json.loads((bundle_dir / MANIFEST).read_text())
     entries = manifest["objects"] if "objects" in manifest else [manifest]
     for e in entries:  # a zoom pass an earlier calibration dropped is a candidate again
@@ -154,9 +157,6 @@ def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION
             e["zoom"] = dropped
     write_manifest(bundle_dir, manifest)
     objects = load_objects(bundle_dir)
-    folders = object_folders(work)
-    if len(folders) != len(objects):
-        raise ValueError(f"{work} has {len(folders)} objects, bundle {bundle_dir} {len(objects)}")
     root = work / "validation"
     if root.exists():
         shutil.rmtree(root)

@@ -113,3 +113,16 @@ def test_a_zoom_pass_is_kept_only_where_it_makes_more_poses_right(tmp_path, monk
     assert s["zoom_pass"] == {"right_with": 20, "right_without": 12, "kept": True}
     assert json.loads((bundle / "manifest.json").read_text())["zoom"] == zoom
     assert load_bundle(bundle).zoom is not None
+
+
+def test_a_work_folder_of_other_objects_is_refused_before_the_bundle_is_touched(tmp_path, monkeypatch):
+    from export import confidence, workdir
+    from tests.support import synthetic as synth
+
+    bundle = synth.make_decoder_bundle(tmp_path / "b", synth.Box(synth.EXTENT, synth.R_DEFAULT, synth.T_DEFAULT),
+                                       zoom={"object_px": 52.0, "max_zoom": 2.0})
+    before = (bundle / "manifest.json").read_bytes()
+    monkeypatch.setattr(workdir, "object_folders", lambda work: [tmp_path / "a", tmp_path / "c"])
+    with pytest.raises(ValueError, match="has 2 objects, bundle .* 1"):
+        confidence.calibrate(bundle, tmp_path / "work")
+    assert (bundle / "manifest.json").read_bytes() == before and not (tmp_path / "work").exists()
