@@ -95,12 +95,15 @@ def test_a_zoom_pass_is_kept_only_where_it_makes_more_poses_right(tmp_path, monk
     monkeypatch.setattr(confidence, "render_validation", lambda folder, out, frames: out.mkdir(parents=True) or [])
     monkeypatch.setattr(confidence, "pose_outcomes", outcomes)
     monkeypatch.setattr(workdir, "object_folders", lambda work: [tmp_path / "work"])
-    assert confidence.keeps_zoom(5, 4) and not confidence.keeps_zoom(4, 4) and not confidence.keeps_zoom(3, 4)
+    assert confidence.keeps_zoom(5, 4) and confidence.keeps_zoom(4, 4) and not confidence.keeps_zoom(3, 4)
+    assert confidence.keeps_zoom(4, 4, 3, 2) and confidence.keeps_zoom(4, 4, 2, 2)  # a tie keeps it
+    assert not confidence.keeps_zoom(4, 4, 2, 3) and not confidence.keeps_zoom(3, 4, 3, 0)
 
     # without it more poses are right: the target moves aside, the threshold is chosen on the poses without it
     [s] = confidence.calibrate(bundle, tmp_path / "work")
     assert calls == [("auto", "auto"), ("auto", "off"), ("always", "off")]
-    assert s["zoom_pass"] == {"right_with": 12, "right_without": 20, "kept": False, "target": zoom}
+    assert s["zoom_pass"] == {"right_with": 12, "right_without": 20, "trusted_with": 12, "trusted_without": 20,
+                              "kept": False, "target": zoom}
     assert s["chosen_on"]["right"] == 20 and s["reached"]
     m = json.loads((bundle / "manifest.json").read_text())
     assert "zoom" not in m and m["confidence"] == s and load_bundle(bundle).zoom is None
@@ -110,7 +113,8 @@ def test_a_zoom_pass_is_kept_only_where_it_makes_more_poses_right(tmp_path, monk
     calls.clear()
     [s] = confidence.calibrate(bundle, tmp_path / "work")
     assert calls == [("auto", "auto"), ("auto", "off"), ("always", "auto")]
-    assert s["zoom_pass"] == {"right_with": 20, "right_without": 12, "kept": True}
+    assert s["zoom_pass"] == {"right_with": 20, "right_without": 12, "trusted_with": 20, "trusted_without": 12,
+                              "kept": True}
     assert json.loads((bundle / "manifest.json").read_text())["zoom"] == zoom
     assert load_bundle(bundle).zoom is not None
 
