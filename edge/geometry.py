@@ -146,13 +146,19 @@ def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64)
 
 
-def principal_extents(points: np.ndarray) -> np.ndarray:
-    """(3,), largest first, in the points' units: the widths of points (N,3) along their principal
-    axes (of their covariance)."""
+def principal_axes(points: np.ndarray) -> np.ndarray:
+    """(3,3): the principal axes of points (N,3) (of their covariance about their mean) as columns,
+    least variance first."""
     p = np.asarray(points, dtype=np.float64)
     p = p - p.mean(axis=0)
-    _, axes = np.linalg.eigh(p.T @ p)
-    return np.sort(np.ptp(p @ axes, axis=0))[::-1]
+    return np.linalg.eigh(p.T @ p)[1]
+
+
+def principal_extents(points: np.ndarray) -> np.ndarray:
+    """(3,), largest first, in the points' units: the widths of points (N,3) along their principal
+    axes (principal_axes)."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.sort(np.ptp((p - p.mean(axis=0)) @ principal_axes(p), axis=0))[::-1]
 
 
 def bbox_keypoints(points: np.ndarray, scale: float = 2.0) -> np.ndarray:

@@ -111,17 +111,14 @@ def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: 
     coarse = pts[voting.subsample(len(pts), st.coarse_points)]
     b = icp.refine_many(coarse, surface, Rs, ts, max_distance=0.5 * diameter, iterations=st.coarse_iterations,
                         lookup="coarse")
-    s = (candidates.agreement_many(coarse, surface, b.R, b.t, distance, sensor, coarse=True)
-         * candidates.coverage_many(coarse, surface, b.R, b.t, K, depth, distance, sensor, st.model_step)[0])
-    best = np.argsort(-s, kind="stable")[:st.keep]
+    best = np.argsort(-_coarse_support(coarse, surface, b, K, depth, distance, sensor, st), kind="stable")[:st.keep]
     if hint is not None:  # the hint is refined whatever its coarse support, as the first
         best = np.concatenate([[0], best[best != 0]])
         # from its own pose: the local refinement of a pose already near
         b.R[0], b.t[0] = Rs[0], ts[0]
 
-    fR, ft = refine(pts, surface, diameter, b.R[best], b.t[best], st)
-    a = candidates.agreement_many(pts, surface, fR, ft, distance, sensor)
-    cov, vis = candidates.coverage_many(pts, surface, fR, ft, K, depth, distance, sensor)
+    fR, ft, a, cov, vis = _refined_support(pts, surface, diameter, b.R[best], b.t[best], K, depth, distance, sensor,
+                                           st)
     sup = a * cov
     i = int(np.argmax(sup))
     if hint is not None and sup[i] <= sup[0] + st.margin:
@@ -129,6 +126,23 @@ def register(points: np.ndarray, surface: icp.ModelSurface, diameter: float, K: 
     rival, gap = _rival(surface, fR, ft, sup, i, RIVAL_DISTANCE * diameter, symmetric)
     return Registration(fR[i], ft[i], float(a[i]), float(cov[i]), float(vis[i]),
                         from_hint=hint is not None and i == 0, rival_support=rival, rival_distance=gap)
+
+
+def _coarse_support(sample: np.ndarray, surface: icp.ModelSurface, b: icp.IcpBatch, K: np.ndarray,
+                    depth: np.ndarray, distance: float, sensor: str, st: RegisterSettings) -> np.ndarray:
+    """(H,) support of the coarse poses b on the sample they were refined on (coarse lookups)."""
+    return (candidates.agreement_many(sample, surface, b.R, b.t, distance, sensor, coarse=True)
+            * candidates.coverage_many(sample, surface, b.R, b.t, K, depth, distance, sensor, st.model_step)[0])
+
+
+def _refined_support(pts: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np.ndarray, t: np.ndarray,
+                     K: np.ndarray, depth: np.ndarray, distance: float, sensor: str, st: RegisterSettings):
+    """The fine step (refine) of poses R (H,3,3), t (H,3) and their figures on all the blob's points:
+    (R, t, agreement (H,), coverage (H,), visible (H,))."""
+    fR, ft = refine(pts, surface, diameter, R, t, st)
+    a = candidates.agreement_many(pts, surface, fR, ft, distance, sensor)
+    cov, vis = candidates.coverage_many(pts, surface, fR, ft, K, depth, distance, sensor)
+    return fR, ft, a, cov, vis
 
 
 def _rival(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, sup: np.ndarray, i: int, far: float,
@@ -153,9 +167,8 @@ TURNS = np.deg2rad([20.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0, 340.0])
 def turns(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The pose R (3,3), t (3,) turned about each principal axis of the model (through its centre)
     by each of TURNS: (R (3T,3,3), t (3T,3)). The model centre stays where the pose puts it."""
-    p = surface.points
-    c = p.mean(0)
-    _, axes = np.linalg.eigh((p - c).T @ (p - c))
+    c = surface.points.mean(0)
+    axes = geometry.principal_axes(surface.points)
     dR = geometry.rotation_vectors((axes.T[:, None, :] * TURNS[None, :, None]).reshape(-1, 3))
     Rs = np.asarray(R, np.float64) @ dR
     return Rs, np.asarray(t, np.float64) + R @ c - Rs @ c
@@ -179,14 +192,12 @@ def turned_rival(points: np.ndarray, surface: icp.ModelSurface, diameter: float,
     sample = pts[voting.subsample(len(pts), settings.coarse_points)]
     b = icp.refine_many(sample, surface, Rs, ts, max_distance=0.1 * diameter, iterations=settings.coarse_iterations,
                         lookup=settings.lookup)
-    s = (candidates.agreement_many(sample, surface, b.R, b.t, distance, sensor, coarse=True)
-         * candidates.coverage_many(sample, surface, b.R, b.t, K, depth, distance, sensor, settings.model_step)[0])
+    s = _coarse_support(sample, surface, b, K, depth, distance, sensor, settings)
     # the best supported turns refined as the registration's fine step: one that slides back towards
     # the pose ends on it, not a few millimetres past the rival distance
     best = np.argsort(-s, kind="stable")[:settings.keep]
-    fR, ft = refine(pts, surface, diameter, b.R[best], b.t[best], settings)
-    a = candidates.agreement_many(pts, surface, fR, ft, distance, sensor)
-    cov, _ = candidates.coverage_many(pts, surface, fR, ft, K, depth, distance, sensor)
+    fR, ft, a, cov, _ = _refined_support(pts, surface, diameter, b.R[best], b.t[best], K, depth, distance, sensor,
+                                         settings)
     R_all = np.concatenate([np.asarray(R, np.float64)[None], fR])
     t_all = np.concatenate([np.asarray(t, np.float64)[None], ft])
     sup = np.concatenate([[np.inf], a * cov])  # the pose itself is never its own rival
