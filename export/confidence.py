@@ -26,8 +26,10 @@ go into the manifest's `confidence` section, which the edge reads
 (edge.bundle, edge.estimator.ok_threshold).
 
 The same frames decide whether the object keeps its zoom pass (edge.zoom, the manifest's
-`zoom`): it is dropped only where fewer validation poses are right with it than without it,
-or as many and fewer of the right ones pass the ok rule but for the threshold (keeps_zoom); else the target moves into `confidence.zoom_pass.target` (the edge then runs no
+`zoom`): the pass costs a network run and the posing of its blobs, so it is kept only where it
+helps (keeps_zoom): more validation poses right with it than without it, or as many and more ok
+poses at each setting's own threshold, or as many of both and more that pass the ok rule but for
+the threshold. Else the target moves into `confidence.zoom_pass.target` (the edge then runs no
 zoom pass for that object, and a later calibration starts from it again), and the threshold is
 chosen on the poses without it.
 """
@@ -36,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,12 +116,43 @@ def render_validation(work: Path, out: Path, frames: int = VALIDATION_FRAMES) ->
     return render_scene_pair(load_object_mesh(read_object(work)), out, VALIDATION_SEEDS, frames, VALIDATION_LOOKALIKES)
 
 
-def keeps_zoom(right_with: int, right_without: int, trusted_with: int = 0, trusted_without: int = 0) -> bool:
-    """Whether an object keeps its zoom pass: unless fewer validation poses are right with it, or as
-    many and fewer of them pass the ok rule but for the threshold (trusted: confidence > 0 in
-    pose_outcomes). A tie in both keeps it: the 30-minute duck tied on its validation renders (45 / 37
-    each way), yet without the pass 34 of its 48 test poses were ok, not 44."""
-    return (right_with, trusted_with) >= (right_without, trusted_without)
+@dataclass(frozen=True)
+class ZoomFigures:
+    """What one zoom setting gives on the validation frames: poses right, poses ok at the setting's
+    own threshold (0 where none is reached), and poses the ok rule passes but for the threshold."""
+    right: int
+    ok: int
+    trusted: int
+
+
+def keeps_zoom(with_pass: ZoomFigures, without: ZoomFigures) -> bool:
+    """Whether an object keeps its zoom pass: only where it helps, (right, ok, trusted) compared in
+    that order. A full tie drops it: it costs a network run and the posing of its blobs for nothing
+    the frames can see (the three-object bundle's pear: 32 / 32 right, 28 / 28 trusted, no threshold
+    either way). The ok count at each setting's own threshold is what tells the 30-minute duck's tie
+    (45 / 37 right and trusted both ways) apart: without the pass 34 of its 48 test poses were ok,
+    not 44."""
+    return (with_pass.right, with_pass.ok, with_pass.trusted) > (without.right, without.ok, without.trusted)
+
+
+@dataclass(frozen=True)
+class _Setting:
+    """One zoom setting's poses at its own threshold: tau*, reached, the (confidence, right) (N,)
+    each frame gives at tau* (at_threshold) and the setting's ZoomFigures."""
+    tau: float
+    reached: bool
+    confidence: np.ndarray
+    right: np.ndarray
+    figures: ZoomFigures
+
+
+def _at_own_threshold(c: np.ndarray, right: np.ndarray, below: tuple[np.ndarray, np.ndarray],
+                      precision: float) -> _Setting:
+    """The _Setting of poses (c, right) (N,) with their register-always poses below."""
+    tau, reached = choose_threshold(c, right, precision, below=below)
+    ct, rt = at_threshold(tau, c, right, below)
+    ok = int((rt & (ct >= tau)).sum()) if reached else 0
+    return _Setting(tau, reached, ct, rt, ZoomFigures(int(right.sum()), ok, int(((c > 0) & right).sum())))
 
 
 def pose_outcomes(bundle, scenes: list[Path], register: str = "auto",
@@ -166,18 +200,19 @@ def calibrate(bundle_dir: str | Path, work: str | Path, frames: int = VALIDATION
     for b, folder in zip(objects, folders):
         scenes = render_validation(folder, root if len(objects) == 1 else root / b.name, frames)
         c, right = pose_outcomes(b, scenes)
-        zoom, zoom_pass = "auto", None
+        chosen = _at_own_threshold(c, right, pose_outcomes(b, scenes, register="always"), precision)
+        zoom_pass = None
         if b.zoom is not None:
             c_off, right_off = pose_outcomes(b, scenes, zoom="off")
-            trusted, trusted_off = int(((c > 0) & right).sum()), int(((c_off > 0) & right_off).sum())
-            kept = keeps_zoom(int(right.sum()), int(right_off.sum()), trusted, trusted_off)
-            zoom_pass = {"right_with": int(right.sum()), "right_without": int(right_off.sum()),
-                         "trusted_with": trusted, "trusted_without": trusted_off, "kept": kept}
+            off = _at_own_threshold(c_off, right_off, pose_outcomes(b, scenes, register="always", zoom="off"),
+                                    precision)
+            w, wo = chosen.figures, off.figures
+            kept = keeps_zoom(w, wo)
+            zoom_pass = {"right_with": w.right, "right_without": wo.right, "ok_with": w.ok, "ok_without": wo.ok,
+                         "trusted_with": w.trusted, "trusted_without": wo.trusted, "kept": kept}
             if not kept:
-                c, right, zoom = c_off, right_off, "off"
-        below = pose_outcomes(b, scenes, register="always", zoom=zoom)
-        tau, reached = choose_threshold(c, right, precision, below=below)
-        c, right = at_threshold(tau, c, right, below)
+                chosen = off
+        tau, reached, c, right = chosen.tau, chosen.reached, chosen.confidence, chosen.right
         above = c >= tau
         sections.append({"min_confidence": tau, "precision_target": precision, "reached": reached, "floor": FLOOR,
                          "chosen_on": {"scenes": ["unoccluded", "occluded"], "seeds": list(VALIDATION_SEEDS),

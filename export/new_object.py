@@ -185,7 +185,8 @@ def main(argv: list[str]) -> int:
         if "zoom_pass" in c:
             z = c["zoom_pass"]
             print(f"      {b.name}: zoom pass {'kept' if z['kept'] else 'dropped'} ({z['right_with']} right poses "
-                  f"with it, {z['right_without']} without; trusted {z['trusted_with']} / {z['trusted_without']})")
+                  f"with it, {z['right_without']} without; ok at each one's threshold {z['ok_with']} / "
+                  f"{z['ok_without']}; trusted {z['trusted_with']} / {z['trusted_without']})")
     for b in load_objects(a.out):
         print(b.summary())
     print(f"done in {(time.time() - t0) / 60:.1f} min" + (f" (budget {a.minutes:g})" if a.minutes > 0 else ""))

@@ -234,3 +234,49 @@ def test_a_turned_pose_is_a_rival_only_where_the_scene_cannot_tell_it_apart(surf
     rival, gap = register.turned_rival(pts, surface, d, R_TRUE, T_TRUE, K, depth, 0.005)
     assert own > 0.9 and rival < own - 0.1
     assert register.turned_rival(pts[:2], surface, d, R_TRUE, T_TRUE, K, depth, 0.005) == (0.0, 0.0)
+
+
+def test_an_arc_is_the_run_of_steps_as_well_supported_as_the_pose():
+    s = np.array([0.5, 0.9, 0.97, 1.0, 0.98, 0.7, 0.99])
+    assert register.arc(s, 3, 0.04) == (1, 1)  # 0.9 and 0.7 end it; the 0.99 beyond does not join
+    assert register.arc(s, 3, 0.3) == (2, 3)  # wraps round: 0.5 ends it on both sides
+    assert register.arc(np.ones(5), 2, 0.01) is None  # the whole turn: a symmetry, not an arc
+
+
+def test_the_mean_of_turns_along_an_arc_is_its_middle():
+    R0 = synth.rotation(0.3, -0.2, 1.0)
+    Rs = R0 @ geometry.rotation_vectors(np.outer(np.deg2rad([-10.0, 20.0, 50.0]), [0.0, 0.0, 1.0]))
+    R, t = register.mean_pose(Rs, np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 2.0], [0.0, 0.0, 3.0]]))
+    assert np.allclose(R, R0 @ geometry.rotation_vectors(np.deg2rad([[0.0, 0.0, 20.0]]))[0]) and np.allclose(t, [0, 0, 2])
+    assert np.isclose(np.linalg.det(R), 1.0)
+
+
+def _mug(n: int = 4000) -> np.ndarray:
+    """The cylinder with a handle: a block 3-6 cm out from its side along +x (model frame)."""
+    rng = np.random.default_rng(4)
+    block = np.concatenate([synth.box_points(np.array([0.03, 0.02, 0.08]), 10) + [0.065, 0.0, 0.0]])
+    return np.concatenate([_cylinder(n), block[rng.permutation(len(block))[:n // 6]]])
+
+
+def test_an_ambiguous_pose_is_moved_to_the_middle_of_its_arc():
+    # the mug seen from the side with its handle straight behind the body: every turn about its
+    # axis that keeps the handle hidden fits the view as well; started 25 degrees round, the pose
+    # comes back to the middle of that arc, where the handle truly is
+    mug = icp.model_surface(_mug())
+    d = _diameter(mug.points[::8])
+    Kg = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # model x (the handle) away from the camera
+    t = np.array([0.0, 0.0, 0.45])
+    pts, depth = _seen(mug.points @ R.T + t, Kg)
+    start = R @ geometry.rotation_vectors(np.deg2rad([[0.0, 0.0, 25.0]]))[0]
+    t_start = t + R @ [0.0, 0.0, 0.0] - start @ [0.0, 0.0, 0.0]
+    out = register.centred(pts, mug, d, start, t_start, Kg, depth, 0.004, margin=0.04)
+    assert out is not None
+    Rc, tc, width = out
+    assert np.degrees(width) >= 30  # the handle hides over a whole arc of turns
+    assert rotation_angle_deg(Rc @ R.T) < 10 < rotation_angle_deg(start @ R.T)
+    assert metrics.add(Rc, tc, R, t, mug.points) < metrics.add(start, t_start, R, t, mug.points)
+    # the L fits its view in one pose only: no arc, nothing moves
+    pts, depth = _view()
+    assert register.centred(pts, icp.model_surface(_model()), 0.1, R_TRUE, T_TRUE, K, depth, 0.005) is None
+    assert register.centred(pts[:2], mug, d, R, t, Kg, depth, 0.004) is None

@@ -95,15 +95,17 @@ def test_a_zoom_pass_is_kept_only_where_it_makes_more_poses_right(tmp_path, monk
     monkeypatch.setattr(confidence, "render_validation", lambda folder, out, frames: out.mkdir(parents=True) or [])
     monkeypatch.setattr(confidence, "pose_outcomes", outcomes)
     monkeypatch.setattr(workdir, "object_folders", lambda work: [tmp_path / "work"])
-    assert confidence.keeps_zoom(5, 4) and confidence.keeps_zoom(4, 4) and not confidence.keeps_zoom(3, 4)
-    assert confidence.keeps_zoom(4, 4, 3, 2) and confidence.keeps_zoom(4, 4, 2, 2)  # a tie keeps it
-    assert not confidence.keeps_zoom(4, 4, 2, 3) and not confidence.keeps_zoom(3, 4, 3, 0)
+    keeps, Z = confidence.keeps_zoom, confidence.ZoomFigures  # (right, ok at its own threshold, trusted)
+    assert keeps(Z(5, 0, 0), Z(4, 9, 9)) and not keeps(Z(3, 9, 9), Z(4, 0, 0))  # more right first
+    assert keeps(Z(4, 3, 0), Z(4, 2, 9)) and not keeps(Z(4, 2, 9), Z(4, 3, 0))  # then more ok
+    assert keeps(Z(4, 2, 3), Z(4, 2, 2)) and not keeps(Z(4, 2, 2), Z(4, 2, 3))  # then more trusted
+    assert not keeps(Z(4, 0, 2), Z(4, 0, 2))  # a full tie drops it: the pass costs a network run
 
     # without it more poses are right: the target moves aside, the threshold is chosen on the poses without it
     [s] = confidence.calibrate(bundle, tmp_path / "work")
-    assert calls == [("auto", "auto"), ("auto", "off"), ("always", "off")]
-    assert s["zoom_pass"] == {"right_with": 12, "right_without": 20, "trusted_with": 12, "trusted_without": 20,
-                              "kept": False, "target": zoom}
+    assert calls == [("auto", "auto"), ("always", "auto"), ("auto", "off"), ("always", "off")]
+    assert s["zoom_pass"] == {"right_with": 12, "right_without": 20, "ok_with": 12, "ok_without": 20,
+                              "trusted_with": 12, "trusted_without": 20, "kept": False, "target": zoom}
     assert s["chosen_on"]["right"] == 20 and s["reached"]
     m = json.loads((bundle / "manifest.json").read_text())
     assert "zoom" not in m and m["confidence"] == s and load_bundle(bundle).zoom is None
@@ -112,11 +114,26 @@ def test_a_zoom_pass_is_kept_only_where_it_makes_more_poses_right(tmp_path, monk
     right["auto"], right["off"] = right["off"], right["auto"]
     calls.clear()
     [s] = confidence.calibrate(bundle, tmp_path / "work")
-    assert calls == [("auto", "auto"), ("auto", "off"), ("always", "auto")]
-    assert s["zoom_pass"] == {"right_with": 20, "right_without": 12, "trusted_with": 20, "trusted_without": 12,
-                              "kept": True}
+    assert calls == [("auto", "auto"), ("always", "auto"), ("auto", "off"), ("always", "off")]
+    assert s["zoom_pass"] == {"right_with": 20, "right_without": 12, "ok_with": 20, "ok_without": 12,
+                              "trusted_with": 20, "trusted_without": 12, "kept": True}
     assert json.loads((bundle / "manifest.json").read_text())["zoom"] == zoom
     assert load_bundle(bundle).zoom is not None
+
+    # as many right, but the pass's poses score lower: fewer reach its own threshold, so it goes
+    c_with = np.where(np.arange(24) < 12, c, 0.5)  # its 8 other right poses too little confident
+    right20 = np.arange(24) < 20
+    outcomes_by_zoom = {"auto": (c_with, right20), "off": (c, right20)}
+    monkeypatch.setattr(confidence, "pose_outcomes", lambda b, scenes, register="auto", zoom="auto":
+                        outcomes_by_zoom[zoom])
+    [s] = confidence.calibrate(bundle, tmp_path / "work")
+    assert (s["zoom_pass"]["right_with"], s["zoom_pass"]["ok_with"], s["zoom_pass"]["ok_without"]) == (20, 12, 20)
+    assert not s["zoom_pass"]["kept"] and s["ok_at_threshold"]["right"] == 20
+
+    # a full tie (right, ok and trusted) drops it too: it costs a network run for nothing the frames see
+    outcomes_by_zoom["auto"] = outcomes_by_zoom["off"]
+    [s] = confidence.calibrate(bundle, tmp_path / "work")
+    assert not s["zoom_pass"]["kept"] and load_bundle(bundle).zoom is None
 
 
 def test_a_work_folder_of_other_objects_is_refused_before_the_bundle_is_touched(tmp_path, monkeypatch):

@@ -32,11 +32,12 @@ def test_new_object_end_to_end(tmp_path, capsys):
     assert 0.9 <= c["min_confidence"] <= 1.0
     # the bundle's threshold; an unreached precision target (likely after 1 epoch) makes no pose ok
     assert b.min_confidence == (c["min_confidence"] if c["reached"] else float("inf"))
-    # the same frames decide the zoom pass: dropped from the manifest only where it makes fewer poses right
-    from export.confidence import keeps_zoom
+    # the same frames decide the zoom pass: kept in the manifest only where it helps
+    from export.confidence import ZoomFigures, keeps_zoom
 
     z = c["zoom_pass"]
-    assert z["kept"] == keeps_zoom(z["right_with"], z["right_without"], z["trusted_with"], z["trusted_without"])
+    assert z["kept"] == keeps_zoom(ZoomFigures(z["right_with"], z["ok_with"], z["trusted_with"]),
+                                   ZoomFigures(z["right_without"], z["ok_without"], z["trusted_without"]))
     assert z["kept"] == ("zoom" in m) == (b.zoom is not None)
     assert ("target" in z) != z["kept"]
     assert not (tmp_path / "work" / "validation").exists()
