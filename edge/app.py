@@ -240,7 +240,6 @@ def run_main(argv: list[str]) -> int:
                           refine=st["estimator.refine"], ok_min_coverage=st["estimator.ok_min_coverage"],
                           ok_min_visible=st["estimator.ok_min_visible"], ok_unique=st["estimator.ok_unique"],
                           ok_rival_margin=st["estimator.ok_rival_margin"], ok_blob_margin=st["estimator.ok_blob_margin"],
-                          centre_ambiguous=st["estimator.centre_ambiguous"],
                           ok_max_flush=st["estimator.ok_max_flush"], ok_max_colour=st["estimator.ok_max_colour"],
                           object_threads=st["estimator.object_threads"])
     try:

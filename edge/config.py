@@ -94,9 +94,6 @@ SPEC: dict[str, Setting] = {
     "estimator.ok_rival_margin": Setting("float", 0.04, _range(0, 1),
                                          "with ok_unique: a pose 0.1 d away whose support is within this of the "
                                          "pose's own makes it low_confidence"),
-    "estimator.centre_ambiguous": Setting("bool", True, None,
-                                          "an ambiguous pose of a part that is not symmetric is moved to the middle "
-                                          "of the arc of turns the scene supports as well (stays low_confidence)"),
     "estimator.ok_blob_margin": Setting("float", 0.1, _range(0, 1),
                                         "with ok_unique and max_instances 1: a pose elsewhere in the frame whose "
                                         "rank is within this of the pose's own makes it low_confidence"),

@@ -55,8 +55,6 @@ class PoseResult:
     rival: with config ok_unique, the distance (metres, ADD(-S)) of another pose of the same
     pixels that the scene supports within ok_rival_margin as well, which makes the pose not ok
     (0: none found, or not looked for).
-    centred: the pose was ambiguous (rival) and is the middle of the arc of turns the scene
-    supports as well (edge.register.centred, config centre_ambiguous); its figures are the middle's.
     flush: the share of the pose's outline where the scene's surface runs on at the model's depth
     (edge.outline); above config ok_max_flush the pose is not ok (None: not computed).
     colour: the chromaticity distance between the bundle's colour and the pixels the pose shows
@@ -83,7 +81,6 @@ class PoseResult:
     instance: int = 0
     registered: bool = False
     rival: float = 0.0
-    centred: bool = False
     flush: float | None = None
     colour: float | None = None
 
@@ -178,11 +175,6 @@ class EstimatorConfig:
     # can fit a whole one in another pose as well)
     ok_unique: bool = True
     ok_rival_margin: float = 0.04
-    # an ambiguous pose (a rival within ok_rival_margin) of a part that is not symmetric is moved to the
-    # middle of the arc of turns the scene supports as well (edge.register.centred; PoseResult.centred):
-    # a mug with its handle out of view fits any turn that keeps the handle hidden, and the middle
-    # is the least wrong of them. It stays low_confidence
-    centre_ambiguous: bool = True
     # with ok_unique and one instance expected (max_instances 1): a pose elsewhere in the frame, more than
     # instance_separation x the diameter away, ranked within this of the pose's own makes it not ok (a
     # look-alike or a second copy fits as well; Estimator._elsewhere). Wider than ok_rival_margin: the other
@@ -554,28 +546,11 @@ class Estimator:
             res.rival = self._rival(candidates.support(res.confidence, res.coverage), support, gap)
             res.timings["register"] = res.timings.get("register", 0.0) + time.perf_counter() - t5
             res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, res.rival, colour=shade)
-        if res.rival > 0 and cfg.centre_ambiguous and not obj.bundle.symmetric:
-            self._centre(obj, h, R, t, res)
         if not res.reason and obj.stands_off and cfg.ok_max_flush < 1:  # the last figure, for an ok pose only
             res.flush = outline.flush(obj.surface.points, obj.spacing, obj.bundle.diameter, R, t, h.grid.K,
                                       h.grid.depth, cfg.inlier_distance, cfg.sensor)
             res.reason = self.distrust(obj, res.confidence, res.coverage, res.visible, res.rival, res.flush, shade)
         res.status = LOW_CONFIDENCE if res.reason else OK
-
-    def _centre(self, obj: ObjectModel, h: "_Hypothesis", R: np.ndarray, t: np.ndarray, res: PoseResult) -> None:
-        """res's ambiguous pose R, t moved to the middle of its arc of equally supported turns
-        (edge.register.centred), with its figures, when there is one; its status and reason stay."""
-        cfg = self.config
-        t0 = time.perf_counter()
-        c = register.centred(h.points, obj.surface, obj.bundle.diameter, R, t, h.grid.K, h.grid.depth,
-                             cfg.inlier_distance, cfg.sensor, cfg.ok_rival_margin)
-        if c is not None:
-            res.R, res.t, _ = c
-            res.centred = True
-            res.confidence = surface_agreement(h.points, obj.surface, res.R, res.t, cfg.inlier_distance, cfg.sensor)
-            res.coverage, res.visible = candidates.coverage(h.points, obj.surface, res.R, res.t, h.grid.K,
-                                                            h.grid.depth, cfg.inlier_distance, cfg.sensor)
-        res.timings["register"] = res.timings.get("register", 0.0) + time.perf_counter() - t0
 
     def distrust(self, obj: ObjectModel, confidence: float, coverage: float, visible: float,
                  rival: float = 0.0, flush: float = 0.0, colour: float = 0.0) -> str:

@@ -16,9 +16,7 @@ model's surface, and the model can be fitted to them without the radii:
 
 For the ok rule's last check, ``turned_rival`` turns a pose about the model's principal axes and
 refines each turn: a second answer near the kept one (a near-symmetric part turned about its
-axis) that the spread starts seldom reach. Where the scene supports a whole arc of such turns (a
-mug whose handle is out of view), ``centred`` moves an ambiguous pose to the middle of that arc:
-the true pose is anywhere on it, and the middle is the answer least far from all of them.
+axis) that the spread starts seldom reach.
 
 The support, not the ICP residual, decides: a rotation that lays the visible patch onto the
 model's far side fits as closely, but explains less of the surface the model would show.
@@ -166,14 +164,12 @@ def _rival(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, sup: np.ndar
 TURNS = np.deg2rad([20.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0, 340.0])  # about each principal axis
 
 
-def turns(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray,
-          angles: np.ndarray = TURNS) -> tuple[np.ndarray, np.ndarray]:
+def turns(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The pose R (3,3), t (3,) turned about each principal axis of the model (through its centre)
-    by each of angles (A,) (radians): (R (3A,3,3), t (3A,3)), axis by axis (least variance first,
-    geometry.principal_axes). The model centre stays where the pose puts it."""
+    by each of TURNS: (R (3T,3,3), t (3T,3)). The model centre stays where the pose puts it."""
     c = surface.points.mean(0)
     axes = geometry.principal_axes(surface.points)
-    dR = geometry.rotation_vectors((axes.T[:, None, :] * np.asarray(angles)[None, :, None]).reshape(-1, 3))
+    dR = geometry.rotation_vectors((axes.T[:, None, :] * TURNS[None, :, None]).reshape(-1, 3))
     Rs = np.asarray(R, np.float64) @ dR
     return Rs, np.asarray(t, np.float64) + R @ c - Rs @ c
 
@@ -206,88 +202,6 @@ def turned_rival(points: np.ndarray, surface: icp.ModelSurface, diameter: float,
     t_all = np.concatenate([np.asarray(t, np.float64)[None], ft])
     sup = np.concatenate([[np.inf], a * cov])  # the pose itself is never its own rival
     return _rival(surface, R_all, t_all, sup, 0, RIVAL_DISTANCE * diameter, symmetric)
-
-
-ARC_STEP = np.deg2rad(10.0)
-ARC_ANGLES = ARC_STEP * np.arange(-18, 18)  # a full turn about each principal axis; index 18 is the pose
-ARC_MIN_WIDTH = np.deg2rad(20.0)  # the refined turns of an arc spread this far before it is an ambiguity
-
-
-def arc(support: np.ndarray, centre: int, margin: float) -> tuple[int, int] | None:
-    """The steps (before, after) around index centre of a circular sequence of supports (A,) that
-    stay within margin of support[centre]; None when all of them do (the axis is a symmetry)."""
-    n = len(support)
-    near = support >= support[centre] - margin
-    if near.all():
-        return None
-    before = after = 0
-    while near[(centre - before - 1) % n]:
-        before += 1
-    while near[(centre + after + 1) % n]:
-        after += 1
-    return before, after
-
-
-def mean_pose(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The chordal mean of poses R (H,3,3), t (H,3): the rotation nearest the sum of R (SVD,
-    det +1) and the mean translation. For turns along an arc, the arc's middle."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64).sum(0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt, np.asarray(t, np.float64).mean(0)
-
-
-def centred(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np.ndarray, t: np.ndarray,
-            K: np.ndarray, depth: np.ndarray, distance: float, sensor: str = "none", margin: float = 0.04,
-            settings: RegisterSettings = RegisterSettings()) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """The middle of the widest arc of turns the scene supports as well as the pose R (3,3), t (3,):
-    (R, t, the arc's width in radians), or None when no arc is ARC_MIN_WIDTH wide.
-
-    The pose is turned about each principal axis by ARC_ANGLES and each turn takes the coarse steps
-    on a sample of the blob's points (N,3) (settings.coarse_points, pair threshold from a tenth of
-    the diameter), so it settles on the part's own near-symmetry axis, which need not pass through
-    the model centre. The turns on either side of the pose whose support (agreement x coverage)
-    stays within margin of the pose's own form its arc (arc), as wide as the rotation between its
-    two ends once refined (near a pose the scene pins down, the turns slide back onto it and the
-    arc is narrow whatever its steps); their chordal mean (mean_pose), refined
-    (refine), is returned unless the scene supports it by more than margin less than the pose.
-    Meant for a pose the ok rule already calls ambiguous: it does not make one unambiguous, but puts
-    it where the error is smallest whichever turn of the arc is true."""
-    pts = np.asarray(points, np.float64)
-    if len(pts) < 3:
-        return None
-    sample = pts[voting.subsample(len(pts), settings.coarse_points)]
-    Rs, ts = turns(surface, R, t, ARC_ANGLES)
-    b = icp.refine_many(sample, surface, Rs, ts, max_distance=0.1 * diameter, iterations=settings.coarse_iterations,
-                        lookup=settings.lookup)
-    a = candidates.agreement_many(pts, surface, b.R, b.t, distance, sensor)
-    cov, _ = candidates.coverage_many(pts, surface, b.R, b.t, K, depth, distance, sensor)
-    sup = (a * cov).reshape(3, len(ARC_ANGLES))
-    zero = int(np.argmin(np.abs(ARC_ANGLES)))
-    own = candidates.support(*_figures(pts, surface, R, t, K, depth, distance, sensor))
-    widest = None  # (width, indices)
-    for k in range(3):
-        span = arc(sup[k], zero, margin)
-        if span is None:
-            continue
-        idx = k * len(ARC_ANGLES) + (zero + np.arange(-span[0], span[1] + 1)) % len(ARC_ANGLES)
-        width = float(np.radians(geometry.rotation_angle_deg(b.R[idx[0]] @ b.R[idx[-1]].T)))
-        if width >= ARC_MIN_WIDTH and (widest is None or width > widest[0]):
-            widest = (width, idx)
-    if widest is None:
-        return None
-    width, idx = widest
-    Rm, tm = mean_pose(b.R[idx], b.t[idx])
-    fR, ft = refine(pts, surface, diameter, Rm[None], tm[None], settings)
-    if candidates.support(*_figures(pts, surface, fR[0], ft[0], K, depth, distance, sensor)) < own - margin:
-        return None
-    return fR[0], ft[0], width
-
-
-def _figures(pts, surface, R, t, K, depth, distance, sensor) -> tuple[float, float]:
-    """(agreement, coverage) of one pose R (3,3), t (3,) on a blob's points."""
-    a = candidates.agreement_many(pts, surface, R[None], t[None], distance, sensor)
-    cov, _ = candidates.coverage_many(pts, surface, R[None], t[None], K, depth, distance, sensor)
-    return float(a[0]), float(cov[0])
 
 
 def refine(points: np.ndarray, surface: icp.ModelSurface, diameter: float, R: np.ndarray, t: np.ndarray,
