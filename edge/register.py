@@ -145,6 +145,13 @@ def _refined_support(pts: np.ndarray, surface: icp.ModelSurface, diameter: float
     return fR, ft, a, cov, vis
 
 
+def _distances(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, R0: np.ndarray, t0: np.ndarray,
+               symmetric: bool) -> np.ndarray:
+    """ADD(-S) (H,) of poses R (H,3,3), t (H,3) from the pose R0 (3,3), t0 (3,), on RIVAL_POINTS model points."""
+    pts = surface.points[voting.subsample(len(surface.points), RIVAL_POINTS)]
+    return np.array([metrics.add_or_adi(R[j], t[j], R0, t0, pts, symmetric) for j in range(len(R))])
+
+
 def _rival(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, sup: np.ndarray, i: int, far: float,
            symmetric: bool) -> tuple[float, float]:
     """The support and distance of the best supported pose of R (H,3,3), t (H,3) (supports sup (H,))
@@ -193,9 +200,14 @@ def turned_rival(points: np.ndarray, surface: icp.ModelSurface, diameter: float,
     b = icp.refine_many(sample, surface, Rs, ts, max_distance=0.1 * diameter, iterations=settings.coarse_iterations,
                         lookup=settings.lookup)
     s = _coarse_support(sample, surface, b, K, depth, distance, sensor, settings)
-    # the best supported turns refined as the registration's fine step: one that slides back towards
-    # the pose ends on it, not a few millimetres past the rival distance
-    best = np.argsort(-s, kind="stable")[:settings.keep]
+    # only a turn the coarse steps left far from the pose can be its rival: the best supported of
+    # those take the fine step (a near one, better supported, would crowd them out and slide home)
+    far = _distances(surface, b.R, b.t, R, t, symmetric) > RIVAL_DISTANCE * diameter
+    if not far.any():
+        return 0.0, 0.0
+    best = np.flatnonzero(far)[np.argsort(-s[far], kind="stable")][:settings.keep]
+    # then refined as the registration's fine step: one that slides back towards the pose ends on
+    # it, not a few millimetres past the rival distance
     fR, ft, a, cov, _ = _refined_support(pts, surface, diameter, b.R[best], b.t[best], K, depth, distance, sensor,
                                          settings)
     R_all = np.concatenate([np.asarray(R, np.float64)[None], fR])

@@ -234,3 +234,29 @@ def test_a_turned_pose_is_a_rival_only_where_the_scene_cannot_tell_it_apart(surf
     rival, gap = register.turned_rival(pts, surface, d, R_TRUE, T_TRUE, K, depth, 0.005)
     assert own > 0.9 and rival < own - 0.1
     assert register.turned_rival(pts[:2], surface, d, R_TRUE, T_TRUE, K, depth, 0.005) == (0.0, 0.0)
+
+
+def _mug(n: int = 4000) -> np.ndarray:
+    """The cylinder with a handle: a block 5-8 cm out from its axis along +x (model frame)."""
+    rng = np.random.default_rng(4)
+    block = synth.box_points(np.array([0.03, 0.02, 0.08]), 10) + [0.065, 0.0, 0.0]
+    return np.concatenate([_cylinder(n), block[rng.permutation(len(block))[:700]]])
+
+
+def test_the_rival_is_the_best_supported_turn_that_ends_far_from_the_pose():
+    # the mug seen from the side, its handle straight behind the body, posed 30 degrees round its
+    # axis: the true pose fits as well and is the rival to find, not a near turn that slides back
+    mug = icp.model_surface(_mug())
+    d = _diameter(mug.points[::8])
+    Kg = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # model x (the handle) away from the camera
+    t = np.array([0.0, 0.0, 0.45])
+    pts, depth = _seen(mug.points @ R.T + t, Kg)
+
+    def support(R, t):
+        return (candidates.agreement_many(pts, mug, R[None], t[None], 0.004)[0]
+                * candidates.coverage_many(pts, mug, R[None], t[None], Kg, depth, 0.004)[0][0])
+
+    off = R @ geometry.rotation_vectors(np.deg2rad([[0.0, 0.0, 30.0]]))[0]
+    rival, gap = register.turned_rival(pts, mug, d, off, t, Kg, depth, 0.004)
+    assert gap > register.RIVAL_DISTANCE * d and rival >= support(R, t) - 0.005 > support(off, t)
