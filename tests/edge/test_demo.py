@@ -80,4 +80,4 @@ def test_shipped_bundle_occluded_floor():
     assert d["errors"] == 0 and d["targets"] == 24
     assert d["add_accuracy"] >= OCCLUDED_FLOOR, d
     # confident poses are the right ones: ok means a pose the controller may act on
-    assert d["statuses"]["ok"] >= 12  # measured 18 ok, 6 low_confidence
+    assert d["statuses"]["ok"] >= 12  # measured 14 ok, 10 low_confidence (18 before the turned rival found far turns)

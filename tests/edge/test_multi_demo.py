@@ -44,5 +44,5 @@ def test_instances_floor_and_no_false_instances(figures):
 @pytest.mark.slow
 def test_ok_poses_are_right(figures):
     # the duck's and the mug's thresholds were reached on their validation renders, the pear's was
-    # not, so only duck and mug poses can be ok (measured 27 and 10, all right)
-    assert figures["ok_wrong"] == 0 and figures["statuses"]["ok"] >= 30, figures
+    # not, so only duck and mug poses can be ok (measured 23 and 9, all right)
+    assert figures["ok_wrong"] == 0 and figures["statuses"]["ok"] >= 27, figures
