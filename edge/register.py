@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from edge import candidates, geometry, horn, icp, metrics, voting
 
@@ -147,25 +148,29 @@ def _refined_support(pts: np.ndarray, surface: icp.ModelSurface, diameter: float
 
 def _distances(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, R0: np.ndarray, t0: np.ndarray,
                symmetric: bool) -> np.ndarray:
-    """ADD(-S) (H,) of poses R (H,3,3), t (H,3) from the pose R0 (3,3), t0 (3,), on RIVAL_POINTS model points."""
+    """ADD(-S) (H,) of poses R (H,3,3), t (H,3) from the pose R0 (3,3), t0 (3,) (edge.metrics.add,
+    adi with pose R0 as the reference), on RIVAL_POINTS model points, all poses at once. For ADD-S
+    each pose's nearest points come from one tree of the model points: the reference points moved
+    into each pose's model frame, R^T (R0 x + t0 - t)."""
     pts = surface.points[voting.subsample(len(surface.points), RIVAL_POINTS)]
-    return np.array([metrics.add_or_adi(R[j], t[j], R0, t0, pts, symmetric) for j in range(len(R))])
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    if not symmetric:
+        d = pts @ (R - R0).transpose(0, 2, 1) + (t - t0)[:, None, :]
+        return np.linalg.norm(d, axis=2).mean(1)
+    q = ((pts @ np.asarray(R0).T + t0)[None] - t[:, None, :]) @ R  # rows: R^T (y - t)
+    dist, _ = cKDTree(pts).query(q.reshape(-1, 3), k=1)
+    return dist.reshape(len(R), len(pts)).mean(1)
 
 
 def _rival(surface: icp.ModelSurface, R: np.ndarray, t: np.ndarray, sup: np.ndarray, i: int, far: float,
            symmetric: bool) -> tuple[float, float]:
     """The support and distance of the best supported pose of R (H,3,3), t (H,3) (supports sup (H,))
     farther than `far` metres from pose i; (0, 0) when none is."""
-    pts = surface.points[voting.subsample(len(surface.points), RIVAL_POINTS)]
-    best, gap = 0.0, 0.0
+    d = _distances(surface, R, t, R[i], t[i], symmetric)
     for j in np.argsort(-sup, kind="stable"):
-        if j == i:
-            continue
-        d = metrics.add_or_adi(R[j], t[j], R[i], t[i], pts, symmetric)
-        if d > far:
-            best, gap = float(sup[j]), float(d)
-            break
-    return best, gap
+        if j != i and d[j] > far:
+            return float(sup[j]), float(d[j])
+    return 0.0, 0.0
 
 
 TURNS = np.deg2rad([20.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0, 340.0])  # about each principal axis
